@@ -1,0 +1,232 @@
+//! The networks of Soft Actor-Critic: a tanh-Gaussian policy and twin Q functions with target
+//! copies, over actions normalised to [-1, 1] (the actor rescales to the environment's bounds).
+
+use candle_core::{Device, Tensor, Var};
+
+use crate::flat::FlatLayout;
+use crate::mlp::Mlp;
+use crate::Result;
+
+/// Shapes of the SAC networks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SacShape {
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub act_dim: usize,
+    /// Hidden widths of the policy and of each Q network.
+    pub hidden: Vec<usize>,
+    /// Lower bound of the policy's log standard deviation.
+    pub log_std_min: f64,
+    /// Upper bound of the policy's log standard deviation.
+    pub log_std_max: f64,
+}
+
+fn widths(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
+    let mut w = vec![input];
+    w.extend_from_slice(hidden);
+    w.push(output);
+    w
+}
+
+/// The tanh-Gaussian policy π(a|s): an MLP giving the mean and a bounded log standard deviation
+/// of a Gaussian whose samples are squashed by tanh.
+#[derive(Debug)]
+pub struct Policy {
+    net: Mlp,
+    act_dim: usize,
+    log_std_min: f64,
+    log_std_max: f64,
+}
+
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+impl Policy {
+    /// A freshly initialised policy.
+    pub fn new(shape: &SacShape, seed: u64, device: &Device) -> Result<Self> {
+        Ok(Self {
+            net: Mlp::new(
+                "policy",
+                &widths(shape.obs_dim, &shape.hidden, 2 * shape.act_dim),
+                seed,
+                device,
+            )?,
+            act_dim: shape.act_dim,
+            log_std_min: shape.log_std_min,
+            log_std_max: shape.log_std_max,
+        })
+    }
+
+    /// Mean and log standard deviation for a `[batch, obs]` input.
+    fn mean_log_std(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
+        let out = self.net.forward(obs)?;
+        let mean = out.narrow(1, 0, self.act_dim)?;
+        let raw = out.narrow(1, self.act_dim, self.act_dim)?.tanh()?;
+        // Squash into [min, max] smoothly (as CleanRL and SpinningUp do) rather than clamping,
+        // so the bound never blocks the gradient.
+        let half = 0.5 * (self.log_std_max - self.log_std_min);
+        let log_std = raw.affine(half, self.log_std_min + half)?;
+        Ok((mean, log_std))
+    }
+
+    /// Reparameterised sample `tanh(μ + σ·ε)` and its log-probability (`[batch, 1]`), given
+    /// standard-normal noise `eps` of shape `[batch, act]`.
+    pub fn sample(&self, obs: &Tensor, eps: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (mean, log_std) = self.mean_log_std(obs)?;
+        let pre = (&mean + (log_std.exp()? * eps)?)?;
+        let action = pre.tanh()?;
+        let gauss = ((eps.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LN_2PI)?;
+        let squash = (action.sqr()?.affine(-1.0, 1.0 + 1e-6)?).log()?;
+        let log_prob = (gauss - squash)?.sum_keepdim(1)?;
+        Ok((action, log_prob))
+    }
+
+    /// The deterministic action `tanh(μ)`.
+    pub fn mean_action(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(self.mean_log_std(obs)?.0.tanh()?)
+    }
+
+    /// Parameters in layout order.
+    pub fn vars(&self) -> Vec<&Var> {
+        self.net.vars()
+    }
+
+    /// The flat layout of the policy (what the learner publishes).
+    pub fn layout(&self) -> FlatLayout {
+        FlatLayout::of(self.net.named_vars())
+    }
+
+    /// Named parameters, for checkpoints.
+    pub fn named_vars(&self) -> impl Iterator<Item = (&str, &Var)> {
+        self.net.named_vars()
+    }
+}
+
+/// Twin Q functions Q₁, Q₂ with their Polyak-averaged targets.
+#[derive(Debug)]
+pub struct TwinQ {
+    /// The online networks.
+    pub online: [Mlp; 2],
+    /// The target networks.
+    pub target: [Mlp; 2],
+}
+
+impl TwinQ {
+    /// Freshly initialised networks; the targets start as copies.
+    pub fn new(shape: &SacShape, seed: u64, device: &Device) -> Result<Self> {
+        let w = widths(shape.obs_dim + shape.act_dim, &shape.hidden, 1);
+        let q1 = Mlp::new("q1", &w, seed.wrapping_add(1), device)?;
+        let q2 = Mlp::new("q2", &w, seed.wrapping_add(2), device)?;
+        let t1 = Mlp::new("q1_target", &w, seed.wrapping_add(1), device)?;
+        let t2 = Mlp::new("q2_target", &w, seed.wrapping_add(2), device)?;
+        Ok(Self {
+            online: [q1, q2],
+            target: [t1, t2],
+        })
+    }
+
+    fn input(obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        Ok(Tensor::cat(&[obs, action], 1)?)
+    }
+
+    /// Both online values `[batch, 1]`.
+    pub fn online(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = Self::input(obs, action)?;
+        Ok((self.online[0].forward(&x)?, self.online[1].forward(&x)?))
+    }
+
+    /// The smaller target value `[batch, 1]`.
+    pub fn target_min(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let x = Self::input(obs, action)?;
+        Ok(self.target[0]
+            .forward(&x)?
+            .minimum(&self.target[1].forward(&x)?)?)
+    }
+
+    /// Online parameters of both networks.
+    pub fn vars(&self) -> Vec<Var> {
+        self.online.iter().flat_map(|m| m.vars()).cloned().collect()
+    }
+
+    /// `target ← (1 − τ)·target + τ·online`.
+    pub fn polyak(&self, tau: f64) -> Result<()> {
+        for (online, target) in self.online.iter().zip(&self.target) {
+            for (o, t) in online.vars().into_iter().zip(target.vars()) {
+                t.set(&((t.as_tensor() * (1.0 - tau))? + (o.as_tensor() * tau)?)?)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Named parameters (online and target), for checkpoints.
+    pub fn named_vars(&self) -> impl Iterator<Item = (&str, &Var)> {
+        self.online
+            .iter()
+            .chain(&self.target)
+            .flat_map(Mlp::named_vars)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> SacShape {
+        SacShape {
+            obs_dim: 3,
+            act_dim: 2,
+            hidden: vec![16, 16],
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }
+    }
+
+    #[test]
+    fn every_parameter_receives_a_gradient() {
+        let d = Device::Cpu;
+        let policy = Policy::new(&shape(), 0, &d).unwrap();
+        let q = TwinQ::new(&shape(), 0, &d).unwrap();
+        let obs = Tensor::randn(0f32, 1.0, (8, 3), &d).unwrap();
+        let eps = Tensor::randn(0f32, 1.0, (8, 2), &d).unwrap();
+        let (a, logp) = policy.sample(&obs, &eps).unwrap();
+        let (q1, q2) = q.online(&obs, &a).unwrap();
+        let loss = (q1 + q2 + logp).unwrap().mean_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for v in policy.vars().into_iter().chain(&q.vars()) {
+            let g = grads
+                .get(v.as_tensor())
+                .expect("gradient reaches every parameter");
+            assert!(
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
+        }
+    }
+
+    #[test]
+    fn log_prob_matches_the_closed_form_for_one_dimension() {
+        let d = Device::Cpu;
+        let s = SacShape {
+            act_dim: 1,
+            ..shape()
+        };
+        let policy = Policy::new(&s, 3, &d).unwrap();
+        let obs = Tensor::new(&[[0.1f32, -0.2, 0.3]], &d).unwrap();
+        let eps = Tensor::new(&[[0.7f32]], &d).unwrap();
+        let (a, logp) = policy.sample(&obs, &eps).unwrap();
+        let (mean, log_std) = policy.mean_log_std(&obs).unwrap();
+        let (m, ls) = (
+            mean.to_vec2::<f32>().unwrap()[0][0] as f64,
+            log_std.to_vec2::<f32>().unwrap()[0][0] as f64,
+        );
+        let u = m + ls.exp() * 0.7;
+        let expected = -0.5 * 0.49 - ls - HALF_LN_2PI - (1.0 - u.tanh().powi(2) + 1e-6).ln();
+        assert!((a.to_vec2::<f32>().unwrap()[0][0] as f64 - u.tanh()).abs() < 1e-6);
+        assert!((logp.to_vec2::<f32>().unwrap()[0][0] as f64 - expected).abs() < 1e-4);
+    }
+}

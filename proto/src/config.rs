@@ -1,0 +1,572 @@
+//! The run configuration: one TOML file with every knob of a run, each a documented field.
+//!
+//! Unknown or ill-typed fields are rejected with the file, line and column of the offending text;
+//! values out of range are rejected by [`RunConfig::validate`] naming the field and its line.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::messages::MAX_ACTORS;
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: cannot read run config: {source}")]
+    Io {
+        /// The config file.
+        file: String,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The text is not valid TOML for a run config (syntax, unknown or ill-typed field).
+    #[error("{file}:{line}:{column}: {message}")]
+    Parse {
+        /// The config file.
+        file: String,
+        /// 1-based line of the offending text.
+        line: usize,
+        /// 1-based column of the offending text.
+        column: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// A field holds a value outside its range.
+    #[error("{file}:{line}: `{field}` {message}")]
+    Invalid {
+        /// The config file.
+        file: String,
+        /// 1-based line of the field (0 when the field is not written in the file).
+        line: usize,
+        /// Dotted path of the field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// A whole run: which environment, how many actors, which algorithm with which settings.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run-wide settings.
+    pub run: RunSection,
+    /// The environment every actor simulates.
+    pub env: EnvSection,
+    /// Rollout actors.
+    pub actor: ActorConfig,
+    /// The learner process.
+    pub learner: LearnerConfig,
+    /// Soft Actor-Critic hyperparameters (learner algorithm `sac`).
+    pub sac: SacConfig,
+    /// The planner service (served from the TD-MPC issue on; not started yet).
+    pub planner: PlannerConfig,
+    /// The policy cache service (served from the CASH issue on; not started yet).
+    pub cache: CacheConfig,
+    /// The process supervisor.
+    pub supervisor: SupervisorConfig,
+}
+
+/// Run-wide settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSection {
+    /// Name of the run; the run id is `<name>-<timestamp>` unless given on the command line.
+    pub name: String,
+    /// Master seed: actor i seeds its environments and exploration from `seed + 1000·i`,
+    /// the learner its networks and sampling from `seed`.
+    pub seed: u64,
+    /// Env steps of all actors together after which the run ends (seed phase included).
+    pub total_env_steps: u64,
+    /// Directory under which run directories are created.
+    pub runs_dir: PathBuf,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            name: "run".into(),
+            seed: 1,
+            total_env_steps: 20_000,
+            runs_dir: "runs".into(),
+        }
+    }
+}
+
+/// Environments the sim crate provides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum EnvId {
+    /// Gymnasium's Pendulum-v1 (pure Rust, Gymnasium's dynamics).
+    #[serde(rename = "pendulum-v1")]
+    PendulumV1,
+}
+
+/// The environment every actor simulates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvSection {
+    /// Environment id, e.g. `"pendulum-v1"`.
+    pub id: EnvId,
+}
+
+impl Default for EnvSection {
+    fn default() -> Self {
+        Self {
+            id: EnvId::PendulumV1,
+        }
+    }
+}
+
+/// Rollout actors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Number of actor processes (1 to 32).
+    pub count: usize,
+    /// Environments each actor steps as one batch.
+    pub envs: usize,
+    /// Env steps of all actors together taken with uniformly random actions before the policy acts.
+    pub seed_steps: u64,
+    /// Transitions per published sample: batching is what makes the transport fast.
+    pub publish_batch: usize,
+    /// Actor 0 evaluates the deterministic policy every this many of its env steps (0: never).
+    pub eval_every: u64,
+    /// Episodes per evaluation.
+    pub eval_episodes: usize,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            count: 1,
+            envs: 1,
+            seed_steps: 1000,
+            publish_batch: 64,
+            eval_every: 2000,
+            eval_episodes: 5,
+        }
+    }
+}
+
+/// Learning algorithms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Algorithm {
+    /// Soft Actor-Critic (Haarnoja et al. 2018, automatic temperature).
+    #[serde(rename = "sac")]
+    Sac,
+}
+
+/// The learner process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// Which algorithm trains.
+    pub algorithm: Algorithm,
+    /// Transitions per gradient update.
+    pub batch_size: usize,
+    /// Gradient updates per env step after the seed phase (the update-to-data ratio). The learner
+    /// enforces it by granting actors an env-step budget with each parameter publication.
+    pub updates_per_env_step: f64,
+    /// Transitions the replay keeps (oldest dropped first).
+    pub replay_capacity: usize,
+    /// Publish the policy parameters every this many updates.
+    pub publish_every: u64,
+    /// Write a checkpoint every this many updates (and on a clean stop).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept on disk; older ones are deleted.
+    pub keep_checkpoints: usize,
+    /// Publish training statistics every this many updates.
+    pub metrics_every: u64,
+    /// Compute threads of the learner (one per core is the natural layout on small machines).
+    pub threads: usize,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: Algorithm::Sac,
+            batch_size: 256,
+            updates_per_env_step: 1.0,
+            replay_capacity: 1_000_000,
+            publish_every: 50,
+            checkpoint_every: 2000,
+            keep_checkpoints: 3,
+            metrics_every: 250,
+            threads: 1,
+        }
+    }
+}
+
+/// Soft Actor-Critic hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    /// Hidden layer widths of the policy and of each Q network.
+    pub hidden: Vec<usize>,
+    /// Adam learning rate of the policy.
+    pub policy_lr: f64,
+    /// Adam learning rate of the twin Q networks.
+    pub q_lr: f64,
+    /// Adam learning rate of log α.
+    pub alpha_lr: f64,
+    /// Discount factor γ.
+    pub gamma: f64,
+    /// Polyak rate τ of the target Q networks.
+    pub tau: f64,
+    /// Initial temperature α.
+    pub init_alpha: f64,
+    /// Target entropy; `None` (field omitted) means −action_dim.
+    pub target_entropy: Option<f64>,
+    /// Lower bound of the policy's log standard deviation.
+    pub log_std_min: f64,
+    /// Upper bound of the policy's log standard deviation.
+    pub log_std_max: f64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            policy_lr: 3e-4,
+            q_lr: 1e-3,
+            alpha_lr: 1e-3,
+            gamma: 0.99,
+            tau: 0.005,
+            init_alpha: 1.0,
+            target_entropy: None,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+/// Settings of the planner service (types only until the TD-MPC issue serves it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Trajectories sampled per iteration (N).
+    pub samples: usize,
+    /// Refinement iterations (J).
+    pub iterations: usize,
+    /// Planning horizon (H).
+    pub horizon: usize,
+    /// Elite trajectories kept per iteration.
+    pub elites: usize,
+    /// Policy-guided trajectories per iteration.
+    pub policy_trajectories: usize,
+    /// MPPI temperature.
+    pub temperature: f64,
+    /// Lower bound of the sampling standard deviation.
+    pub min_std: f64,
+    /// Upper bound of the sampling standard deviation.
+    pub max_std: f64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            samples: 512,
+            iterations: 6,
+            horizon: 3,
+            elites: 64,
+            policy_trajectories: 24,
+            temperature: 0.5,
+            min_std: 0.05,
+            max_std: 2.0,
+        }
+    }
+}
+
+/// Settings of the policy cache service (types only until the CASH issue serves it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CacheConfig {
+    /// Directory of the policy store, relative to the run directory.
+    pub dir: PathBuf,
+    /// Address of the HTTP JSON API.
+    pub http_addr: String,
+    /// Penalty of a pair tied in exactly one ranking (Kendall tau with ties).
+    pub tie_penalty: f64,
+    /// Most candidate actions a query may hold.
+    pub max_candidates: usize,
+}
+
+impl Default for CacheConfig {
+    fn default() -> Self {
+        Self {
+            dir: "cache".into(),
+            http_addr: "127.0.0.1:7878".into(),
+            tie_penalty: 0.5,
+            max_candidates: 256,
+        }
+    }
+}
+
+/// The process supervisor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SupervisorConfig {
+    /// Restarts of one process after which the run is stopped as failed.
+    pub max_restarts: u32,
+    /// Wait before the first restart of a crashed process; doubled at each further restart.
+    pub restart_backoff_ms: u64,
+    /// Upper bound of the restart wait.
+    pub restart_backoff_max_ms: u64,
+    /// Time a process is given to exit after SIGTERM before it is killed.
+    pub stop_timeout_ms: u64,
+    /// Seconds between redraws of curves.png.
+    pub plot_every_s: u64,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        Self {
+            max_restarts: 5,
+            restart_backoff_ms: 250,
+            restart_backoff_max_ms: 8000,
+            stop_timeout_ms: 10_000,
+            plot_every_s: 10,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Reads, parses and validates a run config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            file: file.clone(),
+            source,
+        })?;
+        Self::parse(&text, &file)
+    }
+
+    /// Parses and validates config text; `file` names its origin in errors.
+    pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| {
+            let offset = e.span().map_or(0, |s| s.start);
+            let (line, column) = line_column(text, offset);
+            ConfigError::Parse {
+                file: file.to_owned(),
+                line,
+                column,
+                message: e.message().trim().to_owned(),
+            }
+        })?;
+        config
+            .validate()
+            .map_err(|(field, message)| ConfigError::Invalid {
+                file: file.to_owned(),
+                line: line_of_field(text, &field),
+                field,
+                message,
+            })?;
+        Ok(config)
+    }
+
+    /// The config as TOML (the resolved config a run directory keeps).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a run config always serialises")
+    }
+
+    /// Checks every value's range; the error names the dotted field and what is wrong.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        fn check(ok: bool, field: &str, message: &str) -> Result<(), (String, String)> {
+            if ok {
+                Ok(())
+            } else {
+                Err((field.to_owned(), message.to_owned()))
+            }
+        }
+        let unit = |x: f64| x > 0.0 && x < 1.0;
+        check(!self.run.name.is_empty(), "run.name", "must not be empty")?;
+        check(
+            self.run.total_env_steps > 0,
+            "run.total_env_steps",
+            "must be ≥ 1",
+        )?;
+        let a = &self.actor;
+        check(
+            (1..=MAX_ACTORS).contains(&a.count),
+            "actor.count",
+            "must be 1 to 32",
+        )?;
+        check(a.envs >= 1, "actor.envs", "must be ≥ 1")?;
+        check(a.publish_batch >= 1, "actor.publish_batch", "must be ≥ 1")?;
+        check(a.eval_episodes >= 1, "actor.eval_episodes", "must be ≥ 1")?;
+        let l = &self.learner;
+        check(l.batch_size >= 1, "learner.batch_size", "must be ≥ 1")?;
+        check(
+            l.updates_per_env_step.is_finite() && l.updates_per_env_step > 0.0,
+            "learner.updates_per_env_step",
+            "must be a positive number",
+        )?;
+        check(
+            l.replay_capacity >= l.batch_size,
+            "learner.replay_capacity",
+            "must be ≥ learner.batch_size",
+        )?;
+        check(l.publish_every >= 1, "learner.publish_every", "must be ≥ 1")?;
+        check(
+            l.checkpoint_every >= 1,
+            "learner.checkpoint_every",
+            "must be ≥ 1",
+        )?;
+        check(
+            l.keep_checkpoints >= 1,
+            "learner.keep_checkpoints",
+            "must be ≥ 1",
+        )?;
+        check(l.metrics_every >= 1, "learner.metrics_every", "must be ≥ 1")?;
+        check(
+            (1..=256).contains(&l.threads),
+            "learner.threads",
+            "must be 1 to 256",
+        )?;
+        let s = &self.sac;
+        check(
+            !s.hidden.is_empty() && s.hidden.iter().all(|&h| h >= 1),
+            "sac.hidden",
+            "must list at least one width, each ≥ 1",
+        )?;
+        for (field, lr) in [
+            ("sac.policy_lr", s.policy_lr),
+            ("sac.q_lr", s.q_lr),
+            ("sac.alpha_lr", s.alpha_lr),
+        ] {
+            check(
+                lr.is_finite() && lr > 0.0,
+                field,
+                "must be a positive number",
+            )?;
+        }
+        check(unit(s.gamma), "sac.gamma", "must lie in (0, 1)")?;
+        check(s.tau > 0.0 && s.tau <= 1.0, "sac.tau", "must lie in (0, 1]")?;
+        check(
+            s.init_alpha.is_finite() && s.init_alpha > 0.0,
+            "sac.init_alpha",
+            "must be a positive number",
+        )?;
+        check(
+            s.target_entropy.is_none_or(f64::is_finite),
+            "sac.target_entropy",
+            "must be a finite number",
+        )?;
+        check(
+            s.log_std_min.is_finite() && s.log_std_max.is_finite() && s.log_std_min < s.log_std_max,
+            "sac.log_std_min",
+            "must be finite and below sac.log_std_max",
+        )?;
+        let p = &self.planner;
+        check(
+            p.samples >= 1 && p.iterations >= 1 && p.horizon >= 1,
+            "planner.samples",
+            "samples, iterations and horizon must be ≥ 1",
+        )?;
+        check(
+            p.elites >= 1 && p.elites <= p.samples + p.policy_trajectories,
+            "planner.elites",
+            "must be 1 to samples + policy_trajectories",
+        )?;
+        check(
+            p.min_std > 0.0 && p.min_std <= p.max_std,
+            "planner.min_std",
+            "must be positive and ≤ planner.max_std",
+        )?;
+        check(
+            p.temperature.is_finite() && p.temperature > 0.0,
+            "planner.temperature",
+            "must be a positive number",
+        )?;
+        let c = &self.cache;
+        check(
+            (0.0..=1.0).contains(&c.tie_penalty),
+            "cache.tie_penalty",
+            "must lie in [0, 1]",
+        )?;
+        check(c.max_candidates >= 2, "cache.max_candidates", "must be ≥ 2")?;
+        let v = &self.supervisor;
+        check(
+            v.restart_backoff_ms <= v.restart_backoff_max_ms,
+            "supervisor.restart_backoff_ms",
+            "must be ≤ supervisor.restart_backoff_max_ms",
+        )?;
+        check(
+            v.plot_every_s >= 1,
+            "supervisor.plot_every_s",
+            "must be ≥ 1",
+        )?;
+        Ok(())
+    }
+}
+
+/// 1-based line and column of a byte offset.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, column)
+}
+
+/// 1-based line where `section.key` is written, or 0 when it is not in the text.
+fn line_of_field(text: &str, field: &str) -> usize {
+    let Some((section, key)) = field.rsplit_once('.') else {
+        return 0;
+    };
+    let mut current = String::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if let Some(header) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+            current = header.trim().to_owned();
+        } else if current == section {
+            if let Some((k, _)) = line.split_once('=') {
+                if k.trim() == key {
+                    return i + 1;
+                }
+            }
+        }
+    }
+    0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_round_trip() {
+        let config = RunConfig::default();
+        config.validate().unwrap();
+        let again = RunConfig::parse(&config.to_toml(), "resolved.toml").unwrap();
+        assert_eq!(config, again);
+    }
+
+    #[test]
+    fn unknown_field_is_rejected_with_file_and_line() {
+        let text = "[run]\nname = \"x\"\n\n[learner]\nbatch_sise = 3\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.starts_with("bad.toml:5:"), "{err}");
+        assert!(err.contains("batch_sise"), "{err}");
+    }
+
+    #[test]
+    fn ill_typed_field_is_rejected_with_file_and_line() {
+        let text = "[learner]\nbatch_size = \"many\"\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.starts_with("bad.toml:2:"), "{err}");
+        let text = "[env]\nid = \"cartpole\"\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("pendulum-v1"), "lists the known ids: {err}");
+    }
+
+    #[test]
+    fn out_of_range_value_is_rejected_naming_field_and_line() {
+        let text = "[run]\nname = \"x\"\n[sac]\nhidden = [64]\ngamma = 1.5\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert_eq!(err, "bad.toml:5: `sac.gamma` must lie in (0, 1)");
+        let text = "[actor]\ncount = 0\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("actor.count"), "{err}");
+    }
+}

@@ -1,0 +1,443 @@
+//! Message layouts shared by every process of a run.
+//!
+//! Data travels as `[f32]` slices with a fixed-size `#[repr(C)]` user header. The header carries
+//! [`LAYOUT_VERSION`] and the dimensions the writer used; readers check both with the `validate`
+//! methods and refuse a mismatched peer with a [`ProtocolError`] that names the field.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of every layout in this module; bump it whenever one of them changes.
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// Most actors a run may have (the params header counts env steps per actor).
+pub const MAX_ACTORS: usize = 32;
+
+/// Why a message was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProtocolError {
+    /// A header field differs from what this process expects.
+    #[error("{service}: header field `{field}` is {got}, expected {expected} (peer built from another layout or config?)")]
+    Mismatch {
+        /// Service the message came on.
+        service: &'static str,
+        /// The offending header field.
+        field: &'static str,
+        /// What this process expects.
+        expected: u64,
+        /// What the peer sent.
+        got: u64,
+    },
+    /// The payload holds a NaN or infinite value.
+    #[error("{service}: non-finite value {value} at index {index}")]
+    NonFinite {
+        /// Service or source of the data.
+        service: &'static str,
+        /// Index of the first bad value.
+        index: usize,
+        /// The bad value.
+        value: f32,
+    },
+}
+
+fn expect(
+    service: &'static str,
+    field: &'static str,
+    expected: u64,
+    got: u64,
+) -> Result<(), ProtocolError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(ProtocolError::Mismatch {
+            service,
+            field,
+            expected,
+            got,
+        })
+    }
+}
+
+/// Returns the first non-finite value of `values` as an error.
+pub fn check_finite(service: &'static str, values: &[f32]) -> Result<(), ProtocolError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(ProtocolError::NonFinite {
+            service,
+            index,
+            value: values[index],
+        }),
+    }
+}
+
+/// Layout of one transition record inside a transitions slice:
+/// `obs[obs_dim] | action[act_dim] | reward | next_obs[obs_dim] | terminated | truncated | env`.
+///
+/// `env` is the index of the environment inside its actor's batch, so the learner can rebuild
+/// per-environment trajectories; `terminated` and `truncated` are 0.0 or 1.0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TransitionLayout {
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub act_dim: usize,
+}
+
+impl TransitionLayout {
+    /// Floats per record.
+    pub fn stride(&self) -> usize {
+        2 * self.obs_dim + self.act_dim + 4
+    }
+    /// Offset of the action.
+    pub fn action(&self) -> usize {
+        self.obs_dim
+    }
+    /// Offset of the reward.
+    pub fn reward(&self) -> usize {
+        self.obs_dim + self.act_dim
+    }
+    /// Offset of the next observation.
+    pub fn next_obs(&self) -> usize {
+        self.reward() + 1
+    }
+    /// Offset of the `terminated` flag.
+    pub fn terminated(&self) -> usize {
+        self.next_obs() + self.obs_dim
+    }
+    /// Offset of the `truncated` flag.
+    pub fn truncated(&self) -> usize {
+        self.terminated() + 1
+    }
+    /// Offset of the environment index.
+    pub fn env(&self) -> usize {
+        self.truncated() + 1
+    }
+
+    /// Appends one record to `out`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
+        &self,
+        out: &mut Vec<f32>,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        truncated: bool,
+        env: usize,
+    ) {
+        debug_assert_eq!(obs.len(), self.obs_dim);
+        debug_assert_eq!(action.len(), self.act_dim);
+        debug_assert_eq!(next_obs.len(), self.obs_dim);
+        out.extend_from_slice(obs);
+        out.extend_from_slice(action);
+        out.push(reward);
+        out.extend_from_slice(next_obs);
+        out.push(f32::from(u8::from(terminated)));
+        out.push(f32::from(u8::from(truncated)));
+        out.push(env as f32);
+    }
+}
+
+/// Header of a transitions sample: `count` records of [`TransitionLayout`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct TransitionHeader {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// Observation length of every record.
+    pub obs_dim: u32,
+    /// Action length of every record.
+    pub act_dim: u32,
+    /// Number of records in the slice.
+    pub count: u32,
+    /// Index of the actor that wrote the sample.
+    pub actor: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// The actor's env-step counter after the last record of this sample.
+    pub actor_env_steps: u64,
+}
+
+impl TransitionHeader {
+    /// Checks the header against this process's layout and the slice it came with.
+    pub fn validate(
+        &self,
+        layout: TransitionLayout,
+        slice_len: usize,
+    ) -> Result<(), ProtocolError> {
+        const S: &str = "transitions";
+        expect(
+            S,
+            "layout_version",
+            LAYOUT_VERSION.into(),
+            self.layout_version.into(),
+        )?;
+        expect(S, "obs_dim", layout.obs_dim as u64, self.obs_dim.into())?;
+        expect(S, "act_dim", layout.act_dim as u64, self.act_dim.into())?;
+        expect(
+            S,
+            "actor (< MAX_ACTORS)",
+            1,
+            u64::from((self.actor as usize) < MAX_ACTORS),
+        )?;
+        expect(
+            S,
+            "count × stride (slice length)",
+            slice_len as u64,
+            u64::from(self.count) * layout.stride() as u64,
+        )
+    }
+}
+
+/// Header of a params sample: one flat `f32` slice of a network set.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct ParamsHeader {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// Number of floats in the slice.
+    pub len: u32,
+    /// Hash of the parameter layout (names, shapes, order) the slice follows.
+    pub layout_hash: u64,
+    /// Publication counter, 1 for the first.
+    pub version: u64,
+    /// Gradient updates the learner had made when it published.
+    pub updates: u64,
+    /// Total env steps that the actors together may have taken before the next publication:
+    /// the learner's rate limit, so that the update-to-data ratio holds however fast actors are.
+    pub env_steps_budget: u64,
+    /// Env steps the learner has received from each actor.
+    pub actor_env_steps: [u64; MAX_ACTORS],
+}
+
+impl Default for ParamsHeader {
+    fn default() -> Self {
+        Self {
+            layout_version: LAYOUT_VERSION,
+            len: 0,
+            layout_hash: 0,
+            version: 0,
+            updates: 0,
+            env_steps_budget: 0,
+            actor_env_steps: [0; MAX_ACTORS],
+        }
+    }
+}
+
+impl ParamsHeader {
+    /// Checks the header against the layout this process expects and the slice it came with.
+    pub fn validate(
+        &self,
+        layout_hash: u64,
+        len: usize,
+        slice_len: usize,
+    ) -> Result<(), ProtocolError> {
+        const S: &str = "params";
+        expect(
+            S,
+            "layout_version",
+            LAYOUT_VERSION.into(),
+            self.layout_version.into(),
+        )?;
+        expect(S, "layout_hash", layout_hash, self.layout_hash)?;
+        expect(S, "len", len as u64, self.len.into())?;
+        expect(S, "len (slice length)", slice_len as u64, self.len.into())
+    }
+}
+
+/// What a [`MetricsSample`] reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum MetricKind {
+    /// A finished training episode of an actor.
+    Episode = 1,
+    /// The mean return of deterministic evaluation episodes.
+    Eval = 2,
+    /// Learner statistics over the last reporting interval.
+    Train = 3,
+}
+
+impl MetricKind {
+    /// The kind with this wire code.
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(Self::Episode),
+            2 => Some(Self::Eval),
+            3 => Some(Self::Train),
+            _ => None,
+        }
+    }
+    /// Name used in metrics.csv.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Episode => "episode",
+            Self::Eval => "eval",
+            Self::Train => "train",
+        }
+    }
+}
+
+/// Number of algorithm-specific values a [`MetricsSample`] carries.
+pub const METRIC_VALUES: usize = 6;
+
+/// One metrics record, fixed size so it travels without a slice.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct MetricsSample {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// [`MetricKind`] code.
+    pub kind: u32,
+    /// Actor index for episode/eval records; 0 for the learner.
+    pub source: u32,
+    /// Length of the episode(s) in env steps (episode/eval), 0 otherwise.
+    pub episode_length: u32,
+    /// Env steps of the whole run at the time of the record, as known to the writer.
+    pub env_steps: u64,
+    /// Learner updates at the time of the record.
+    pub updates: u64,
+    /// Episode return (episode/eval), or the first train value.
+    pub episode_return: f32,
+    /// Train: q_loss, policy_loss, alpha, entropy, updates_per_s, replay_len.
+    pub values: [f32; METRIC_VALUES],
+}
+
+impl MetricsSample {
+    /// Names of [`MetricsSample::values`] for train records, as in metrics.csv.
+    pub const TRAIN_VALUE_NAMES: [&'static str; METRIC_VALUES] = [
+        "q_loss",
+        "policy_loss",
+        "alpha",
+        "entropy",
+        "updates_per_s",
+        "replay_len",
+    ];
+
+    /// The record's kind, checking the layout version.
+    pub fn kind(&self) -> Result<MetricKind, ProtocolError> {
+        expect(
+            "metrics",
+            "layout_version",
+            LAYOUT_VERSION.into(),
+            self.layout_version.into(),
+        )?;
+        MetricKind::from_code(self.kind).ok_or(ProtocolError::Mismatch {
+            service: "metrics",
+            field: "kind (1..=3)",
+            expected: 1,
+            got: self.kind.into(),
+        })
+    }
+}
+
+/// Header of a plan request (the planner's service; served from the TD-MPC issue on).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct PlanRequestHeader {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// Observation length.
+    pub obs_dim: u32,
+    /// Environments in the request; the slice holds `envs × obs_dim` observations.
+    pub envs: u32,
+    /// Bit i set: environment i has just been reset (its warm start is dropped).
+    pub reset_mask: u32,
+    /// Requesting actor.
+    pub actor: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Header of a cache query (the cache-server's service; served from the CASH issue on).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct CacheQueryHeader {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// Observation length; the slice starts with the state.
+    pub obs_dim: u32,
+    /// Action length.
+    pub act_dim: u32,
+    /// Candidate actions K; the slice then holds `K × act_dim` actions and `K` estimates Q̂.
+    pub candidates: u32,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transition_records_round_trip_through_the_layout() {
+        let layout = TransitionLayout {
+            obs_dim: 3,
+            act_dim: 1,
+        };
+        let mut out = Vec::new();
+        layout.push(
+            &mut out,
+            &[1., 2., 3.],
+            &[0.5],
+            -1.0,
+            &[4., 5., 6.],
+            true,
+            false,
+            7,
+        );
+        assert_eq!(out.len(), layout.stride());
+        assert_eq!(out[layout.action()], 0.5);
+        assert_eq!(out[layout.reward()], -1.0);
+        assert_eq!(
+            &out[layout.next_obs()..layout.next_obs() + 3],
+            &[4., 5., 6.]
+        );
+        assert_eq!(out[layout.terminated()], 1.0);
+        assert_eq!(out[layout.truncated()], 0.0);
+        assert_eq!(out[layout.env()], 7.0);
+    }
+
+    #[test]
+    fn mismatched_headers_are_refused_naming_the_field() {
+        let layout = TransitionLayout {
+            obs_dim: 3,
+            act_dim: 1,
+        };
+        let good = TransitionHeader {
+            layout_version: LAYOUT_VERSION,
+            obs_dim: 3,
+            act_dim: 1,
+            count: 2,
+            ..Default::default()
+        };
+        assert!(good.validate(layout, 2 * layout.stride()).is_ok());
+        let wrong_dim = TransitionHeader {
+            obs_dim: 17,
+            ..good
+        };
+        let err = wrong_dim.validate(layout, 2 * layout.stride()).unwrap_err();
+        assert!(err.to_string().contains("obs_dim"), "{err}");
+        let short = good.validate(layout, layout.stride()).unwrap_err();
+        assert!(short.to_string().contains("slice length"), "{short}");
+        let old = TransitionHeader {
+            layout_version: 0,
+            ..good
+        };
+        assert!(old.validate(layout, 2 * layout.stride()).is_err());
+
+        let params = ParamsHeader {
+            len: 10,
+            layout_hash: 42,
+            ..Default::default()
+        };
+        assert!(params.validate(42, 10, 10).is_ok());
+        let err = params.validate(43, 10, 10).unwrap_err();
+        assert!(err.to_string().contains("layout_hash"), "{err}");
+    }
+
+    #[test]
+    fn non_finite_values_are_found() {
+        assert!(check_finite("x", &[1.0, 2.0]).is_ok());
+        let err = check_finite("x", &[1.0, f32::NAN]).unwrap_err();
+        assert_eq!(err.to_string(), "x: non-finite value NaN at index 1");
+        assert!(check_finite("x", &[f32::INFINITY]).is_err());
+    }
+}

@@ -1,0 +1,541 @@
+//! Every iceoryx2 service of a run, with its settings in one place.
+//!
+//! Each data service has an event service beside it: writers `notify()` after `send()`, readers
+//! attach the listener to a `WaitSet` and sleep until woken. Nothing here polls.
+//!
+//! Sizing follows the measured rule that a publisher preallocates
+//! `max_subscribers × (buffer + borrowed) + history + loaned` chunks of its largest slice; every
+//! bound below is chosen from the number of actors so that memory stays small and a restarted
+//! process (whose dead predecessor still counts until cleaned) finds a free port.
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+
+use crate::messages::{
+    MetricsSample, ParamsHeader, ProtocolError, TransitionHeader, TransitionLayout,
+};
+use crate::scope::RunScope;
+
+/// The iceoryx2 service flavour of every process (inter-process, single-threaded ports).
+pub type Ipc = ipc::Service;
+
+/// Service name of the transitions stream (actors → learner).
+pub const TRANSITIONS: &str = "cash/transitions";
+/// Service name of the parameter broadcast (learner → actors, planner, cache-server).
+pub const PARAMS: &str = "cash/params";
+/// Service name of the metrics stream (every process → supervisor).
+pub const METRICS: &str = "cash/metrics";
+/// Suffix of the event service beside each data service.
+const READY: &str = "/ready";
+
+/// Samples a transitions subscriber can hold unread before the publisher has to wait.
+const TRANSITION_BUFFER: usize = 256;
+/// How long an actor retries a full transitions buffer before it drops that sample.
+const TRANSITION_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
+/// Unread metrics records a subscriber keeps (the newest win on overflow).
+const METRICS_BUFFER: usize = 1024;
+
+/// A failure to open or use a service, with what was being done.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// iceoryx2 refused an operation.
+    #[error("{what}: {detail}")]
+    Iceoryx {
+        /// What was being done.
+        what: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A peer's message was refused.
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+}
+
+fn ctx<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> ServiceError {
+    let what = what.into();
+    move |e| ServiceError::Iceoryx {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Bounds of a run's services, derived from its number of actors.
+#[derive(Debug, Clone, Copy)]
+pub struct Sizing {
+    /// Actor processes of the run.
+    pub actors: usize,
+}
+
+impl Sizing {
+    /// Ports of one kind whose owners may be restarted: a dead predecessor still holds its port
+    /// until a new node cleans it up.
+    fn with_restarts(n: usize) -> usize {
+        2 * n + 2
+    }
+    fn max_nodes(self) -> usize {
+        Self::with_restarts(self.actors) + 8
+    }
+    /// Subscribers of the params service: actors plus learner-side readers (planner, cache-server, tools).
+    fn params_subscribers(self) -> usize {
+        Self::with_restarts(self.actors) + 4
+    }
+}
+
+/// Creates this process's node in the run's namespace.
+pub fn node(scope: &RunScope, name: &str) -> Result<Node<Ipc>, ServiceError> {
+    let config = scope.iceoryx_config().map_err(|e| ServiceError::Iceoryx {
+        what: "iceoryx2 config".into(),
+        detail: e,
+    })?;
+    let node_name = NodeName::new(name).map_err(ctx(format!("node name {name:?}")))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .create::<Ipc>()
+        .map_err(ctx(format!(
+            "creating node {name:?} of run {}",
+            scope.run_id()
+        )))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
+    ServiceName::new(name).map_err(ctx(format!("service name {name:?}")))
+}
+
+/// Opens the wake-up event service beside data service `name`.
+fn ready_event(
+    node: &Node<Ipc>,
+    name: &str,
+    sizing: Sizing,
+    notifiers: usize,
+    listeners: usize,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, ServiceError> {
+    let full = format!("{name}{READY}");
+    node.service_builder(&service_name(&full)?)
+        .event()
+        .max_nodes(sizing.max_nodes())
+        .max_notifiers(notifiers)
+        .max_listeners(listeners)
+        .open_or_create()
+        .map_err(ctx(format!("opening event service {full}")))
+}
+
+/// Wakes the readers of a data service.
+pub struct Wake {
+    notifier: Notifier<Ipc>,
+}
+
+impl Wake {
+    /// Wakes every listener; a failure is only logged, since readers also wake on their timeout.
+    pub fn notify(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::warn!(error = ?e, "event notification failed");
+        }
+    }
+}
+
+/// The listening side of a data service's event: attach it to a `WaitSet`.
+pub struct WakeListener {
+    listener: Listener<Ipc>,
+}
+
+impl WakeListener {
+    /// The port to attach to a `WaitSet`.
+    pub fn port(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+    /// Consumes pending notifications (after a wake-up, before draining the data).
+    pub fn clear(&self) {
+        if let Err(e) = self.listener.try_wait(|_| {}) {
+            tracing::warn!(error = ?e, "clearing event notifications failed");
+        }
+    }
+}
+
+/// Actor side of the transitions stream.
+pub struct TransitionsOut {
+    publisher: Publisher<Ipc, [f32], TransitionHeader>,
+    wake: Wake,
+    layout: TransitionLayout,
+    actor: u32,
+}
+
+/// Learner side of the transitions stream.
+pub struct TransitionsIn {
+    subscriber: Subscriber<Ipc, [f32], TransitionHeader>,
+    /// Wakes when an actor published.
+    pub ready: WakeListener,
+    layout: TransitionLayout,
+}
+
+fn transitions_service(
+    node: &Node<Ipc>,
+    sizing: Sizing,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], TransitionHeader>,
+    ServiceError,
+> {
+    node.service_builder(&service_name(TRANSITIONS)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<TransitionHeader>()
+        .max_nodes(sizing.max_nodes())
+        .max_publishers(Sizing::with_restarts(sizing.actors))
+        // The learner, plus one spare for a restarted learner or a recording tool.
+        .max_subscribers(2)
+        .subscriber_max_buffer_size(TRANSITION_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        // Transitions are not to be lost: a full buffer makes the actor wait (bounded below).
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(ctx(format!("opening service {TRANSITIONS}")))
+}
+
+impl TransitionsOut {
+    /// Opens the actor's publisher for samples of up to `max_records` records.
+    pub fn open(
+        node: &Node<Ipc>,
+        sizing: Sizing,
+        layout: TransitionLayout,
+        actor: u32,
+        max_records: usize,
+    ) -> Result<Self, ServiceError> {
+        let service = transitions_service(node, sizing)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_records * layout.stride())
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .set_backpressure_handler(|info: &BackpressureInfo| {
+                if info.elapsed_time < TRANSITION_BACKPRESSURE_TIMEOUT {
+                    BackpressureAction::Retry
+                } else {
+                    tracing::error!(
+                        waited_s = info.elapsed_time.as_secs_f64(),
+                        "learner did not drain transitions; sample dropped"
+                    );
+                    BackpressureAction::DiscardData
+                }
+            })
+            .create()
+            .map_err(ctx("creating transitions publisher"))?;
+        let notifier = ready_event(
+            node,
+            TRANSITIONS,
+            sizing,
+            Sizing::with_restarts(sizing.actors),
+            2,
+        )?
+        .notifier_builder()
+        .create()
+        .map_err(ctx("creating transitions notifier"))?;
+        Ok(Self {
+            publisher,
+            wake: Wake { notifier },
+            layout,
+            actor,
+        })
+    }
+
+    /// Sends `records` (a whole number of records) and wakes the learner.
+    pub fn send(&self, records: &[f32], actor_env_steps: u64) -> Result<(), ServiceError> {
+        let stride = self.layout.stride();
+        debug_assert_eq!(records.len() % stride, 0);
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(records.len())
+            .map_err(ctx("loaning a transitions sample"))?;
+        *sample.user_header_mut() = TransitionHeader {
+            layout_version: crate::LAYOUT_VERSION,
+            obs_dim: self.layout.obs_dim as u32,
+            act_dim: self.layout.act_dim as u32,
+            count: (records.len() / stride) as u32,
+            actor: self.actor,
+            reserved: 0,
+            actor_env_steps,
+        };
+        sample
+            .write_from_slice(records)
+            .send()
+            .map_err(ctx("sending transitions"))?;
+        self.wake.notify();
+        Ok(())
+    }
+}
+
+impl TransitionsIn {
+    /// Opens the learner's subscriber.
+    pub fn open(
+        node: &Node<Ipc>,
+        sizing: Sizing,
+        layout: TransitionLayout,
+    ) -> Result<Self, ServiceError> {
+        let subscriber = transitions_service(node, sizing)?
+            .subscriber_builder()
+            .buffer_size(TRANSITION_BUFFER)
+            .create()
+            .map_err(ctx("creating transitions subscriber"))?;
+        let listener = ready_event(
+            node,
+            TRANSITIONS,
+            sizing,
+            Sizing::with_restarts(sizing.actors),
+            2,
+        )?
+        .listener_builder()
+        .create()
+        .map_err(ctx("creating transitions listener"))?;
+        Ok(Self {
+            subscriber,
+            ready: WakeListener { listener },
+            layout,
+        })
+    }
+
+    /// Hands every waiting sample to `accept`, or its refusal to `refuse`; returns the samples seen.
+    pub fn drain(
+        &self,
+        mut accept: impl FnMut(&TransitionHeader, &[f32]),
+        mut refuse: impl FnMut(ProtocolError),
+    ) -> Result<usize, ServiceError> {
+        let mut seen = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(ctx("receiving transitions"))?
+        {
+            seen += 1;
+            let header = sample.user_header();
+            match header.validate(self.layout, sample.payload().len()) {
+                Ok(()) => accept(header, sample.payload()),
+                Err(e) => refuse(e),
+            }
+        }
+        Ok(seen)
+    }
+}
+
+/// Learner side of the parameter broadcast.
+pub struct ParamsOut {
+    publisher: Publisher<Ipc, [f32], ParamsHeader>,
+    wake: Wake,
+}
+
+/// Reader side of the parameter broadcast (history 1: a late joiner gets the latest set).
+pub struct ParamsIn {
+    subscriber: Subscriber<Ipc, [f32], ParamsHeader>,
+    /// Wakes when the learner published.
+    pub ready: WakeListener,
+}
+
+fn params_service(
+    node: &Node<Ipc>,
+    sizing: Sizing,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], ParamsHeader>,
+    ServiceError,
+> {
+    node.service_builder(&service_name(PARAMS)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<ParamsHeader>()
+        .max_nodes(sizing.max_nodes())
+        // The learner, and a restarted learner while its dead predecessor is not yet cleaned.
+        .max_publishers(2)
+        .max_subscribers(sizing.params_subscribers())
+        // Only the newest parameters matter: one slot, overwritten, and kept for late joiners.
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ctx(format!("opening service {PARAMS}")))
+}
+
+impl ParamsOut {
+    /// Opens the learner's publisher for parameter slices of `len` floats.
+    pub fn open(node: &Node<Ipc>, sizing: Sizing, len: usize) -> Result<Self, ServiceError> {
+        let subscribers = sizing.params_subscribers();
+        let publisher = params_service(node, sizing)?
+            .publisher_builder()
+            .initial_max_slice_len(len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            // The worst case (every subscriber holding one sample while another waits in its
+            // buffer) would preallocate 2 × subscribers chunks of the whole parameter set. Readers
+            // copy and release at once, so one chunk per reader plus spares is enough; a loan that
+            // still finds none fails and is retried at the next publication.
+            .override_sample_preallocation(move |_| subscribers / 2 + 3)
+            .create()
+            .map_err(ctx("creating params publisher"))?;
+        let notifier = ready_event(node, PARAMS, sizing, 2, subscribers)?
+            .notifier_builder()
+            .create()
+            .map_err(ctx("creating params notifier"))?;
+        Ok(Self {
+            publisher,
+            wake: Wake { notifier },
+        })
+    }
+
+    /// Publishes one parameter set and wakes the readers.
+    pub fn send(&self, header: ParamsHeader, params: &[f32]) -> Result<(), ServiceError> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(params.len())
+            .map_err(ctx("loaning a params sample"))?;
+        *sample.user_header_mut() = ParamsHeader {
+            len: params.len() as u32,
+            ..header
+        };
+        sample
+            .write_from_slice(params)
+            .send()
+            .map_err(ctx("sending params"))?;
+        self.wake.notify();
+        Ok(())
+    }
+}
+
+impl ParamsIn {
+    /// Opens a reader of the parameter broadcast.
+    pub fn open(node: &Node<Ipc>, sizing: Sizing) -> Result<Self, ServiceError> {
+        let subscriber = params_service(node, sizing)?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(ctx("creating params subscriber"))?;
+        let listener = ready_event(node, PARAMS, sizing, 2, sizing.params_subscribers())?
+            .listener_builder()
+            .create()
+            .map_err(ctx("creating params listener"))?;
+        Ok(Self {
+            subscriber,
+            ready: WakeListener { listener },
+        })
+    }
+
+    /// The newest waiting parameter set, if any, handed to `read` with its header.
+    pub fn latest<T>(
+        &self,
+        mut read: impl FnMut(&ParamsHeader, &[f32]) -> T,
+    ) -> Result<Option<T>, ServiceError> {
+        let mut out = None;
+        while let Some(sample) = self.subscriber.receive().map_err(ctx("receiving params"))? {
+            out = Some(read(sample.user_header(), sample.payload()));
+        }
+        Ok(out)
+    }
+}
+
+/// Writer side of the metrics stream.
+pub struct MetricsOut {
+    publisher: Publisher<Ipc, MetricsSample, ()>,
+    wake: Wake,
+}
+
+/// Reader side of the metrics stream.
+pub struct MetricsIn {
+    subscriber: Subscriber<Ipc, MetricsSample, ()>,
+    /// Wakes when a record was published.
+    pub ready: WakeListener,
+}
+
+fn metrics_service(
+    node: &Node<Ipc>,
+    sizing: Sizing,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, MetricsSample, ()>,
+    ServiceError,
+> {
+    node.service_builder(&service_name(METRICS)?)
+        .publish_subscribe::<MetricsSample>()
+        .max_nodes(sizing.max_nodes())
+        .max_publishers(Sizing::with_restarts(sizing.actors + 3))
+        // The supervisor, plus spares for dashboards and tests.
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(METRICS_BUFFER)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ctx(format!("opening service {METRICS}")))
+}
+
+impl MetricsOut {
+    /// Opens a metrics writer.
+    pub fn open(node: &Node<Ipc>, sizing: Sizing) -> Result<Self, ServiceError> {
+        let publisher = metrics_service(node, sizing)?
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .map_err(ctx("creating metrics publisher"))?;
+        let notifier = ready_event(
+            node,
+            METRICS,
+            sizing,
+            Sizing::with_restarts(sizing.actors + 3),
+            4,
+        )?
+        .notifier_builder()
+        .create()
+        .map_err(ctx("creating metrics notifier"))?;
+        Ok(Self {
+            publisher,
+            wake: Wake { notifier },
+        })
+    }
+
+    /// Publishes one record; metrics are best effort, so a failure is logged, not returned.
+    pub fn send(&self, record: MetricsSample) {
+        match self.publisher.send_copy(record) {
+            Ok(_) => self.wake.notify(),
+            Err(e) => tracing::warn!(error = ?e, "metrics record not sent"),
+        }
+    }
+}
+
+impl MetricsIn {
+    /// Opens a metrics reader.
+    pub fn open(node: &Node<Ipc>, sizing: Sizing) -> Result<Self, ServiceError> {
+        let subscriber = metrics_service(node, sizing)?
+            .subscriber_builder()
+            .buffer_size(METRICS_BUFFER)
+            .create()
+            .map_err(ctx("creating metrics subscriber"))?;
+        let listener = ready_event(
+            node,
+            METRICS,
+            sizing,
+            Sizing::with_restarts(sizing.actors + 3),
+            4,
+        )?
+        .listener_builder()
+        .create()
+        .map_err(ctx("creating metrics listener"))?;
+        Ok(Self {
+            subscriber,
+            ready: WakeListener { listener },
+        })
+    }
+
+    /// Hands every waiting record to `each`.
+    pub fn drain(&self, mut each: impl FnMut(MetricsSample)) -> Result<usize, ServiceError> {
+        let mut n = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(ctx("receiving metrics"))?
+        {
+            each(*sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+}
