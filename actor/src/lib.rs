@@ -1,1 +1,264 @@
-//! placeholder
+//! The rollout actor: steps a batch of environments, acts randomly during the seed phase and then
+//! with the latest policy it received, publishes transitions in batches and episode statistics.
+//!
+//! The actor never runs ahead of the learner's budget: each parameter publication carries the
+//! number of env steps the actors may have taken by then (the update-to-data ratio), and an actor
+//! that reaches its share flushes what it holds and sleeps on the params event until the next one.
+
+mod policy;
+
+use std::time::Duration;
+
+use anyhow::Context;
+use cash_proto::messages::MAX_ACTORS;
+use cash_proto::process::{share, ProcessArgs};
+use cash_proto::services::{self, Ipc, MetricsOut, ParamsIn, Sizing, TransitionsOut};
+use cash_proto::{MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION};
+use cash_sim::Env;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use policy::ActorPolicy;
+
+/// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor
+/// how many env steps it had already contributed.
+const RESUME_WAIT: Duration = Duration::from_millis(1500);
+/// Longest sleep while waiting for budget, after which the actor checks for termination again.
+const BUDGET_WAIT: Duration = Duration::from_millis(500);
+
+/// What an actor did, returned when it finishes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActorSummary {
+    /// Env steps this actor took (its share of the run, resumed ones included).
+    pub env_steps: u64,
+    /// Episodes it finished.
+    pub episodes: u64,
+    /// Steps refused or episodes ended because of non-finite actions or observations.
+    pub bad_steps: u64,
+}
+
+/// Entry point of the `cash-actor` binary.
+pub fn run_process(args: &ProcessArgs, index: usize) -> anyhow::Result<()> {
+    let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
+    let summary = run(&config, &scope, index)?;
+    tracing::info!(?summary, "actor finished");
+    Ok(())
+}
+
+struct Batch {
+    envs: Vec<Box<dyn Env>>,
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    actions: Vec<f32>,
+    returns: Vec<f64>,
+    lengths: Vec<u32>,
+}
+
+/// Runs actor `index` of a run until its share of `run.total_env_steps` is done or it is told
+/// to stop (SIGTERM/SIGINT).
+pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result<ActorSummary> {
+    anyhow::ensure!(index < config.actor.count.min(MAX_ACTORS), "actor index {index} is not below actor.count = {}", config.actor.count);
+    let node = services::node(scope, &format!("actor-{index}"))?;
+    let sizing = Sizing { actors: config.actor.count };
+    let n_envs = config.actor.envs;
+    let mut batch = Batch {
+        envs: (0..n_envs).map(|_| cash_sim::make(config.env.id)).collect(),
+        obs: Vec::new(),
+        next_obs: Vec::new(),
+        actions: Vec::new(),
+        returns: vec![0.0; n_envs],
+        lengths: vec![0; n_envs],
+    };
+    let spec = batch.envs[0].spec().clone();
+    let layout = TransitionLayout { obs_dim: spec.obs_dim, act_dim: spec.act_dim };
+    let transitions = TransitionsOut::open(&node, sizing, layout, index as u32, config.actor.publish_batch + n_envs)?;
+    let params = ParamsIn::open(&node, sizing)?;
+    let metrics = MetricsOut::open(&node, sizing)?;
+    let waitset = WaitSetBuilder::new()
+        .create::<Ipc>()
+        .map_err(|e| anyhow::anyhow!("creating the actor's wait set: {e:?}"))?;
+    let _params_guard = waitset
+        .attach_notification(params.ready.port())
+        .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
+    let mut policy = ActorPolicy::new(config, &spec)?;
+
+    let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
+    let mut rng = StdRng::seed_from_u64(base_seed);
+    let my_total = share(config.run.total_env_steps, config.actor.count, index);
+    let my_seed_steps = share(config.actor.seed_steps, config.actor.count, index);
+
+    // A restarted actor resumes its count from what the learner received from it.
+    let take_params = |policy: &mut ActorPolicy| -> anyhow::Result<()> {
+        if let Some(Err(e)) = params.latest(|h, p| policy.load(h, p))? {
+            tracing::error!(error = %e, "parameters refused; keeping the policy in use");
+        }
+        Ok(())
+    };
+    let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, RESUME_WAIT);
+    params.ready.clear();
+    take_params(&mut policy)?;
+    let mut summary = ActorSummary {
+        env_steps: policy.header.map_or(0, |h| h.actor_env_steps[index]).min(my_total),
+        ..Default::default()
+    };
+    if summary.env_steps > 0 {
+        tracing::info!(env_steps = summary.env_steps, "resuming after a restart");
+    }
+
+    batch.obs.resize(n_envs * spec.obs_dim, 0.0);
+    batch.next_obs.resize(n_envs * spec.obs_dim, 0.0);
+    batch.actions.resize(n_envs * spec.act_dim, 0.0);
+    for (e, env) in batch.envs.iter_mut().enumerate() {
+        env.reset(rng.random(), &mut batch.obs[e * spec.obs_dim..(e + 1) * spec.obs_dim]);
+    }
+    let mut records: Vec<f32> = Vec::with_capacity((config.actor.publish_batch + n_envs) * layout.stride());
+    let flush = |records: &mut Vec<f32>, steps: u64| -> anyhow::Result<()> {
+        if !records.is_empty() {
+            transitions.send(records, steps)?;
+            records.clear();
+        }
+        Ok(())
+    };
+    let evaluates = index == 0 && config.actor.eval_every > 0;
+    let mut next_eval = (summary.env_steps / config.actor.eval_every.max(1) + 1) * config.actor.eval_every;
+    let mut eval_rng = StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1);
+
+    loop {
+        if node.wait(Duration::ZERO).is_err() {
+            tracing::info!("termination requested");
+            break;
+        }
+        take_params(&mut policy)?;
+        if summary.env_steps >= my_total {
+            break;
+        }
+        let limit = match policy.header {
+            Some(h) => share(h.env_steps_budget, config.actor.count, index).max(my_seed_steps),
+            None => my_seed_steps,
+        };
+        if summary.env_steps >= limit {
+            tracing::debug!(steps = summary.env_steps, limit, "waiting for budget");
+            flush(&mut records, summary.env_steps)?;
+            match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT) {
+                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+                Ok(_) => {}
+                Err(e) => anyhow::bail!("waiting for parameters: {e:?}"),
+            }
+            params.ready.clear();
+            continue;
+        }
+
+        if summary.env_steps < my_seed_steps || policy.header.is_none() {
+            for (i, a) in batch.actions.iter_mut().enumerate() {
+                let d = i % spec.act_dim;
+                *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
+            }
+        } else {
+            policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
+        }
+        step_batch(&mut batch, &spec, layout, index, &mut records, &mut summary, &metrics, &mut rng);
+        summary.env_steps += n_envs as u64;
+        if records.len() >= config.actor.publish_batch * layout.stride() {
+            flush(&mut records, summary.env_steps)?;
+        }
+        if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
+            next_eval += config.actor.eval_every;
+            let mean = evaluate(config, &policy, &mut eval_rng).context("evaluation")?;
+            metrics.send(MetricsSample {
+                layout_version: LAYOUT_VERSION,
+                kind: MetricKind::Eval as u32,
+                source: index as u32,
+                episode_length: spec.max_episode_steps,
+                env_steps: summary.env_steps,
+                updates: policy.header.map_or(0, |h| h.updates),
+                episode_return: mean as f32,
+                values: Default::default(),
+            });
+            tracing::info!(env_steps = summary.env_steps, eval_return = mean, "evaluation");
+        }
+    }
+    flush(&mut records, summary.env_steps)?;
+    Ok(summary)
+}
+
+/// Steps every environment once with `batch.actions`, records the transitions and finished
+/// episodes, and resets environments whose episode ended (or whose state became non-finite).
+#[allow(clippy::too_many_arguments)]
+fn step_batch(
+    batch: &mut Batch,
+    spec: &cash_sim::EnvSpec,
+    layout: TransitionLayout,
+    index: usize,
+    records: &mut Vec<f32>,
+    summary: &mut ActorSummary,
+    metrics: &MetricsOut,
+    rng: &mut StdRng,
+) {
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+    for e in 0..batch.envs.len() {
+        let action = &batch.actions[e * a..(e + 1) * a];
+        let next = &mut batch.next_obs[e * o..(e + 1) * o];
+        let outcome = match batch.envs[e].step(action, next) {
+            Ok(out) => out,
+            Err(err) => {
+                summary.bad_steps += 1;
+                tracing::error!(error = %err, env = e, "step refused");
+                continue;
+            }
+        };
+        let diverged = !outcome.reward.is_finite() || next.iter().any(|x| !x.is_finite());
+        let obs = &mut batch.obs[e * o..(e + 1) * o];
+        if diverged {
+            summary.bad_steps += 1;
+            tracing::warn!(env = e, "non-finite observation or reward; episode ended and not recorded");
+            batch.envs[e].reset(rng.random(), obs);
+            batch.returns[e] = 0.0;
+            batch.lengths[e] = 0;
+            continue;
+        }
+        layout.push(records, obs, action, outcome.reward as f32, next, outcome.terminated, outcome.truncated, e);
+        batch.returns[e] += outcome.reward;
+        batch.lengths[e] += 1;
+        obs.copy_from_slice(next);
+        if outcome.terminated || outcome.truncated {
+            summary.episodes += 1;
+            metrics.send(MetricsSample {
+                layout_version: LAYOUT_VERSION,
+                kind: MetricKind::Episode as u32,
+                source: index as u32,
+                episode_length: batch.lengths[e],
+                env_steps: summary.env_steps + e as u64 + 1,
+                updates: 0,
+                episode_return: batch.returns[e] as f32,
+                values: Default::default(),
+            });
+            batch.envs[e].reset(rng.random(), obs);
+            batch.returns[e] = 0.0;
+            batch.lengths[e] = 0;
+        }
+    }
+}
+
+/// Mean return of `actor.eval_episodes` episodes with the deterministic policy, on environments of
+/// its own (their steps are not counted as training steps).
+fn evaluate(config: &RunConfig, policy: &ActorPolicy, rng: &mut StdRng) -> anyhow::Result<f64> {
+    let mut env = cash_sim::make(config.env.id);
+    let spec = env.spec().clone();
+    let mut obs = vec![0.0; spec.obs_dim];
+    let mut action = vec![0.0; spec.act_dim];
+    let mut total = 0.0;
+    for _ in 0..config.actor.eval_episodes {
+        env.reset(rng.random(), &mut obs);
+        loop {
+            policy.act(&obs, 1, true, rng, &mut action)?;
+            let out = env.step(&action, &mut obs)?;
+            total += out.reward;
+            if out.terminated || out.truncated || obs.iter().any(|x| !x.is_finite()) {
+                break;
+            }
+        }
+    }
+    Ok(total / config.actor.eval_episodes as f64)
+}

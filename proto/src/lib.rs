@@ -8,6 +8,7 @@
 
 pub mod config;
 pub mod messages;
+pub mod process;
 pub mod scope;
 pub mod services;
 

@@ -322,10 +322,14 @@ impl TransitionsIn {
     }
 }
 
+type ParamsFactory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], ParamsHeader>;
+
 /// Learner side of the parameter broadcast.
 pub struct ParamsOut {
+    service: ParamsFactory,
     publisher: Publisher<Ipc, [f32], ParamsHeader>,
     wake: Wake,
+    subscribers: std::cell::Cell<usize>,
 }
 
 /// Reader side of the parameter broadcast (history 1: a late joiner gets the latest set).
@@ -335,13 +339,7 @@ pub struct ParamsIn {
     pub ready: WakeListener,
 }
 
-fn params_service(
-    node: &Node<Ipc>,
-    sizing: Sizing,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], ParamsHeader>,
-    ServiceError,
-> {
+fn params_service(node: &Node<Ipc>, sizing: Sizing) -> Result<ParamsFactory, ServiceError> {
     node.service_builder(&service_name(PARAMS)?)
         .publish_subscribe::<[f32]>()
         .user_header::<ParamsHeader>()
@@ -362,7 +360,8 @@ impl ParamsOut {
     /// Opens the learner's publisher for parameter slices of `len` floats.
     pub fn open(node: &Node<Ipc>, sizing: Sizing, len: usize) -> Result<Self, ServiceError> {
         let subscribers = sizing.params_subscribers();
-        let publisher = params_service(node, sizing)?
+        let service = params_service(node, sizing)?;
+        let publisher = service
             .publisher_builder()
             .initial_max_slice_len(len)
             .allocation_strategy(AllocationStrategy::Static)
@@ -379,9 +378,25 @@ impl ParamsOut {
             .create()
             .map_err(ctx("creating params notifier"))?;
         Ok(Self {
+            service,
             publisher,
             wake: Wake { notifier },
+            subscribers: std::cell::Cell::new(0),
         })
+    }
+
+    /// Hands the latest parameters to readers that joined since the last call and wakes them.
+    /// iceoryx2 delivers history only when the publisher updates its connections (it does so on
+    /// every send), so a publisher that is idle calls this while it waits.
+    pub fn welcome_new_readers(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let now = self.service.dynamic_config().number_of_subscribers();
+        if now > self.subscribers.replace(now) {
+            if let Err(e) = self.publisher.update_connections() {
+                tracing::warn!(error = ?e, "connecting new params readers failed");
+            }
+            self.wake.notify();
+        }
     }
 
     /// Publishes one parameter set and wakes the readers.
@@ -409,6 +424,7 @@ impl ParamsIn {
         let subscriber = params_service(node, sizing)?
             .subscriber_builder()
             .buffer_size(1)
+            .history_request(1)
             .create()
             .map_err(ctx("creating params subscriber"))?;
         let listener = ready_event(node, PARAMS, sizing, 2, sizing.params_subscribers())?

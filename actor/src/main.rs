@@ -1,0 +1,30 @@
+//! `cash-actor`: one rollout actor process of a run (started by the supervisor).
+
+use clap::Parser;
+
+/// Steps a batch of environments and publishes their transitions to the learner.
+#[derive(Parser)]
+#[command(version)]
+struct Cli {
+    #[command(flatten)]
+    process: cash_proto::process::ProcessArgs,
+    /// Index of this actor (0-based; actor 0 also evaluates).
+    #[arg(long)]
+    index: usize,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    if let Err(e) = cash_proto::process::init_tracing(cli.process.log.as_deref()) {
+        eprintln!("cash-actor: {e}");
+        return std::process::ExitCode::FAILURE;
+    }
+    match cash_actor::run_process(&cli.process, cli.index) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = format!("{e:#}"), "actor failed");
+            eprintln!("cash-actor: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

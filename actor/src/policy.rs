@@ -1,0 +1,76 @@
+//! The actor's copy of the policy: loaded from the flat parameters the learner publishes, and
+//! asked for actions in the environment's bounds.
+
+use cash_model::flat::{self, FlatLayout};
+use cash_model::sac::{Policy, SacShape};
+use cash_model::{Device, Tensor};
+use cash_proto::{ParamsHeader, RunConfig};
+use cash_sim::EnvSpec;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// The latest policy this actor received, with what it knows of the learner's progress.
+pub(crate) struct ActorPolicy {
+    policy: Policy,
+    layout: FlatLayout,
+    low: Vec<f32>,
+    high: Vec<f32>,
+    /// Header of the parameters in use; `None` until the first set arrived.
+    pub(crate) header: Option<ParamsHeader>,
+}
+
+impl ActorPolicy {
+    pub(crate) fn new(config: &RunConfig, spec: &EnvSpec) -> anyhow::Result<Self> {
+        let shape = SacShape {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            hidden: config.sac.hidden.clone(),
+            log_std_min: config.sac.log_std_min,
+            log_std_max: config.sac.log_std_max,
+        };
+        let policy = Policy::new(&shape, 0, &Device::Cpu)?;
+        let layout = policy.layout();
+        Ok(Self {
+            policy,
+            layout,
+            low: spec.action_low.clone(),
+            high: spec.action_high.clone(),
+            header: None,
+        })
+    }
+
+    /// Takes a published parameter set; a mismatched or non-finite one is refused and the
+    /// policy in use is kept.
+    pub(crate) fn load(&mut self, header: &ParamsHeader, params: &[f32]) -> anyhow::Result<()> {
+        header.validate(self.layout.hash(), self.layout.len(), params.len())?;
+        flat::import(&self.layout, self.policy.vars(), params)?;
+        self.header = Some(*header);
+        Ok(())
+    }
+
+    /// Actions for a `[n, obs_dim]` batch, written into `out` in the environment's bounds:
+    /// sampled from π, or its mean when `deterministic`.
+    pub(crate) fn act(
+        &self,
+        obs: &[f32],
+        n: usize,
+        deterministic: bool,
+        rng: &mut StdRng,
+        out: &mut [f32],
+    ) -> anyhow::Result<()> {
+        let act_dim = self.low.len();
+        let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
+        let unit = if deterministic {
+            self.policy.mean_action(&obs)?
+        } else {
+            let eps: Vec<f32> = (0..n * act_dim).map(|_| StandardNormal.sample(rng)).collect();
+            self.policy.sample(&obs, &Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)?.0
+        };
+        let unit = unit.flatten_all()?.to_vec1::<f32>()?;
+        for (i, (o, u)) in out.iter_mut().zip(unit).enumerate() {
+            let (lo, hi) = (self.low[i % act_dim], self.high[i % act_dim]);
+            *o = lo + (u + 1.0) * 0.5 * (hi - lo);
+        }
+        Ok(())
+    }
+}

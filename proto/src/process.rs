@@ -1,0 +1,76 @@
+//! What every process of a run shares at start: its command line, its log, its thread count.
+
+use std::path::{Path, PathBuf};
+
+use crate::{RunConfig, RunScope};
+
+/// The command line of every process the supervisor starts.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    /// The run's resolved config (runs/<run-id>/config.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The run id, which names the run's iceoryx2 namespace.
+    #[arg(long)]
+    pub run_id: String,
+    /// The run directory (checkpoints and logs live under it).
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// JSON-lines log file; without it the log goes to stderr as text.
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+}
+
+impl ProcessArgs {
+    /// Loads the config and the scope this process runs in.
+    pub fn load(&self) -> Result<(RunConfig, RunScope), String> {
+        let config = RunConfig::load(&self.config).map_err(|e| e.to_string())?;
+        let scope = RunScope::new(&self.run_id)?;
+        Ok((config, scope))
+    }
+}
+
+/// Routes `tracing` to `log` as JSON lines (or to stderr as text) and quiets iceoryx2's own
+/// logger to errors. Returns an error naming the file when it cannot be opened.
+pub fn init_tracing(log: Option<&Path>) -> Result<(), String> {
+    use tracing_subscriber::EnvFilter;
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let filter = EnvFilter::try_from_env("CASH_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
+    match log {
+        Some(path) => {
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .map_err(|e| format!("{}: cannot open log: {e}", path.display()))?;
+            tracing_subscriber::fmt()
+                .json()
+                .with_env_filter(filter)
+                .with_writer(std::sync::Mutex::new(file))
+                .init();
+        }
+        None => tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .init(),
+    }
+    Ok(())
+}
+
+/// Splits `total` into `parts` shares that differ by at most one; share `index` of them.
+pub fn share(total: u64, parts: usize, index: usize) -> u64 {
+    let parts = parts as u64;
+    let index = index as u64;
+    total / parts + u64::from(index < total % parts)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn shares_add_up() {
+        for total in [0, 1, 7, 20_000] {
+            let sum: u64 = (0..3).map(|i| super::share(total, 3, i)).sum();
+            assert_eq!(sum, total);
+        }
+    }
+}
