@@ -13,7 +13,9 @@ use anyhow::Context;
 use cash_proto::messages::MAX_ACTORS;
 use cash_proto::process::{share, ProcessArgs};
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsIn, Sizing, TransitionsOut};
-use cash_proto::{MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION};
+use cash_proto::{
+    MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
+};
 use cash_sim::Env;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -59,9 +61,15 @@ struct Batch {
 /// Runs actor `index` of a run until its share of `run.total_env_steps` is done or it is told
 /// to stop (SIGTERM/SIGINT).
 pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result<ActorSummary> {
-    anyhow::ensure!(index < config.actor.count.min(MAX_ACTORS), "actor index {index} is not below actor.count = {}", config.actor.count);
+    anyhow::ensure!(
+        index < config.actor.count.min(MAX_ACTORS),
+        "actor index {index} is not below actor.count = {}",
+        config.actor.count
+    );
     let node = services::node(scope, &format!("actor-{index}"))?;
-    let sizing = Sizing { actors: config.actor.count };
+    let sizing = Sizing {
+        actors: config.actor.count,
+    };
     let n_envs = config.actor.envs;
     let mut batch = Batch {
         envs: (0..n_envs).map(|_| cash_sim::make(config.env.id)).collect(),
@@ -72,8 +80,17 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         lengths: vec![0; n_envs],
     };
     let spec = batch.envs[0].spec().clone();
-    let layout = TransitionLayout { obs_dim: spec.obs_dim, act_dim: spec.act_dim };
-    let transitions = TransitionsOut::open(&node, sizing, layout, index as u32, config.actor.publish_batch + n_envs)?;
+    let layout = TransitionLayout {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+    };
+    let transitions = TransitionsOut::open(
+        &node,
+        sizing,
+        layout,
+        index as u32,
+        config.actor.publish_batch + n_envs,
+    )?;
     let params = ParamsIn::open(&node, sizing)?;
     let metrics = MetricsOut::open(&node, sizing)?;
     let waitset = WaitSetBuilder::new()
@@ -100,7 +117,10 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
     params.ready.clear();
     take_params(&mut policy)?;
     let mut summary = ActorSummary {
-        env_steps: policy.header.map_or(0, |h| h.actor_env_steps[index]).min(my_total),
+        env_steps: policy
+            .header
+            .map_or(0, |h| h.actor_env_steps[index])
+            .min(my_total),
         ..Default::default()
     };
     if summary.env_steps > 0 {
@@ -111,9 +131,13 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
     batch.next_obs.resize(n_envs * spec.obs_dim, 0.0);
     batch.actions.resize(n_envs * spec.act_dim, 0.0);
     for (e, env) in batch.envs.iter_mut().enumerate() {
-        env.reset(rng.random(), &mut batch.obs[e * spec.obs_dim..(e + 1) * spec.obs_dim]);
+        env.reset(
+            rng.random(),
+            &mut batch.obs[e * spec.obs_dim..(e + 1) * spec.obs_dim],
+        );
     }
-    let mut records: Vec<f32> = Vec::with_capacity((config.actor.publish_batch + n_envs) * layout.stride());
+    let mut records: Vec<f32> =
+        Vec::with_capacity((config.actor.publish_batch + n_envs) * layout.stride());
     let flush = |records: &mut Vec<f32>, steps: u64| -> anyhow::Result<()> {
         if !records.is_empty() {
             transitions.send(records, steps)?;
@@ -122,7 +146,8 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         Ok(())
     };
     let evaluates = index == 0 && config.actor.eval_every > 0;
-    let mut next_eval = (summary.env_steps / config.actor.eval_every.max(1) + 1) * config.actor.eval_every;
+    let mut next_eval =
+        (summary.env_steps / config.actor.eval_every.max(1) + 1) * config.actor.eval_every;
     let mut eval_rng = StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1);
 
     loop {
@@ -141,7 +166,9 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         if summary.env_steps >= limit {
             tracing::debug!(steps = summary.env_steps, limit, "waiting for budget");
             flush(&mut records, summary.env_steps)?;
-            match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT) {
+            match waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT)
+            {
                 Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
                 Ok(_) => {}
                 Err(e) => anyhow::bail!("waiting for parameters: {e:?}"),
@@ -158,7 +185,16 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         } else {
             policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
         }
-        step_batch(&mut batch, &spec, layout, index, &mut records, &mut summary, &metrics, &mut rng);
+        step_batch(
+            &mut batch,
+            &spec,
+            layout,
+            index,
+            &mut records,
+            &mut summary,
+            &metrics,
+            &mut rng,
+        );
         summary.env_steps += n_envs as u64;
         if records.len() >= config.actor.publish_batch * layout.stride() {
             flush(&mut records, summary.env_steps)?;
@@ -176,7 +212,11 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
                 episode_return: mean as f32,
                 values: Default::default(),
             });
-            tracing::info!(env_steps = summary.env_steps, eval_return = mean, "evaluation");
+            tracing::info!(
+                env_steps = summary.env_steps,
+                eval_return = mean,
+                "evaluation"
+            );
         }
     }
     flush(&mut records, summary.env_steps)?;
@@ -212,13 +252,25 @@ fn step_batch(
         let obs = &mut batch.obs[e * o..(e + 1) * o];
         if diverged {
             summary.bad_steps += 1;
-            tracing::warn!(env = e, "non-finite observation or reward; episode ended and not recorded");
+            tracing::warn!(
+                env = e,
+                "non-finite observation or reward; episode ended and not recorded"
+            );
             batch.envs[e].reset(rng.random(), obs);
             batch.returns[e] = 0.0;
             batch.lengths[e] = 0;
             continue;
         }
-        layout.push(records, obs, action, outcome.reward as f32, next, outcome.terminated, outcome.truncated, e);
+        layout.push(
+            records,
+            obs,
+            action,
+            outcome.reward as f32,
+            next,
+            outcome.terminated,
+            outcome.truncated,
+            e,
+        );
         batch.returns[e] += outcome.reward;
         batch.lengths[e] += 1;
         obs.copy_from_slice(next);

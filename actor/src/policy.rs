@@ -63,8 +63,12 @@ impl ActorPolicy {
         let unit = if deterministic {
             self.policy.mean_action(&obs)?
         } else {
-            let eps: Vec<f32> = (0..n * act_dim).map(|_| StandardNormal.sample(rng)).collect();
-            self.policy.sample(&obs, &Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)?.0
+            let eps: Vec<f32> = (0..n * act_dim)
+                .map(|_| StandardNormal.sample(rng))
+                .collect();
+            self.policy
+                .sample(&obs, &Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)?
+                .0
         };
         let unit = unit.flatten_all()?.to_vec1::<f32>()?;
         for (i, (o, u)) in out.iter_mut().zip(unit).enumerate() {

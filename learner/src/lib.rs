@@ -85,9 +85,17 @@ struct Learner<'a> {
 }
 
 /// Runs the learner of a run until SIGTERM/SIGINT, keeping checkpoints in `checkpoint_dir`.
-pub fn run(config: &RunConfig, scope: &RunScope, checkpoint_dir: &Path) -> anyhow::Result<LearnerSummary> {
-    std::fs::create_dir_all(checkpoint_dir)
-        .map_err(|e| anyhow::anyhow!("{}: cannot create checkpoint directory: {e}", checkpoint_dir.display()))?;
+pub fn run(
+    config: &RunConfig,
+    scope: &RunScope,
+    checkpoint_dir: &Path,
+) -> anyhow::Result<LearnerSummary> {
+    std::fs::create_dir_all(checkpoint_dir).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: cannot create checkpoint directory: {e}",
+            checkpoint_dir.display()
+        )
+    })?;
     let spec = cash_sim::make(config.env.id).spec().clone();
     let shape = SacShape {
         obs_dim: spec.obs_dim,
@@ -102,7 +110,10 @@ pub fn run(config: &RunConfig, scope: &RunScope, checkpoint_dir: &Path) -> anyho
         config,
         sac,
         replay: Replay::new(spec.obs_dim, spec.act_dim, config.learner.replay_capacity),
-        layout: TransitionLayout { obs_dim: spec.obs_dim, act_dim: spec.act_dim },
+        layout: TransitionLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        },
         act_low: spec.action_low.clone(),
         act_high: spec.action_high.clone(),
         counters: Counters {
@@ -118,7 +129,9 @@ pub fn run(config: &RunConfig, scope: &RunScope, checkpoint_dir: &Path) -> anyho
     let resumed_from = learner.resume(checkpoint_dir)?;
 
     let node = services::node(scope, "learner")?;
-    let sizing = Sizing { actors: config.actor.count };
+    let sizing = Sizing {
+        actors: config.actor.count,
+    };
     let transitions = TransitionsIn::open(&node, sizing, learner.layout)?;
     let params = ParamsOut::open(&node, sizing, learner.sac.policy.layout().len())?;
     let metrics = MetricsOut::open(&node, sizing)?;
@@ -145,9 +158,17 @@ pub fn run(config: &RunConfig, scope: &RunScope, checkpoint_dir: &Path) -> anyho
             },
         )?;
         learner.refused += refused_samples;
-        tracing::debug!(received = learner.received(), replay = learner.replay.len(), updates = learner.counters.updates, granted = learner.granted, "loop");
+        tracing::debug!(
+            received = learner.received(),
+            replay = learner.replay.len(),
+            updates = learner.counters.updates,
+            granted = learner.granted,
+            "loop"
+        );
         if learner.can_train() {
-            let batch = learner.replay.sample(config.learner.batch_size, &mut learner.rng)?;
+            let batch = learner
+                .replay
+                .sample(config.learner.batch_size, &mut learner.rng)?;
             let stats = learner.sac.update(&batch, &mut learner.rng)?;
             learner.counters.updates += 1;
             window.add(stats);
@@ -166,7 +187,9 @@ pub fn run(config: &RunConfig, scope: &RunScope, checkpoint_dir: &Path) -> anyho
                 learner.publish(&params)?;
             }
             params.welcome_new_readers();
-            match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, IDLE_WAIT) {
+            match waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, IDLE_WAIT)
+            {
                 Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
                 Ok(_) => {}
                 Err(e) => anyhow::bail!("waiting for transitions: {e:?}"),
@@ -204,8 +227,12 @@ impl Learner<'_> {
         let l = &self.config.learner;
         let seed = self.config.actor.seed_steps;
         let per_publication = (l.publish_every as f64 / l.updates_per_env_step).ceil() as u64;
-        let for_updates = seed + ((self.counters.updates + l.publish_every) as f64 / l.updates_per_env_step).ceil() as u64;
-        let for_replay = self.received() + (l.batch_size.saturating_sub(self.replay.len()) as u64) + per_publication;
+        let for_updates = seed
+            + ((self.counters.updates + l.publish_every) as f64 / l.updates_per_env_step).ceil()
+                as u64;
+        let for_replay = self.received()
+            + (l.batch_size.saturating_sub(self.replay.len()) as u64)
+            + per_publication;
         for_updates.max(for_replay).max(seed)
     }
 
@@ -233,7 +260,8 @@ impl Learner<'_> {
                 record[layout.terminated()] != 0.0,
             );
         }
-        let slot = &mut self.counters.actor_env_steps[header.actor as usize % MAX_ACTORS.min(self.config.actor.count)];
+        let slot = &mut self.counters.actor_env_steps
+            [header.actor as usize % MAX_ACTORS.min(self.config.actor.count)];
         *slot = (*slot).max(header.actor_env_steps);
     }
 
@@ -253,7 +281,11 @@ impl Learner<'_> {
             env_steps_budget: budget,
             ..Default::default()
         };
-        for (slot, steps) in header.actor_env_steps.iter_mut().zip(&self.counters.actor_env_steps) {
+        for (slot, steps) in header
+            .actor_env_steps
+            .iter_mut()
+            .zip(&self.counters.actor_env_steps)
+        {
             *slot = *steps;
         }
         params.send(header, &self.flat)?;
@@ -264,7 +296,11 @@ impl Learner<'_> {
     fn checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
         self.counters.optimizer_steps = self.sac.optimizer_steps();
         let path = checkpoint::path_of(dir, CHECKPOINT_STEM, self.counters.updates);
-        checkpoint::save(&path, &self.sac.state_tensors(), &serde_json::to_value(&self.counters)?)?;
+        checkpoint::save(
+            &path,
+            &self.sac.state_tensors(),
+            &serde_json::to_value(&self.counters)?,
+        )?;
         checkpoint::prune(dir, CHECKPOINT_STEM, self.config.learner.keep_checkpoints)?;
         tracing::info!(path = %path.display(), updates = self.counters.updates, "checkpoint written");
         Ok(())
@@ -282,7 +318,8 @@ impl Learner<'_> {
         let counters: Counters = serde_json::from_value(ckpt.counters.clone())
             .map_err(|e| anyhow::anyhow!("{}: counters: {e}", path.display()))?;
         anyhow::ensure!(
-            counters.layout_hash == self.counters.layout_hash && counters.actor_env_steps.len() == self.config.actor.count,
+            counters.layout_hash == self.counters.layout_hash
+                && counters.actor_env_steps.len() == self.config.actor.count,
             "{}: written for another network layout or actor count than this config's",
             path.display()
         );
@@ -304,7 +341,12 @@ struct Window {
 
 impl Window {
     fn new(updates: u64) -> Self {
-        Self { started: Instant::now(), start_updates: updates, sum: UpdateStats::default(), n: 0 }
+        Self {
+            started: Instant::now(),
+            start_updates: updates,
+            sum: UpdateStats::default(),
+            n: 0,
+        }
     }
 
     fn add(&mut self, s: UpdateStats) {

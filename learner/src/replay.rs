@@ -61,7 +61,14 @@ impl Replay {
     }
 
     /// Adds one transition (action already normalised).
-    pub fn push(&mut self, obs: &[f32], action: &[f32], reward: f32, next_obs: &[f32], terminated: bool) {
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+    ) {
         let (o, a, i) = (self.obs_dim, self.act_dim, self.next);
         if self.len < self.capacity {
             self.obs.extend_from_slice(obs);
@@ -123,7 +130,10 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(0);
         let b = r.sample(64, &mut rng).unwrap();
         let rewards = b.reward.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!(rewards.iter().all(|&x| (2.0..=4.0).contains(&x)), "{rewards:?}");
+        assert!(
+            rewards.iter().all(|&x| (2.0..=4.0).contains(&x)),
+            "{rewards:?}"
+        );
         let nd = b.not_done.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (r, d) in rewards.iter().zip(nd) {
             assert_eq!(d, if *r == 4.0 { 0.0 } else { 1.0 });

@@ -42,7 +42,9 @@ pub struct Sac {
 }
 
 fn noise(rng: &mut StdRng, n: usize, act_dim: usize) -> cash_model::Result<Tensor> {
-    let eps: Vec<f32> = (0..n * act_dim).map(|_| StandardNormal.sample(rng)).collect();
+    let eps: Vec<f32> = (0..n * act_dim)
+        .map(|_| StandardNormal.sample(rng))
+        .collect();
     Ok(Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)
 }
 
@@ -57,7 +59,10 @@ impl Sac {
         let policy = Policy::new(shape, seed, d)?;
         let q = TwinQ::new(shape, seed, d)?;
         let log_alpha = Var::from_tensor(&Tensor::new(&[config.init_alpha.ln() as f32], d)?)?;
-        let policy_opt = Adam::new(policy.vars().into_iter().cloned().collect(), config.policy_lr)?;
+        let policy_opt = Adam::new(
+            policy.vars().into_iter().cloned().collect(),
+            config.policy_lr,
+        )?;
         let q_opt = Adam::new(q.vars(), config.q_lr)?;
         let alpha_opt = Adam::new(vec![log_alpha.clone()], config.alpha_lr)?;
         Ok(Self {
@@ -80,8 +85,11 @@ impl Sac {
         let alpha = scalar(&self.log_alpha.as_tensor().exp()?.sum_all()?)? as f64;
 
         // 1. Critic: y = r + γ·(1 − terminated)·(min Q̄(s′, a′) − α·log π(a′|s′)), a′ ~ π(·|s′).
-        let (next_action, next_log_prob) = self.policy.sample(&batch.next_obs, &noise(rng, n, self.act_dim)?)?;
-        let next_value = (self.q.target_min(&batch.next_obs, &next_action)? - (next_log_prob * alpha)?)?;
+        let (next_action, next_log_prob) = self
+            .policy
+            .sample(&batch.next_obs, &noise(rng, n, self.act_dim)?)?;
+        let next_value =
+            (self.q.target_min(&batch.next_obs, &next_action)? - (next_log_prob * alpha)?)?;
         let target = (&batch.reward + (batch.not_done.mul(&next_value)? * self.gamma)?)?.detach();
         let (q1, q2) = self.q.online(&batch.obs, &batch.action)?;
         let q_loss = ((q1 - &target)?.sqr()?.mean_all()? + (q2 - &target)?.sqr()?.mean_all()?)?;
@@ -89,14 +97,21 @@ impl Sac {
 
         // 2. Actor: minimise α·log π(a|s) − min Q(s, a) with a = tanh(μ + σε) (reparameterised).
         //    The Q gradients this produces are discarded: only the policy's optimiser steps.
-        let (action, log_prob) = self.policy.sample(&batch.obs, &noise(rng, n, self.act_dim)?)?;
+        let (action, log_prob) = self
+            .policy
+            .sample(&batch.obs, &noise(rng, n, self.act_dim)?)?;
         let (q1, q2) = self.q.online(&batch.obs, &action)?;
         let policy_loss = ((&log_prob * alpha)? - q1.minimum(&q2)?)?.mean_all()?;
         self.policy_opt.step(&policy_loss.backward()?)?;
 
         // 3. Temperature: minimise −log α·(log π + target entropy), pushing the entropy to target.
         let log_prob = log_prob.detach();
-        let alpha_loss = (self.log_alpha.as_tensor().broadcast_mul(&log_prob.affine(1.0, self.target_entropy)?)? * -1.0)?.mean_all()?;
+        let alpha_loss = (self
+            .log_alpha
+            .as_tensor()
+            .broadcast_mul(&log_prob.affine(1.0, self.target_entropy)?)?
+            * -1.0)?
+            .mean_all()?;
         self.alpha_opt.step(&alpha_loss.backward()?)?;
 
         // 4. Targets: Q̄ ← (1 − τ)·Q̄ + τ·Q.
@@ -132,11 +147,19 @@ impl Sac {
 
     /// Optimiser step counts, stored beside the tensors.
     pub fn optimizer_steps(&self) -> [u64; 3] {
-        [self.policy_opt.steps(), self.q_opt.steps(), self.alpha_opt.steps()]
+        [
+            self.policy_opt.steps(),
+            self.q_opt.steps(),
+            self.alpha_opt.steps(),
+        ]
     }
 
     /// Restores the learning state from a checkpoint written from [`Sac::state_tensors`].
-    pub fn restore(&mut self, checkpoint: &Checkpoint, optimizer_steps: [u64; 3]) -> cash_model::Result<()> {
+    pub fn restore(
+        &mut self,
+        checkpoint: &Checkpoint,
+        optimizer_steps: [u64; 3],
+    ) -> cash_model::Result<()> {
         let get = |name: &str| checkpoint.tensors.get(name).cloned();
         let missing = |name: &str| ModelError::Layout(format!("checkpoint lacks tensor {name}"));
         let named: Vec<(String, Var)> = self
@@ -149,13 +172,19 @@ impl Sac {
         for (name, var) in &named {
             let t = get(name).ok_or_else(|| missing(name))?;
             if t.dims() != var.dims() {
-                return Err(ModelError::Layout(format!("tensor {name} has shape {:?}, expected {:?}", t.dims(), var.dims())));
+                return Err(ModelError::Layout(format!(
+                    "tensor {name} has shape {:?}, expected {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
             }
             var.set(&t)?;
         }
-        self.policy_opt.load_state("adam.policy", &get, optimizer_steps[0])?;
+        self.policy_opt
+            .load_state("adam.policy", &get, optimizer_steps[0])?;
         self.q_opt.load_state("adam.q", &get, optimizer_steps[1])?;
-        self.alpha_opt.load_state("adam.alpha", &get, optimizer_steps[2])?;
+        self.alpha_opt
+            .load_state("adam.alpha", &get, optimizer_steps[2])?;
         Ok(())
     }
 }

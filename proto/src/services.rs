@@ -322,7 +322,8 @@ impl TransitionsIn {
     }
 }
 
-type ParamsFactory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], ParamsHeader>;
+type ParamsFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], ParamsHeader>;
 
 /// Learner side of the parameter broadcast.
 pub struct ParamsOut {

@@ -1,0 +1,219 @@
+//! The supervisor's view of a run's metrics: a thread that sleeps on the metrics event and
+//! forwards records, metrics.csv, and the aggregates the progress line and the plot show.
+
+use std::io::Write;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cash_proto::services::{self, Ipc, MetricsIn, Sizing};
+use cash_proto::{MetricKind, MetricsSample, RunScope};
+use iceoryx2::prelude::*;
+
+/// Column names of metrics.csv.
+pub const CSV_HEADER: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len";
+
+/// Starts the thread that receives metrics records and sends them to `out` until `stop` is set.
+/// iceoryx2 ports are not `Send`, so the node and its ports live and die on that thread.
+pub fn spawn_receiver(
+    scope: RunScope,
+    actors: usize,
+    out: tokio::sync::mpsc::UnboundedSender<MetricsSample>,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<anyhow::Result<()>> {
+    std::thread::spawn(move || {
+        let node = services::node(&scope, "supervisor")?;
+        let metrics = MetricsIn::open(&node, Sizing { actors })?;
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(|e| anyhow::anyhow!("metrics wait set: {e:?}"))?;
+        let _guard = waitset
+            .attach_notification(metrics.ready.port())
+            .map_err(|e| anyhow::anyhow!("attaching the metrics listener: {e:?}"))?;
+        while !stop.load(Ordering::Relaxed) {
+            waitset
+                .wait_and_process_once_with_timeout(
+                    |_| CallbackProgression::Stop,
+                    Duration::from_millis(200),
+                )
+                .map_err(|e| anyhow::anyhow!("waiting for metrics: {e:?}"))?;
+            metrics.ready.clear();
+            metrics.drain(|record| {
+                let _ = out.send(record);
+            })?;
+        }
+        Ok(())
+    })
+}
+
+/// Aggregates of a run's metrics so far.
+#[derive(Debug, Default, Clone)]
+pub struct RunStats {
+    /// Latest env-step count reported by each actor.
+    pub actor_steps: Vec<u64>,
+    /// `(env_steps, return)` of every training episode.
+    pub episodes: Vec<(u64, f64)>,
+    /// `(env_steps, mean return)` of every evaluation.
+    pub evals: Vec<(u64, f64)>,
+    /// `(updates, q_loss, policy_loss)` of every learner report.
+    pub losses: Vec<(u64, f64, f64)>,
+    /// Learner updates so far.
+    pub updates: u64,
+    /// Learner updates per second in the latest report.
+    pub updates_per_s: f64,
+}
+
+impl RunStats {
+    /// Stats of a run with `actors` actors.
+    pub fn new(actors: usize) -> Self {
+        Self {
+            actor_steps: vec![0; actors],
+            ..Default::default()
+        }
+    }
+
+    /// Env steps of all actors together.
+    pub fn env_steps(&self) -> u64 {
+        self.actor_steps.iter().sum()
+    }
+
+    /// Mean return of the last `n` training episodes.
+    pub fn recent_return(&self, n: usize) -> Option<f64> {
+        let tail = &self.episodes[self.episodes.len().saturating_sub(n)..];
+        (!tail.is_empty()).then(|| tail.iter().map(|e| e.1).sum::<f64>() / tail.len() as f64)
+    }
+
+    /// Takes one record; returns its kind, or `None` for a record that is refused (logged).
+    pub fn add(&mut self, r: &MetricsSample) -> Option<MetricKind> {
+        let kind = match r.kind() {
+            Ok(k) => k,
+            Err(e) => {
+                tracing::warn!(error = %e, "metrics record refused");
+                return None;
+            }
+        };
+        match kind {
+            MetricKind::Episode | MetricKind::Eval => {
+                let Some(slot) = self.actor_steps.get_mut(r.source as usize) else {
+                    tracing::warn!(
+                        source = r.source,
+                        "metrics record from an unknown actor refused"
+                    );
+                    return None;
+                };
+                *slot = (*slot).max(r.env_steps);
+                let at = self.env_steps();
+                let v = f64::from(r.episode_return);
+                if kind == MetricKind::Episode {
+                    self.episodes.push((at, v));
+                } else {
+                    self.evals.push((at, v));
+                }
+            }
+            MetricKind::Train => {
+                self.updates = r.updates;
+                self.updates_per_s = f64::from(r.values[4]);
+                self.losses
+                    .push((r.updates, f64::from(r.values[0]), f64::from(r.values[1])));
+            }
+        }
+        Some(kind)
+    }
+}
+
+/// metrics.csv, appended to as records arrive.
+pub struct CsvWriter {
+    file: std::io::BufWriter<std::fs::File>,
+    started: Instant,
+}
+
+impl CsvWriter {
+    /// Opens (or continues) `path`, writing the header to a new file.
+    pub fn open(path: &Path) -> anyhow::Result<Self> {
+        let new = !path.exists();
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| anyhow::anyhow!("{}: cannot open: {e}", path.display()))?;
+        let mut w = Self {
+            file: std::io::BufWriter::new(file),
+            started: Instant::now(),
+        };
+        if new {
+            writeln!(w.file, "{CSV_HEADER}")?;
+        }
+        Ok(w)
+    }
+
+    /// Appends one accepted record; `env_steps` is the run's total at that moment.
+    pub fn write(
+        &mut self,
+        kind: MetricKind,
+        r: &MetricsSample,
+        env_steps: u64,
+    ) -> std::io::Result<()> {
+        let t = self.started.elapsed().as_secs_f64();
+        write!(
+            self.file,
+            "{t:.3},{},{},{env_steps},{},",
+            kind.name(),
+            r.source,
+            r.updates
+        )?;
+        match kind {
+            MetricKind::Episode | MetricKind::Eval => {
+                writeln!(self.file, "{},{},,,,,,", r.episode_return, r.episode_length)
+            }
+            MetricKind::Train => {
+                let v = r.values;
+                writeln!(
+                    self.file,
+                    ",,{},{},{},{},{},{}",
+                    v[0], v[1], v[2], v[3], v[4], v[5]
+                )
+            }
+        }
+    }
+
+    /// Pushes buffered rows to the file.
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash_proto::LAYOUT_VERSION;
+
+    fn record(kind: MetricKind, source: u32, env_steps: u64, ret: f32) -> MetricsSample {
+        MetricsSample {
+            layout_version: LAYOUT_VERSION,
+            kind: kind as u32,
+            source,
+            env_steps,
+            episode_return: ret,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn totals_sum_actors_and_bad_records_are_refused() {
+        let mut s = RunStats::new(2);
+        s.add(&record(MetricKind::Episode, 0, 200, -1000.0));
+        s.add(&record(MetricKind::Episode, 1, 400, -800.0));
+        assert_eq!(s.env_steps(), 600);
+        assert_eq!(s.episodes.last(), Some(&(600, -800.0)));
+        assert_eq!(s.recent_return(2), Some(-900.0));
+        assert_eq!(s.add(&record(MetricKind::Episode, 7, 1, 0.0)), None);
+        let mut bad = record(MetricKind::Eval, 0, 1, 0.0);
+        bad.kind = 99;
+        assert_eq!(s.add(&bad), None);
+        bad.kind = MetricKind::Eval as u32;
+        bad.layout_version = 0;
+        assert_eq!(s.add(&bad), None);
+    }
+}

@@ -1,0 +1,157 @@
+//! curves.png: returns against env steps (training episodes and evaluations) and the learner's
+//! losses against updates, drawn with plotters.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+use crate::metrics::RunStats;
+
+/// Fonts searched for labels, in order; without any the curves are drawn unlabelled.
+const FONTS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers a system font for plotters once; `false` when none was found.
+fn fonts_available() -> bool {
+    static FOUND: OnceLock<bool> = OnceLock::new();
+    *FOUND.get_or_init(|| {
+        for path in FONTS {
+            if let Ok(bytes) = std::fs::read(path) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        tracing::warn!(
+            "no DejaVuSans font found (Debian package fonts-dejavu-core); curves.png has no labels"
+        );
+        false
+    })
+}
+
+fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
+    if !lo.is_finite() {
+        (0.0, 1.0)
+    } else if hi - lo < 1e-9 {
+        (lo - 1.0, hi + 1.0)
+    } else {
+        let pad = 0.05 * (hi - lo);
+        (lo - pad, hi + pad)
+    }
+}
+
+/// Draws `stats` into `path` (written to a temporary file and renamed, so readers never see a
+/// half-written picture).
+pub fn draw(
+    path: &Path,
+    title: &str,
+    stats: &RunStats,
+    total_env_steps: u64,
+) -> anyhow::Result<()> {
+    let labels = fonts_available();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (1200, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let (left, right) = root.split_horizontally(720);
+
+        let returns = stats.episodes.iter().chain(&stats.evals).map(|p| p.1);
+        let (lo, hi) = bounds(returns);
+        let mut chart = ChartBuilder::on(&left);
+        chart
+            .margin(12)
+            .x_label_area_size(if labels { 36 } else { 0 })
+            .y_label_area_size(if labels { 60 } else { 0 });
+        if labels {
+            chart.caption(format!("{title}: return"), ("sans-serif", 20));
+        }
+        let mut chart = chart.build_cartesian_2d(0f64..total_env_steps.max(1) as f64, lo..hi)?;
+        let mut mesh = chart.configure_mesh();
+        if labels {
+            mesh.x_desc("env steps").y_desc("return");
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw()?;
+        let episode_color = RGBColor(150, 170, 210);
+        chart
+            .draw_series(LineSeries::new(
+                stats.episodes.iter().map(|&(x, y)| (x as f64, y)),
+                episode_color,
+            ))?
+            .label("training episodes")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], episode_color));
+        chart
+            .draw_series(LineSeries::new(
+                stats.evals.iter().map(|&(x, y)| (x as f64, y)),
+                RED.stroke_width(2),
+            ))?
+            .label("evaluation (deterministic)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(2)));
+        chart.draw_series(
+            stats
+                .evals
+                .iter()
+                .map(|&(x, y)| Circle::new((x as f64, y), 3, RED.filled())),
+        )?;
+        if labels {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()?;
+        }
+
+        let max_updates = stats.losses.last().map_or(1, |l| l.0).max(1) as f64;
+        let (qlo, qhi) = bounds(stats.losses.iter().flat_map(|l| [l.1, l.2]));
+        let mut chart = ChartBuilder::on(&right);
+        chart
+            .margin(12)
+            .x_label_area_size(if labels { 36 } else { 0 })
+            .y_label_area_size(if labels { 60 } else { 0 });
+        if labels {
+            chart.caption("learner losses", ("sans-serif", 20));
+        }
+        let mut chart = chart.build_cartesian_2d(0f64..max_updates, qlo..qhi)?;
+        let mut mesh = chart.configure_mesh();
+        if labels {
+            mesh.x_desc("updates").y_desc("loss");
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw()?;
+        chart
+            .draw_series(LineSeries::new(
+                stats.losses.iter().map(|l| (l.0 as f64, l.1)),
+                BLUE,
+            ))?
+            .label("Q loss")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLUE));
+        chart
+            .draw_series(LineSeries::new(
+                stats.losses.iter().map(|l| (l.0 as f64, l.2)),
+                GREEN,
+            ))?
+            .label("policy loss")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], GREEN));
+        if labels {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()?;
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}

@@ -1,0 +1,430 @@
+//! Starts the processes of a run, restarts a crashed one with exponential backoff up to a limit,
+//! stops them all on Ctrl-C/SIGTERM or when the actors have finished, and removes the run's
+//! iceoryx2 resources at the end.
+
+use std::collections::HashMap;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cash_proto::{RunConfig, RunScope};
+use indicatif::{ProgressBar, ProgressStyle};
+use tokio::signal::unix::{signal, SignalKind};
+use tokio::sync::mpsc;
+
+use crate::metrics::{self, CsvWriter, RunStats};
+use crate::plot;
+use crate::run_dir::RunDir;
+
+/// How a run is started.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run config file.
+    pub config: PathBuf,
+    /// Run id; a fresh `<name>-<time>` when `None`. Reusing an id resumes that run's learner.
+    pub run_id: Option<String>,
+    /// Overrides `run.runs_dir`.
+    pub runs_dir: Option<PathBuf>,
+    /// Directory holding the `cash-actor` and `cash-learner` binaries.
+    pub bin_dir: PathBuf,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Env steps of all actors.
+    pub env_steps: u64,
+    /// Learner updates.
+    pub updates: u64,
+    /// The last evaluation's mean return.
+    pub last_eval: Option<f64>,
+    /// Restarts of crashed processes.
+    pub restarts: u32,
+    /// Wall time in seconds.
+    pub wall_s: f64,
+    /// Whether the run stopped because it was asked to (signal) before finishing.
+    pub interrupted: bool,
+}
+
+struct Proc {
+    name: String,
+    binary: &'static str,
+    extra: Vec<String>,
+    threads: usize,
+    pid: Option<u32>,
+    generation: u32,
+    restarts: u32,
+    finished: bool,
+    restart_at: Option<tokio::time::Instant>,
+}
+
+struct Exit {
+    name: String,
+    generation: u32,
+    success: bool,
+    status: String,
+}
+
+fn send_signal(pid: u32, sig: libc::c_int) {
+    // SAFETY: kill(2) has no memory effects; a stale pid at worst yields ESRCH.
+    unsafe {
+        libc::kill(pid as libc::pid_t, sig);
+    }
+}
+
+/// Runs the config's processes to the end of the run.
+pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
+    let config = RunConfig::load(&opts.config)?;
+    let runs_dir = opts
+        .runs_dir
+        .clone()
+        .unwrap_or_else(|| config.run.runs_dir.clone());
+    let id = opts
+        .run_id
+        .clone()
+        .unwrap_or_else(|| RunDir::new_id(&config.run.name));
+    let scope = RunScope::new(&id).map_err(anyhow::Error::msg)?;
+    let dir = RunDir::create(&runs_dir, &id, &config)?;
+    for name in ["cash-actor", "cash-learner"] {
+        let path = opts.bin_dir.join(name);
+        anyhow::ensure!(
+            path.is_file(),
+            "{}: binary not found (build with `cargo build --release`)",
+            path.display()
+        );
+    }
+    tracing::info!(run_id = %id, dir = %dir.root.display(), "run starting");
+
+    let mut procs = vec![Proc {
+        name: "learner".into(),
+        binary: "cash-learner",
+        extra: vec![],
+        threads: config.learner.threads,
+        pid: None,
+        generation: 0,
+        restarts: 0,
+        finished: false,
+        restart_at: None,
+    }];
+    for i in 0..config.actor.count {
+        procs.push(Proc {
+            name: format!("actor-{i}"),
+            binary: "cash-actor",
+            extra: vec!["--index".into(), i.to_string()],
+            threads: 1,
+            pid: None,
+            generation: 0,
+            restarts: 0,
+            finished: false,
+            restart_at: None,
+        });
+    }
+
+    let (metrics_tx, mut metrics_rx) = mpsc::unbounded_channel();
+    let stop_metrics = Arc::new(AtomicBool::new(false));
+    let receiver = metrics::spawn_receiver(
+        scope.clone(),
+        config.actor.count,
+        metrics_tx,
+        stop_metrics.clone(),
+    );
+    let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exit>();
+    let mut csv = CsvWriter::open(&dir.metrics_csv())?;
+    let mut stats = RunStats::new(config.actor.count);
+    let progress = Progress::new(config.run.total_env_steps);
+    let started = Instant::now();
+
+    for p in &mut procs {
+        spawn(p, &dir, &exit_tx)?;
+    }
+    write_processes(&dir, &procs);
+
+    let mut sigterm = signal(SignalKind::terminate())?;
+    let mut sigint = signal(SignalKind::interrupt())?;
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    let mut last_plot = Instant::now();
+    let mut interrupted = false;
+    let mut failure: Option<String> = None;
+    let mut total_restarts = 0;
+    let backoff = |restarts: u32| {
+        let ms = config
+            .supervisor
+            .restart_backoff_ms
+            .saturating_mul(1 << restarts.min(16));
+        Duration::from_millis(ms.min(config.supervisor.restart_backoff_max_ms))
+    };
+
+    loop {
+        tokio::select! {
+            _ = sigterm.recv() => { interrupted = true; break; }
+            _ = sigint.recv() => { interrupted = true; break; }
+            Some(record) = metrics_rx.recv() => {
+                if let Some(kind) = stats.add(&record) {
+                    csv.write(kind, &record, stats.env_steps())?;
+                }
+                progress.update(&stats);
+            }
+            Some(exit) = exit_rx.recv() => {
+                let Some(p) = procs.iter_mut().find(|p| p.name == exit.name && p.generation == exit.generation) else { continue };
+                p.pid = None;
+                if exit.success && p.binary == "cash-actor" {
+                    p.finished = true;
+                    tracing::info!(process = %p.name, "finished");
+                } else if p.restarts >= config.supervisor.max_restarts {
+                    failure = Some(format!("{} exited ({}) and reached supervisor.max_restarts = {}; see {}", p.name, exit.status, config.supervisor.max_restarts, dir.stderr(&p.name).display()));
+                    break;
+                } else {
+                    let wait = backoff(p.restarts);
+                    tracing::warn!(process = %p.name, status = %exit.status, restart_in_ms = wait.as_millis() as u64, "process exited; restarting");
+                    progress.println(format!("{} exited ({}); restarting in {} ms", p.name, exit.status, wait.as_millis()));
+                    p.restarts += 1;
+                    total_restarts += 1;
+                    p.restart_at = Some(tokio::time::Instant::now() + wait);
+                }
+            }
+            _ = tick.tick() => {
+                let now = tokio::time::Instant::now();
+                let mut spawned = false;
+                for p in procs.iter_mut().filter(|p| p.restart_at.is_some_and(|t| t <= now)) {
+                    p.restart_at = None;
+                    spawn(p, &dir, &exit_tx)?;
+                    spawned = true;
+                }
+                if spawned {
+                    write_processes(&dir, &procs);
+                }
+                if last_plot.elapsed().as_secs() >= config.supervisor.plot_every_s {
+                    last_plot = Instant::now();
+                    csv.flush()?;
+                    if let Err(e) = plot::draw(&dir.curves_png(), &config.run.name, &stats, config.run.total_env_steps) {
+                        tracing::warn!(error = %e, "curves.png not drawn");
+                    }
+                }
+                if procs.iter().filter(|p| p.binary == "cash-actor").all(|p| p.finished) {
+                    break;
+                }
+            }
+        }
+    }
+
+    // Stop whatever is still running: SIGTERM, then SIGKILL after the grace period.
+    let timeout = Duration::from_millis(config.supervisor.stop_timeout_ms);
+    for p in procs.iter().filter(|p| p.pid.is_some()) {
+        send_signal(p.pid.unwrap_or_default(), libc::SIGTERM);
+    }
+    let deadline = tokio::time::Instant::now() + timeout;
+    while procs.iter().any(|p| p.pid.is_some()) {
+        tokio::select! {
+            Some(exit) = exit_rx.recv() => {
+                if let Some(p) = procs.iter_mut().find(|p| p.name == exit.name && p.generation == exit.generation) {
+                    p.pid = None;
+                }
+            }
+            Some(record) = metrics_rx.recv() => {
+                if let Some(kind) = stats.add(&record) {
+                    csv.write(kind, &record, stats.env_steps())?;
+                }
+            }
+            _ = tokio::time::sleep_until(deadline) => {
+                for p in procs.iter().filter(|p| p.pid.is_some()) {
+                    tracing::warn!(process = %p.name, "did not stop in time; killed");
+                    send_signal(p.pid.unwrap_or_default(), libc::SIGKILL);
+                }
+                break;
+            }
+        }
+    }
+    // Give killed processes a moment to be reaped before their resources are removed.
+    while let Ok(Some(exit)) =
+        tokio::time::timeout(Duration::from_millis(500), exit_rx.recv()).await
+    {
+        if let Some(p) = procs
+            .iter_mut()
+            .find(|p| p.name == exit.name && p.generation == exit.generation)
+        {
+            p.pid = None;
+        }
+        if procs.iter().all(|p| p.pid.is_none()) {
+            break;
+        }
+    }
+
+    stop_metrics.store(true, Ordering::Relaxed);
+    match tokio::task::spawn_blocking(move || receiver.join()).await? {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => tracing::warn!(error = %e, "metrics receiver failed"),
+        Err(_) => tracing::warn!("metrics receiver panicked"),
+    }
+    while let Ok(record) = metrics_rx.try_recv() {
+        if let Some(kind) = stats.add(&record) {
+            csv.write(kind, &record, stats.env_steps())?;
+        }
+    }
+    csv.flush()?;
+    if let Err(e) = plot::draw(
+        &dir.curves_png(),
+        &config.run.name,
+        &stats,
+        config.run.total_env_steps,
+    ) {
+        tracing::warn!(error = %e, "curves.png not drawn");
+    }
+    progress.finish(&stats);
+    let removed = scope.remove_resources()?;
+    tracing::info!(removed, "iceoryx2 resources of the run removed");
+    let outcome = RunOutcome {
+        run_dir: dir.root.clone(),
+        env_steps: stats.env_steps(),
+        updates: stats.updates,
+        last_eval: stats.evals.last().map(|e| e.1),
+        restarts: total_restarts,
+        wall_s: started.elapsed().as_secs_f64(),
+        interrupted,
+    };
+    match failure {
+        Some(f) => Err(anyhow::anyhow!(f)),
+        None => Ok(outcome),
+    }
+}
+
+fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> anyhow::Result<()> {
+    let stderr = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.stderr(&p.name))?;
+    let bin = std::env::current_exe()?.with_file_name(p.binary);
+    let mut child = tokio::process::Command::new(&bin)
+        .arg("--config")
+        .arg(dir.config())
+        .arg("--run-id")
+        .arg(&dir.id)
+        .arg("--run-dir")
+        .arg(&dir.root)
+        .arg("--log")
+        .arg(dir.log(&p.name))
+        .args(&p.extra)
+        .env("RAYON_NUM_THREADS", p.threads.to_string())
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(stderr)
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("{}: cannot start: {e}", bin.display()))?;
+    p.generation += 1;
+    p.pid = child.id();
+    tracing::info!(process = %p.name, pid = p.pid, generation = p.generation, "started");
+    let (name, generation, exits) = (p.name.clone(), p.generation, exits.clone());
+    tokio::spawn(async move {
+        let (success, status) = match child.wait().await {
+            Ok(s) => (s.success(), s.to_string()),
+            Err(e) => (false, e.to_string()),
+        };
+        let _ = exits.send(Exit {
+            name,
+            generation,
+            success,
+            status,
+        });
+    });
+    Ok(())
+}
+
+fn write_processes(dir: &RunDir, procs: &[Proc]) {
+    let table: HashMap<&str, u32> = procs
+        .iter()
+        .filter_map(|p| Some((p.name.as_str(), p.pid?)))
+        .collect();
+    let tmp = dir.processes_json().with_extension("tmp");
+    let written = serde_json::to_vec_pretty(&table)
+        .map_err(std::io::Error::other)
+        .and_then(|bytes| std::fs::write(&tmp, bytes))
+        .and_then(|()| std::fs::rename(&tmp, dir.processes_json()));
+    if let Err(e) = written {
+        tracing::warn!(error = %e, "processes.json not written");
+    }
+}
+
+/// The progress line: a bar on a terminal, a plain line every 10 s elsewhere (CI logs).
+struct Progress {
+    bar: Option<ProgressBar>,
+    total: u64,
+    last_line: std::cell::Cell<Instant>,
+}
+
+impl Progress {
+    fn new(total: u64) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let bar = ProgressBar::new(total);
+            bar.set_style(
+                ProgressStyle::with_template("{elapsed_precise} [{bar:30.cyan/blue}] {human_pos}/{human_len} env steps, ETA {eta} | {msg}")
+                    .expect("valid template")
+                    .progress_chars("=> "),
+            );
+            bar
+        });
+        Self {
+            bar,
+            total,
+            last_line: std::cell::Cell::new(Instant::now()),
+        }
+    }
+
+    fn message(stats: &RunStats) -> String {
+        let recent = stats
+            .recent_return(10)
+            .map_or("-".into(), |r| format!("{r:.1}"));
+        let eval = stats
+            .evals
+            .last()
+            .map_or("-".into(), |e| format!("{:.1}", e.1));
+        format!(
+            "return {recent} | eval {eval} | {} updates, {:.0} upd/s",
+            stats.updates, stats.updates_per_s
+        )
+    }
+
+    fn update(&self, stats: &RunStats) {
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position(stats.env_steps().min(self.total));
+                bar.set_message(Self::message(stats));
+            }
+            None if self.last_line.get().elapsed() >= Duration::from_secs(10) => {
+                self.last_line.set(Instant::now());
+                eprintln!(
+                    "{}/{} env steps | {}",
+                    stats.env_steps(),
+                    self.total,
+                    Self::message(stats)
+                );
+            }
+            None => {}
+        }
+    }
+
+    fn println(&self, line: String) {
+        match &self.bar {
+            Some(bar) => bar.println(line),
+            None => eprintln!("{line}"),
+        }
+    }
+
+    fn finish(&self, stats: &RunStats) {
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position(stats.env_steps().min(self.total));
+                bar.finish_with_message(Self::message(stats));
+            }
+            None => eprintln!(
+                "{}/{} env steps | {}",
+                stats.env_steps(),
+                self.total,
+                Self::message(stats)
+            ),
+        }
+    }
+}
