@@ -164,8 +164,16 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             None => my_seed_steps,
         };
         if summary.env_steps >= limit {
-            tracing::debug!(steps = summary.env_steps, limit, "waiting for budget");
-            flush(&mut records, summary.env_steps)?;
+            tracing::debug!(
+                steps = summary.env_steps,
+                limit,
+                version = policy.header.map(|h| h.version),
+                "waiting for budget"
+            );
+            // An empty sample still carries this actor's step count: a learner restarted from
+            // an older checkpoint learns where the actor is and grants budget from there.
+            transitions.send(&records, summary.env_steps)?;
+            records.clear();
             match waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT)
             {
@@ -220,7 +228,47 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         }
     }
     flush(&mut records, summary.env_steps)?;
+    wait_until_received(&waitset, &params, &mut policy, index, summary.env_steps);
     Ok(summary)
+}
+
+/// Most time a finishing actor waits for the learner to confirm its last transitions.
+const FINAL_WAIT: Duration = Duration::from_secs(10);
+
+/// Waits until the learner's parameters show that it received all `steps` of this actor: a
+/// publisher that exits while its samples are still unread in the learner's buffer takes them
+/// with it.
+fn wait_until_received(
+    waitset: &WaitSet<Ipc>,
+    params: &ParamsIn,
+    policy: &mut ActorPolicy,
+    index: usize,
+    steps: u64,
+) {
+    let deadline = std::time::Instant::now() + FINAL_WAIT;
+    while policy
+        .header
+        .is_none_or(|h| h.actor_env_steps[index] < steps)
+    {
+        if std::time::Instant::now() >= deadline {
+            tracing::warn!(
+                steps,
+                "the learner did not confirm the last transitions in time"
+            );
+            return;
+        }
+        match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT)
+        {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) | Err(_) => {
+                return
+            }
+            Ok(_) => {}
+        }
+        params.ready.clear();
+        if let Ok(Some(Err(e))) = params.latest(|h, p| policy.load(h, p)) {
+            tracing::error!(error = %e, "parameters refused");
+        }
+    }
 }
 
 /// Steps every environment once with `batch.actions`, records the transitions and finished

@@ -78,3 +78,44 @@ impl ActorPolicy {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash_model::flat;
+    use rand::SeedableRng;
+
+    #[test]
+    fn non_finite_or_mismatched_parameters_are_refused_and_the_old_policy_kept() {
+        let config = RunConfig::default();
+        let spec = cash_sim::make(config.env.id).spec().clone();
+        let mut p = ActorPolicy::new(&config, &spec).unwrap();
+        let mut params = Vec::new();
+        flat::export(p.policy.vars(), &mut params).unwrap();
+        let header = ParamsHeader {
+            layout_hash: p.layout.hash(),
+            len: params.len() as u32,
+            ..Default::default()
+        };
+        p.load(&header, &params).unwrap();
+        let obs = [1.0, 0.0, 0.0];
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut before = [0.0];
+        p.act(&obs, 1, true, &mut rng, &mut before).unwrap();
+
+        let mut bad = params.clone();
+        bad[7] = f32::NAN;
+        let err = p.load(&header, &bad).unwrap_err().to_string();
+        assert!(err.contains("not finite"), "{err}");
+        let other = ParamsHeader {
+            layout_hash: 1,
+            ..header
+        };
+        let err = p.load(&other, &params).unwrap_err().to_string();
+        assert!(err.contains("layout_hash"), "{err}");
+        let mut after = [0.0];
+        p.act(&obs, 1, true, &mut rng, &mut after).unwrap();
+        assert_eq!(before, after);
+        assert!((-2.0..=2.0).contains(&after[0]));
+    }
+}

@@ -33,6 +33,8 @@ use sac::{Sac, UpdateStats};
 pub const CHECKPOINT_STEM: &str = "learner";
 /// Longest sleep waiting for transitions before the learner checks for termination again.
 const IDLE_WAIT: Duration = Duration::from_millis(500);
+/// An idle learner republishes its parameters this often (see the idle branch of `run`).
+const REPUBLISH_IDLE: Duration = Duration::from_secs(1);
 
 /// Counters a checkpoint keeps beside the tensors.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -58,6 +60,8 @@ pub struct LearnerSummary {
     pub env_steps: u64,
     /// Transitions refused (non-finite values) and samples refused (mismatched header).
     pub refused: u64,
+    /// Env steps whose transitions never arrived (gaps in an actor's step counter).
+    pub lost: u64,
     /// The checkpoint this learner resumed from, if any.
     pub resumed_from: Option<PathBuf>,
 }
@@ -80,8 +84,13 @@ struct Learner<'a> {
     counters: Counters,
     rng: StdRng,
     refused: u64,
+    lost: u64,
     flat: Vec<f32>,
+    /// Budget granted by the last publication.
     granted: u64,
+    /// Env steps received as of the last publication (actors wait for it before exiting).
+    confirmed: u64,
+    last_publish: Instant,
 }
 
 /// Runs the learner of a run until SIGTERM/SIGINT, keeping checkpoints in `checkpoint_dir`.
@@ -123,8 +132,11 @@ pub fn run(
         },
         rng: StdRng::seed_from_u64(config.run.seed),
         refused: 0,
+        lost: 0,
         flat: Vec::new(),
         granted: 0,
+        confirmed: 0,
+        last_publish: Instant::now(),
     };
     let resumed_from = learner.resume(checkpoint_dir)?;
 
@@ -173,17 +185,23 @@ pub fn run(
             learner.counters.updates += 1;
             window.add(stats);
             let updates = learner.counters.updates;
-            if updates % config.learner.publish_every == 0 {
+            if updates.is_multiple_of(config.learner.publish_every) {
                 learner.publish(&params)?;
             }
-            if updates % config.learner.metrics_every == 0 {
+            if updates.is_multiple_of(config.learner.metrics_every) {
                 metrics.send(window.report(&learner));
             }
-            if updates % config.learner.checkpoint_every == 0 {
+            if updates.is_multiple_of(config.learner.checkpoint_every) {
                 learner.checkpoint(checkpoint_dir)?;
             }
         } else {
-            if learner.budget() > learner.granted {
+            // Republish when idle for a while too: a reader whose connection to this publisher
+            // was not yet established (a learner restarted while actors waited) gets the
+            // parameters, and its budget, through the next send.
+            if learner.budget() > learner.granted
+                || learner.received() > learner.confirmed
+                || learner.last_publish.elapsed() >= REPUBLISH_IDLE
+            {
                 learner.publish(&params)?;
             }
             params.welcome_new_readers();
@@ -202,6 +220,7 @@ pub fn run(
         updates: learner.counters.updates,
         env_steps: learner.received(),
         refused: learner.refused,
+        lost: learner.lost,
         resumed_from,
     })
 }
@@ -289,7 +308,15 @@ impl Learner<'_> {
             *slot = *steps;
         }
         params.send(header, &self.flat)?;
+        tracing::debug!(
+            version = header.version,
+            budget,
+            updates = header.updates,
+            "published"
+        );
         self.granted = budget;
+        self.confirmed = self.received();
+        self.last_publish = Instant::now();
         Ok(())
     }
 

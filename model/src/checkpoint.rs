@@ -146,7 +146,7 @@ pub fn list(dir: &Path, stem: &str) -> Vec<(u64, PathBuf)> {
             }
         }
     }
-    found.sort_by(|a, b| b.0.cmp(&a.0));
+    found.sort_by_key(|f| std::cmp::Reverse(f.0));
     found
 }
 

@@ -347,11 +347,17 @@ impl RunConfig {
         let config: Self = toml::from_str(text).map_err(|e| {
             let offset = e.span().map_or(0, |s| s.start);
             let (line, column) = line_column(text, offset);
+            // toml names an unknown field but not an ill-typed one: quote the offending line.
+            let quoted = text
+                .lines()
+                .nth(line - 1)
+                .map(str::trim)
+                .unwrap_or_default();
             ConfigError::Parse {
                 file: file.to_owned(),
                 line,
                 column,
-                message: e.message().trim().to_owned(),
+                message: format!("{} (in `{quoted}`)", e.message().trim()),
             }
         })?;
         config
@@ -555,6 +561,7 @@ mod tests {
         let text = "[learner]\nbatch_size = \"many\"\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.starts_with("bad.toml:2:"), "{err}");
+        assert!(err.contains("batch_size"), "{err}");
         let text = "[env]\nid = \"cartpole\"\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("pendulum-v1"), "lists the known ids: {err}");

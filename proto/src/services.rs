@@ -193,6 +193,9 @@ fn transitions_service(
         .subscriber_max_borrowed_samples(2)
         .history_size(0)
         // Transitions are not to be lost: a full buffer makes the actor wait (bounded below).
+        // iceoryx2 0.10 still drops a small share of samples when a publisher floods a full
+        // buffer (measured: 0.3-4 % at 200k single-record samples/s), so the learner also
+        // counts gaps in each actor's step counter (see the learner's `accept`).
         .enable_safe_overflow(false)
         .open_or_create()
         .map_err(ctx(format!("opening service {TRANSITIONS}")))
@@ -215,6 +218,7 @@ impl TransitionsOut {
             .max_loaned_samples(1)
             .set_backpressure_handler(|info: &BackpressureInfo| {
                 if info.elapsed_time < TRANSITION_BACKPRESSURE_TIMEOUT {
+                    // iceoryx2 waits adaptively between retries (spin, yield, then sleep).
                     BackpressureAction::Retry
                 } else {
                     tracing::error!(
@@ -330,7 +334,7 @@ pub struct ParamsOut {
     service: ParamsFactory,
     publisher: Publisher<Ipc, [f32], ParamsHeader>,
     wake: Wake,
-    subscribers: std::cell::Cell<usize>,
+    readers: std::cell::RefCell<Vec<iceoryx2::identifiers::UniqueSubscriberId>>,
 }
 
 /// Reader side of the parameter broadcast (history 1: a late joiner gets the latest set).
@@ -382,7 +386,7 @@ impl ParamsOut {
             service,
             publisher,
             wake: Wake { notifier },
-            subscribers: std::cell::Cell::new(0),
+            readers: std::cell::RefCell::new(Vec::new()),
         })
     }
 
@@ -391,8 +395,15 @@ impl ParamsOut {
     /// every send), so a publisher that is idle calls this while it waits.
     pub fn welcome_new_readers(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
-        let now = self.service.dynamic_config().number_of_subscribers();
-        if now > self.subscribers.replace(now) {
+        // Compare identities, not counts: a restarted reader replaces a dead one, and the count
+        // stays the same once the dead one is cleaned up.
+        let mut now = Vec::new();
+        self.service.dynamic_config().list_subscribers(|d| {
+            now.push(d.subscriber_id);
+            CallbackProgression::Continue
+        });
+        let known = self.readers.replace(now.clone());
+        if now.iter().any(|id| !known.contains(id)) {
             if let Err(e) = self.publisher.update_connections() {
                 tracing::warn!(error = ?e, "connecting new params readers failed");
             }

@@ -1,0 +1,274 @@
+//! Reliability of a whole run, with real processes: the supervisor binary starts a real learner
+//! and real actors that talk over iceoryx2; the tests kill them with SIGKILL, stop the run with
+//! SIGTERM, run two runs side by side, and check what is left in /dev/shm and the iceoryx2 root.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cash_proto::RunScope;
+
+/// A small, fast run: 64-wide networks, short seed phase, frequent checkpoints.
+fn small_config(dir: &Path, total_env_steps: u64) -> PathBuf {
+    let text = format!(
+        r#"
+[run]
+name = "test"
+seed = 3
+total_env_steps = {total_env_steps}
+runs_dir = "{runs}"
+[actor]
+count = 1
+envs = 2
+seed_steps = 400
+publish_batch = 32
+eval_every = 0
+[learner]
+batch_size = 64
+publish_every = 20
+checkpoint_every = 200
+keep_checkpoints = 2
+metrics_every = 50
+[sac]
+hidden = [32, 32]
+[supervisor]
+restart_backoff_ms = 100
+stop_timeout_ms = 5000
+plot_every_s = 1
+"#,
+        runs = dir.join("runs").display()
+    );
+    let path = dir.join("small.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn unique_id(tag: &str) -> String {
+    format!("t{tag}{}", std::process::id())
+}
+
+fn supervisor(config: &Path, run_id: &str) -> Child {
+    let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
+    for sibling in ["cash-actor", "cash-learner"] {
+        assert!(
+            bin.with_file_name(sibling).is_file(),
+            "{sibling} not built next to {}: run `cargo build --release --workspace --bins` first (deploy/cash test does)",
+            bin.display()
+        );
+    }
+    Command::new(bin)
+        .args(["run", "--config"])
+        .arg(config)
+        .args(["--run-id", run_id])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn run_dir(config_dir: &Path, run_id: &str) -> PathBuf {
+    config_dir.join("runs").join(run_id)
+}
+
+/// Waits until `f` holds, failing the test after `secs` seconds with `what`.
+fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn pid_of(dir: &Path, process: &str) -> Option<u32> {
+    let text = std::fs::read_to_string(dir.join("processes.json")).ok()?;
+    let table: serde_json::Value = serde_json::from_str(&text).ok()?;
+    table.get(process)?.as_u64().map(|p| p as u32)
+}
+
+fn kill(pid: u32, sig: i32) {
+    // SAFETY: kill(2) has no memory effects.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// Updates the learner reported so far (from metrics.csv train rows).
+fn reported_updates(dir: &Path) -> u64 {
+    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else {
+        return 0;
+    };
+    text.lines()
+        .filter(|l| l.split(',').nth(1) == Some("train"))
+        .filter_map(|l| l.split(',').nth(4)?.parse().ok())
+        .max()
+        .unwrap_or(0)
+}
+
+fn finish(child: Child) -> (bool, String) {
+    let out = child.wait_with_output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+fn assert_nothing_left(run_id: &str) {
+    let left = RunScope::new(run_id).unwrap().leftovers();
+    assert!(
+        left.is_empty(),
+        "run {run_id} left iceoryx2 files: {left:?}"
+    );
+}
+
+fn log_of(dir: &Path, process: &str) -> String {
+    std::fs::read_to_string(dir.join("logs").join(format!("{process}.jsonl"))).unwrap_or_default()
+}
+
+#[test]
+fn killed_actor_is_restarted_and_learning_goes_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 6000);
+    let id = unique_id("actor");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 100);
+    let first = pid_of(&dir, "actor-0").expect("actor pid listed");
+    kill(first, libc::SIGKILL);
+    wait_for(30, "a restarted actor", || {
+        pid_of(&dir, "actor-0").is_some_and(|p| p != first)
+    });
+    let at_restart = reported_updates(&dir);
+    let (ok, out) = finish(child);
+    assert!(ok, "supervisor failed: {out}");
+    assert!(
+        reported_updates(&dir) > at_restart,
+        "learner kept learning after the actor restart"
+    );
+    assert!(log_of(&dir, "supervisor").contains("restarting"));
+    assert!(
+        log_of(&dir, "actor-0").contains("resuming after a restart"),
+        "the new actor resumed its step count"
+    );
+    assert!(out.contains("1 restarts"), "{out}");
+    assert_nothing_left(&id);
+}
+
+#[test]
+fn killed_learner_resumes_from_its_latest_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 6000);
+    let id = unique_id("learner");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(90, "two checkpoints", || cash_model_checkpoints(&dir) >= 2);
+    let first = pid_of(&dir, "learner").expect("learner pid listed");
+    kill(first, libc::SIGKILL);
+    wait_for(30, "a restarted learner", || {
+        pid_of(&dir, "learner").is_some_and(|p| p != first)
+    });
+    wait_for(30, "the resume message", || {
+        log_of(&dir, "learner").contains("resumed from checkpoint")
+    });
+    let (ok, out) = finish(child);
+    assert!(ok, "supervisor failed: {out}");
+    let log = log_of(&dir, "learner");
+    let resumed = log
+        .lines()
+        .find(|l| l.contains("resumed from checkpoint"))
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_str(resumed).unwrap();
+    assert!(v["fields"]["updates"].as_u64().unwrap() >= 200, "{resumed}");
+    assert!(!dir.join("checkpoints").read_dir().unwrap().any(|e| e
+        .unwrap()
+        .path()
+        .extension()
+        .is_some_and(|x| x == "tmp")));
+    assert_nothing_left(&id);
+}
+
+fn cash_model_checkpoints(dir: &Path) -> usize {
+    std::fs::read_dir(dir.join("checkpoints"))
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().extension().is_some_and(|x| x == "safetensors"))
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn corrupt_newest_checkpoint_is_reported_and_the_previous_one_used() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 1500);
+    let id = unique_id("corrupt");
+    let dir = run_dir(tmp.path(), &id);
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok, "{out}");
+    let mut ckpts: Vec<PathBuf> = std::fs::read_dir(dir.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    ckpts.sort();
+    assert!(ckpts.len() >= 2, "{ckpts:?}");
+    let newest = ckpts.last().unwrap().clone();
+    let bytes = std::fs::read(&newest).unwrap();
+    std::fs::write(&newest, &bytes[..bytes.len() - 100]).unwrap();
+    // Same run id again: the learner resumes, skipping the damaged file.
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok, "{out}");
+    let log = log_of(&dir, "learner");
+    assert!(
+        log.contains("checkpoint skipped")
+            && log.contains(&*newest.file_name().unwrap().to_string_lossy()),
+        "{log}"
+    );
+    assert!(log.contains("resumed from checkpoint"));
+}
+
+#[test]
+fn sigterm_stops_the_run_cleanly_and_two_runs_do_not_interfere() {
+    let tmp_a = tempfile::tempdir().unwrap();
+    let tmp_b = tempfile::tempdir().unwrap();
+    let (id_a, id_b) = (unique_id("a"), unique_id("b"));
+    let a = supervisor(&small_config(tmp_a.path(), 200_000), &id_a);
+    let b = supervisor(&small_config(tmp_b.path(), 2000), &id_b);
+    let (dir_a, dir_b) = (run_dir(tmp_a.path(), &id_a), run_dir(tmp_b.path(), &id_b));
+    let (ok_b, out_b) = finish(b);
+    assert!(ok_b, "{out_b}");
+    assert!(out_b.contains("finished: 2000 env steps"), "{out_b}");
+    assert_nothing_left(&id_b);
+    // Run a went on undisturbed while b started, ran and cleaned up.
+    wait_for(60, "run a learning", || reported_updates(&dir_a) >= 200);
+    assert!(pid_of(&dir_a, "learner").is_some());
+    kill(a.id(), libc::SIGTERM);
+    let started = Instant::now();
+    let (ok_a, out_a) = finish(a);
+    assert!(ok_a, "{out_a}");
+    assert!(out_a.contains("stopped"), "{out_a}");
+    assert!(started.elapsed() < Duration::from_secs(15));
+    assert!(log_of(&dir_a, "learner").contains("checkpoint written"));
+    assert_nothing_left(&id_a);
+    assert!(std::fs::metadata(dir_b.join("curves.png")).unwrap().len() > 0);
+}
+
+#[test]
+fn bad_config_gets_a_clear_error_naming_file_line_and_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("bad.toml");
+    std::fs::write(&path, "[run]\nname = \"x\"\n[learner]\nbatch_size = -3\n").unwrap();
+    let (ok, out) = finish(supervisor(&path, &unique_id("bad")));
+    assert!(!ok);
+    assert!(
+        out.contains("bad.toml:4:") && out.contains("batch_size"),
+        "{out}"
+    );
+    assert!(!out.contains("panicked"), "{out}");
+    std::fs::write(&path, "[run]\nname = \"x\"\n[actor]\ncount = 0\n").unwrap();
+    let (ok, out) = finish(supervisor(&path, &unique_id("bad2")));
+    assert!(
+        !ok && out.contains("actor.count") && !out.contains("panicked"),
+        "{out}"
+    );
+}

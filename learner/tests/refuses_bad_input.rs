@@ -1,0 +1,110 @@
+//! The real learner binary, fed by this test over the real transitions service: a sample with the
+//! wrong observation size and a record holding NaN are refused with clear errors, the good records
+//! are kept, and SIGTERM stops the learner cleanly with a checkpoint.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cash_proto::services::{self, Sizing, TransitionsOut};
+use cash_proto::{RunScope, TransitionLayout};
+
+#[test]
+fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("c.toml");
+    std::fs::write(&config, "[learner]\nbatch_size = 8\n[sac]\nhidden = [8]\n").unwrap();
+    let run_id = format!("tbad{}", std::process::id());
+    let log = tmp.path().join("learner.jsonl");
+    let mut learner = Command::new(env!("CARGO_BIN_EXE_cash-learner"))
+        .arg("--config")
+        .arg(&config)
+        .args(["--run-id", &run_id, "--run-dir"])
+        .arg(tmp.path())
+        .arg("--log")
+        .arg(&log)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let scope = RunScope::new(&run_id).unwrap();
+    let node = services::node(&scope, "test-actor").unwrap();
+    let sizing = Sizing { actors: 1 };
+    let read_log = || std::fs::read_to_string(&log).unwrap_or_default();
+
+    // A peer that believes observations have 5 values.
+    let wrong = TransitionLayout {
+        obs_dim: 5,
+        act_dim: 1,
+    };
+    let out = TransitionsOut::open(&node, sizing, wrong, 0, 4).unwrap();
+    let mut records = Vec::new();
+    wrong.push(
+        &mut records,
+        &[0.0; 5],
+        &[0.0],
+        0.0,
+        &[0.0; 5],
+        false,
+        false,
+        0,
+    );
+    // The learner subscribes after its start-up; resend until it has seen the sample.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !read_log().contains("transitions sample refused") {
+        assert!(
+            Instant::now() < deadline,
+            "no refusal logged: {}",
+            read_log()
+        );
+        out.send(&records, 1).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(read_log().contains("obs_dim"), "{}", read_log());
+
+    // The right layout, one record with a NaN reward among good ones.
+    let right = TransitionLayout {
+        obs_dim: 3,
+        act_dim: 1,
+    };
+    let out = TransitionsOut::open(&node, sizing, right, 0, 4).unwrap();
+    let mut records = Vec::new();
+    right.push(
+        &mut records,
+        &[1.0, 0.0, 0.5],
+        &[0.3],
+        -1.0,
+        &[1.0, 0.1, 0.4],
+        false,
+        false,
+        0,
+    );
+    right.push(
+        &mut records,
+        &[1.0, 0.0, 0.5],
+        &[0.3],
+        f32::NAN,
+        &[1.0, 0.1, 0.4],
+        false,
+        false,
+        0,
+    );
+    out.send(&records, 2).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !read_log().contains("transition refused") {
+        assert!(Instant::now() < deadline, "NaN not refused: {}", read_log());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(
+        read_log().contains("non-finite value NaN"),
+        "{}",
+        read_log()
+    );
+
+    // SAFETY: kill(2) has no memory effects.
+    unsafe { libc::kill(learner.id() as i32, libc::SIGTERM) };
+    let status = learner.wait().unwrap();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(learner.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "learner failed: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(read_log().contains("checkpoint written"));
+}
