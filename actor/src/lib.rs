@@ -18,7 +18,6 @@ use cash_proto::{
 };
 use cash_sim::Env;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -113,7 +112,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         }
         Ok(())
     };
-    let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, RESUME_WAIT);
+    services::sleep_until_woken(&waitset, RESUME_WAIT)?;
     params.ready.clear();
     take_params(&mut policy)?;
     let mut summary = ActorSummary {
@@ -174,12 +173,8 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             // an older checkpoint learns where the actor is and grants budget from there.
             transitions.send(&records, summary.env_steps)?;
             records.clear();
-            match waitset
-                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT)
-            {
-                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
-                Ok(_) => {}
-                Err(e) => anyhow::bail!("waiting for parameters: {e:?}"),
+            if !services::sleep_until_woken(&waitset, BUDGET_WAIT)? {
+                break;
             }
             params.ready.clear();
             continue;
@@ -257,12 +252,8 @@ fn wait_until_received(
             );
             return;
         }
-        match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, BUDGET_WAIT)
-        {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) | Err(_) => {
-                return
-            }
-            Ok(_) => {}
+        if !services::sleep_until_woken(waitset, BUDGET_WAIT).unwrap_or(false) {
+            return;
         }
         params.ready.clear();
         if let Ok(Some(Err(e))) = params.latest(|h, p| policy.load(h, p)) {

@@ -21,13 +21,7 @@ pub(crate) struct ActorPolicy {
 
 impl ActorPolicy {
     pub(crate) fn new(config: &RunConfig, spec: &EnvSpec) -> anyhow::Result<Self> {
-        let shape = SacShape {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-            hidden: config.sac.hidden.clone(),
-            log_std_min: config.sac.log_std_min,
-            log_std_max: config.sac.log_std_max,
-        };
+        let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
         let policy = Policy::new(&shape, 0, &Device::Cpu)?;
         let layout = policy.layout();
         Ok(Self {

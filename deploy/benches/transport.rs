@@ -92,7 +92,7 @@ fn records(batch: usize) -> Vec<f32> {
 
 // ---- transitions over iceoryx2 ----
 
-/// Delivered transitions/s and the share lost (iceoryx2 0.10 drops a little under flooding).
+/// Delivered transitions/s and the share of transitions lost (positive) or duplicated (negative).
 fn iox_transitions(batch: usize, total: usize) -> (f64, f64) {
     let scope = scope("tr");
     let (got, secs) = iox_transitions_in(&scope, batch, total);
@@ -113,8 +113,8 @@ fn iox_transitions_in(scope: &RunScope, batch: usize, total: usize) -> (usize, f
         total.to_string(),
     ]);
     let (mut got, mut first, mut last) = (0usize, None, Instant::now());
-    // Until everything arrived, or nothing more did for a second (samples iceoryx2 dropped).
-    while got < total && (first.is_none() || last.elapsed() < Duration::from_secs(1)) {
+    // Until nothing more arrived for 300 ms, so lost and duplicated samples both show.
+    while first.is_none() || last.elapsed() < Duration::from_millis(300) {
         let woke = waitset
             .wait_and_process_once_with_timeout(
                 |_| CallbackProgression::Stop,
@@ -390,10 +390,10 @@ fn main() {
         let runs: Vec<(f64, f64)> = (0..REPEATS)
             .map(|_| iox_transitions(batch, total))
             .collect();
-        let lost = runs.iter().map(|r| r.1).fold(0.0, f64::max);
+        let worst = runs.iter().map(|r| r.1.abs()).fold(0.0, f64::max);
         println!(
-            "# batch {batch}: iceoryx2 delivered all but {:.2} % at most",
-            100.0 * lost
+            "# batch {batch}: {total} transitions a run; iceoryx2 off by {:.3} % at most (lost or duplicated)",
+            100.0 * worst
         );
         let ours = median(runs.into_iter().map(|r| r.0).collect());
         let reference = median(

@@ -9,12 +9,22 @@ use std::process::Command;
 fn sac_learns_pendulum_through_the_supervisor() {
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("quick.toml");
-    let default = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sac-pendulum.toml")).unwrap();
+    let default = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/sac-pendulum.toml"
+    ))
+    .unwrap();
     let text = default
         .replace("total_env_steps = 20000", "total_env_steps = 5000")
         .replace("eval_every = 2000", "eval_every = 5000")
-        .replace("runs_dir = \"runs\"", &format!("runs_dir = \"{}\"", tmp.path().join("runs").display()));
-    assert!(text.contains("total_env_steps = 5000") && text.contains("eval_every = 5000"), "default config changed shape");
+        .replace(
+            "runs_dir = \"runs\"",
+            &format!("runs_dir = \"{}\"", tmp.path().join("runs").display()),
+        );
+    assert!(
+        text.contains("total_env_steps = 5000") && text.contains("eval_every = 5000"),
+        "default config changed shape"
+    );
     std::fs::write(&config, text).unwrap();
     let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor")))
         .args(["run", "--config"])
@@ -23,12 +33,19 @@ fn sac_learns_pendulum_through_the_supervisor() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let eval: f64 = stdout
         .split("last evaluation return ")
         .nth(1)
         .and_then(|s| s.split(',').next())
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("no evaluation in {stdout}"));
-    assert!(eval > -700.0, "evaluation return {eval} after 5000 steps: {stdout}");
+    assert!(
+        eval > -700.0,
+        "evaluation return {eval} after 5000 steps: {stdout}"
+    );
 }

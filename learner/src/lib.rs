@@ -21,7 +21,6 @@ use cash_proto::{
     TransitionLayout, LAYOUT_VERSION,
 };
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -106,13 +105,7 @@ pub fn run(
         )
     })?;
     let spec = cash_sim::make(config.env.id).spec().clone();
-    let shape = SacShape {
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-        hidden: config.sac.hidden.clone(),
-        log_std_min: config.sac.log_std_min,
-        log_std_max: config.sac.log_std_max,
-    };
+    let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
     let sac = Sac::new(&shape, &config.sac, config.run.seed)?;
     let layout_hash = sac.policy.layout().hash();
     let mut learner = Learner {
@@ -205,12 +198,8 @@ pub fn run(
                 learner.publish(&params)?;
             }
             params.welcome_new_readers();
-            match waitset
-                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, IDLE_WAIT)
-            {
-                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
-                Ok(_) => {}
-                Err(e) => anyhow::bail!("waiting for transitions: {e:?}"),
+            if !services::sleep_until_woken(&waitset, IDLE_WAIT)? {
+                break;
             }
             transitions.ready.clear();
         }

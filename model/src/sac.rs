@@ -22,6 +22,23 @@ pub struct SacShape {
     pub log_std_max: f64,
 }
 
+impl SacShape {
+    /// The shape a run config's `[sac]` section gives for an environment's dimensions.
+    pub fn from_config(
+        obs_dim: usize,
+        act_dim: usize,
+        config: &cash_proto::config::SacConfig,
+    ) -> Self {
+        Self {
+            obs_dim,
+            act_dim,
+            hidden: config.hidden.clone(),
+            log_std_min: config.log_std_min,
+            log_std_max: config.log_std_max,
+        }
+    }
+}
+
 fn widths(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
     let mut w = vec![input];
     w.extend_from_slice(hidden);

@@ -127,6 +127,20 @@ fn ready_event(
         .map_err(ctx(format!("opening event service {full}")))
 }
 
+/// Sleeps on `waitset` until an attached event arrives or `timeout` passes. Returns `Ok(false)`
+/// when SIGTERM or SIGINT arrived, so that the caller stops cleanly.
+pub fn sleep_until_woken(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<bool, ServiceError> {
+    use iceoryx2::waitset::WaitSetRunResult;
+    match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout) {
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => Ok(false),
+        Ok(_) => Ok(true),
+        Err(e) => Err(ServiceError::Iceoryx {
+            what: "waiting on the wait set".into(),
+            detail: format!("{e:?}"),
+        }),
+    }
+}
+
 /// Wakes the readers of a data service.
 pub struct Wake {
     notifier: Notifier<Ipc>,
@@ -161,6 +175,7 @@ impl WakeListener {
 
 /// Actor side of the transitions stream.
 pub struct TransitionsOut {
+    service: TransitionsFactory,
     publisher: Publisher<Ipc, [f32], TransitionHeader>,
     wake: Wake,
     layout: TransitionLayout,
@@ -175,13 +190,13 @@ pub struct TransitionsIn {
     layout: TransitionLayout,
 }
 
+type TransitionsFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], TransitionHeader>;
+
 fn transitions_service(
     node: &Node<Ipc>,
     sizing: Sizing,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], TransitionHeader>,
-    ServiceError,
-> {
+) -> Result<TransitionsFactory, ServiceError> {
     node.service_builder(&service_name(TRANSITIONS)?)
         .publish_subscribe::<[f32]>()
         .user_header::<TransitionHeader>()
@@ -241,6 +256,7 @@ impl TransitionsOut {
         .create()
         .map_err(ctx("creating transitions notifier"))?;
         Ok(Self {
+            service,
             publisher,
             wake: Wake { notifier },
             layout,
@@ -249,14 +265,15 @@ impl TransitionsOut {
     }
 
     /// Sends `records` (a whole number of records) and wakes the learner.
+    ///
+    /// iceoryx2 0.10 occasionally accepts a sample and delivers it to no one while a flooded
+    /// subscriber's buffer is full (measured: 2-9 % of samples at 1-20 M transitions/s). `send`
+    /// reports the receivers reached, so a sample that reached none while a learner is connected
+    /// is sent again after a short sleep, until `TRANSITION_BACKPRESSURE_TIMEOUT`.
     pub fn send(&self, records: &[f32], actor_env_steps: u64) -> Result<(), ServiceError> {
         let stride = self.layout.stride();
         debug_assert_eq!(records.len() % stride, 0);
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(records.len())
-            .map_err(ctx("loaning a transitions sample"))?;
-        *sample.user_header_mut() = TransitionHeader {
+        let header = TransitionHeader {
             layout_version: crate::LAYOUT_VERSION,
             obs_dim: self.layout.obs_dim as u32,
             act_dim: self.layout.act_dim as u32,
@@ -265,12 +282,33 @@ impl TransitionsOut {
             reserved: 0,
             actor_env_steps,
         };
-        sample
-            .write_from_slice(records)
-            .send()
-            .map_err(ctx("sending transitions"))?;
-        self.wake.notify();
-        Ok(())
+        let started = std::time::Instant::now();
+        let mut pause = Duration::from_micros(20);
+        loop {
+            let mut sample = self
+                .publisher
+                .loan_slice_uninit(records.len())
+                .map_err(ctx("loaning a transitions sample"))?;
+            *sample.user_header_mut() = header;
+            let reached = sample
+                .write_from_slice(records)
+                .send()
+                .map_err(ctx("sending transitions"))?;
+            self.wake.notify();
+            let learners = self.service.dynamic_config().number_of_subscribers();
+            if reached > 0 || learners == 0 {
+                return Ok(());
+            }
+            if started.elapsed() > TRANSITION_BACKPRESSURE_TIMEOUT {
+                tracing::error!(
+                    records = header.count,
+                    "transitions reached no learner; sample dropped"
+                );
+                return Ok(());
+            }
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(Duration::from_millis(1));
+        }
     }
 }
 
