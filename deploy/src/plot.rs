@@ -48,6 +48,43 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
     }
 }
 
+use plotters::coord::types::RangedCoordf64;
+
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Caption and the two axes (description, range) of one panel.
+struct Axes {
+    caption: String,
+    x: (&'static str, std::ops::Range<f64>),
+    y: (&'static str, std::ops::Range<f64>),
+}
+
+/// A panel with its mesh drawn; without a font, without any text.
+fn panel<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    labels: bool,
+    axes: Axes,
+) -> anyhow::Result<Chart<'a, 'b>> {
+    let mut builder = ChartBuilder::on(area);
+    builder
+        .margin(12)
+        .x_label_area_size(if labels { 36 } else { 0 })
+        .y_label_area_size(if labels { 60 } else { 0 });
+    if labels {
+        builder.caption(axes.caption, ("sans-serif", 20));
+    }
+    let mut chart = builder.build_cartesian_2d(axes.x.1, axes.y.1)?;
+    let mut mesh = chart.configure_mesh();
+    if labels {
+        mesh.x_desc(axes.x.0).y_desc(axes.y.0);
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw()?;
+    Ok(chart)
+}
+
 /// Draws `stats` into `path` (written to a temporary file and renamed, so readers never see a
 /// half-written picture).
 pub fn draw(
@@ -65,22 +102,12 @@ pub fn draw(
 
         let returns = stats.episodes.iter().chain(&stats.evals).map(|p| p.1);
         let (lo, hi) = bounds(returns);
-        let mut chart = ChartBuilder::on(&left);
-        chart
-            .margin(12)
-            .x_label_area_size(if labels { 36 } else { 0 })
-            .y_label_area_size(if labels { 60 } else { 0 });
-        if labels {
-            chart.caption(format!("{title}: return"), ("sans-serif", 20));
-        }
-        let mut chart = chart.build_cartesian_2d(0f64..total_env_steps.max(1) as f64, lo..hi)?;
-        let mut mesh = chart.configure_mesh();
-        if labels {
-            mesh.x_desc("env steps").y_desc("return");
-        } else {
-            mesh.x_labels(0).y_labels(0);
-        }
-        mesh.draw()?;
+        let axes = Axes {
+            caption: format!("{title}: return"),
+            x: ("env steps", 0.0..total_env_steps.max(1) as f64),
+            y: ("return", lo..hi),
+        };
+        let mut chart = panel(&left, labels, axes)?;
         let episode_color = RGBColor(150, 170, 210);
         chart
             .draw_series(LineSeries::new(
@@ -113,22 +140,12 @@ pub fn draw(
 
         let max_updates = stats.losses.last().map_or(1, |l| l.0).max(1) as f64;
         let (qlo, qhi) = bounds(stats.losses.iter().flat_map(|l| [l.1, l.2]));
-        let mut chart = ChartBuilder::on(&right);
-        chart
-            .margin(12)
-            .x_label_area_size(if labels { 36 } else { 0 })
-            .y_label_area_size(if labels { 60 } else { 0 });
-        if labels {
-            chart.caption("learner losses", ("sans-serif", 20));
-        }
-        let mut chart = chart.build_cartesian_2d(0f64..max_updates, qlo..qhi)?;
-        let mut mesh = chart.configure_mesh();
-        if labels {
-            mesh.x_desc("updates").y_desc("loss");
-        } else {
-            mesh.x_labels(0).y_labels(0);
-        }
-        mesh.draw()?;
+        let axes = Axes {
+            caption: "learner losses".into(),
+            x: ("updates", 0.0..max_updates),
+            y: ("loss", qlo..qhi),
+        };
+        let mut chart = panel(&right, labels, axes)?;
         chart
             .draw_series(LineSeries::new(
                 stats.losses.iter().map(|l| (l.0 as f64, l.1)),

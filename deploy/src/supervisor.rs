@@ -416,8 +416,9 @@ impl Progress {
     fn finish(&self, stats: &RunStats) {
         match &self.bar {
             Some(bar) => {
+                // `abandon` keeps the position (`finish` would jump to 100 % on a stopped run).
                 bar.set_position(stats.env_steps().min(self.total));
-                bar.finish_with_message(Self::message(stats));
+                bar.abandon_with_message(Self::message(stats));
             }
             None => eprintln!(
                 "{}/{} env steps | {}",
