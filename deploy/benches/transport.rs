@@ -1,8 +1,8 @@
 //! `deploy/cash bench transport`: the run's real iceoryx2 services against the same data sent
 //! over a Unix socket with bincode 2, between real processes, in one run.
 //!
-//! 1. Transitions/s from an actor process to a learner process, batches of 1, 16 and 256 records
-//!    (Pendulum's layout, 11 floats a record).
+//! 1. Transitions/s from an actor process to a learner process, batches of 1, 16, 64 and 256 records
+//!    (Pendulum's layout, 11 floats a record; 64 is the actor's default `publish_batch`).
 //! 2. Broadcast of 4 MB and 20 MB parameter sets to 1 and 4 subscriber processes, each copying the
 //!    set into memory of its own and acknowledging; the time until all acknowledged.
 //!
@@ -386,7 +386,12 @@ fn main() {
     }
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     println!("# transport: iceoryx2 (ours) vs Unix socket + bincode 2 (ref), separate processes, median of {REPEATS}");
-    for (batch, total) in [(1usize, 200_000usize), (16, 2_000_000), (256, 4_000_000)] {
+    for (batch, total) in [
+        (1usize, 200_000usize),
+        (16, 2_000_000),
+        (64, 4_000_000),
+        (256, 4_000_000),
+    ] {
         let runs: Vec<(f64, f64)> = (0..REPEATS)
             .map(|_| iox_transitions(batch, total))
             .collect();
