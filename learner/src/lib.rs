@@ -13,7 +13,6 @@ use std::time::{Duration, Instant};
 
 use cash_model::checkpoint;
 use cash_model::sac::SacShape;
-use cash_proto::messages::MAX_ACTORS;
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsOut, Sizing, TransitionsIn};
 use cash_proto::{
@@ -246,6 +245,15 @@ impl Learner<'_> {
 
     /// Takes one validated transitions sample into the replay, refusing non-finite records.
     fn accept(&mut self, header: &TransitionHeader, records: &[f32]) {
+        if header.actor as usize >= self.counters.actor_env_steps.len() {
+            self.refused += 1;
+            tracing::error!(
+                actor = header.actor,
+                actors = self.config.actor.count,
+                "transitions from an actor index beyond actor.count refused"
+            );
+            return;
+        }
         let layout = self.layout;
         let (o, a) = (layout.obs_dim, layout.act_dim);
         let mut action = vec![0.0f32; a];
@@ -268,8 +276,22 @@ impl Learner<'_> {
                 record[layout.terminated()] != 0.0,
             );
         }
-        let slot = &mut self.counters.actor_env_steps
-            [header.actor as usize % MAX_ACTORS.min(self.config.actor.count)];
+        let actor = header.actor as usize;
+        let slot = &mut self.counters.actor_env_steps[actor];
+        // Each record is one env step, so a jump in the actor's counter larger than the records
+        // carried means transitions that never arrived (sent to a learner that died, or steps
+        // the actor refused). Counted and logged, never silent.
+        let advanced = header.actor_env_steps.saturating_sub(*slot);
+        let missing = advanced.saturating_sub(u64::from(header.count));
+        if *slot > 0 && missing > 0 {
+            self.lost += missing;
+            tracing::warn!(
+                actor,
+                missing,
+                lost_total = self.lost,
+                "gap in the transitions stream"
+            );
+        }
         *slot = (*slot).max(header.actor_env_steps);
     }
 

@@ -1,6 +1,7 @@
 //! The real learner binary, fed by this test over the real transitions service: a sample with the
-//! wrong observation size and a record holding NaN are refused with clear errors, the good records
-//! are kept, and SIGTERM stops the learner cleanly with a checkpoint.
+//! wrong observation size, a record holding NaN and a sample from an unknown actor are refused with
+//! clear errors, a gap in an actor's step counter is reported, and SIGTERM stops the learner
+//! cleanly with a checkpoint.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -98,6 +99,40 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         "{}",
         read_log()
     );
+
+    // A jump in the actor's step counter beyond the records sent is reported as a gap.
+    let mut one = Vec::new();
+    right.push(
+        &mut one,
+        &[1.0, 0.0, 0.5],
+        &[0.3],
+        -1.0,
+        &[1.0, 0.1, 0.4],
+        false,
+        false,
+        0,
+    );
+    out.send(&one, 10).unwrap();
+    // An actor index beyond actor.count (1 here) is refused.
+    let stranger = TransitionsOut::open(&node, sizing, right, 5, 4).unwrap();
+    stranger.send(&one, 1).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !(read_log().contains("gap in the transitions stream")
+        && read_log().contains("beyond actor.count"))
+    {
+        assert!(
+            Instant::now() < deadline,
+            "gap or stranger not reported: {}",
+            read_log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let gap = read_log()
+        .lines()
+        .find(|l| l.contains("gap in the transitions stream"))
+        .unwrap()
+        .to_owned();
+    assert!(gap.contains("\"missing\":7"), "{gap}");
 
     // SAFETY: kill(2) has no memory effects.
     unsafe { libc::kill(learner.id() as i32, libc::SIGTERM) };

@@ -208,9 +208,9 @@ fn transitions_service(
         .subscriber_max_borrowed_samples(2)
         .history_size(0)
         // Transitions are not to be lost: a full buffer makes the actor wait (bounded below).
-        // iceoryx2 0.10 still drops a small share of samples when a publisher floods a full
-        // buffer (measured: 0.3-4 % at 200k single-record samples/s), so the learner also
-        // counts gaps in each actor's step counter (see the learner's `accept`).
+        // iceoryx2 0.10 still delivers a small share of samples to no one when a publisher
+        // floods a full buffer, so `TransitionsOut::send` resends those, and the learner counts
+        // gaps in each actor's step counter (see the learner's `accept`).
         .enable_safe_overflow(false)
         .open_or_create()
         .map_err(ctx(format!("opening service {TRANSITIONS}")))
