@@ -6,8 +6,10 @@
 //! CASH later uses for rollouts.
 
 mod pendulum;
+mod walker2d;
 
 pub use pendulum::Pendulum;
+pub use walker2d::Walker2d;
 
 use cash_proto::config::EnvId;
 
