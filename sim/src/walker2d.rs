@@ -125,6 +125,10 @@ impl Env for Walker2d {
         })
     }
 
+    /// Joint positions, velocities and the step count: what Gymnasium's `set_state` restores.
+    /// Not yet MuJoCo's full physics state (warm-start accelerations and the like), so a restore
+    /// in the middle of an episode is close but not guaranteed exact; that comes with the biped
+    /// issue's snapshot work.
     fn snapshot(&self) -> Vec<f64> {
         let mut s = self.data.qpos().to_vec();
         s.extend_from_slice(self.data.qvel());
