@@ -71,7 +71,10 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
     };
     let n_envs = config.actor.envs;
     let mut batch = Batch {
-        envs: (0..n_envs).map(|_| cash_sim::make(config.env.id)).collect(),
+        envs: (0..n_envs)
+            .map(|_| cash_sim::make(config.env.id))
+            .collect::<Result<_, _>>()
+            .map_err(anyhow::Error::msg)?,
         obs: Vec::new(),
         next_obs: Vec::new(),
         actions: Vec::new(),
@@ -204,12 +207,12 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         }
         if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
             next_eval += config.actor.eval_every;
-            let mean = evaluate(config, &policy, &mut eval_rng).context("evaluation")?;
+            let (mean, length) = evaluate(config, &policy, &mut eval_rng).context("evaluation")?;
             metrics.send(MetricsSample {
                 layout_version: LAYOUT_VERSION,
                 kind: MetricKind::Eval as u32,
                 source: index as u32,
-                episode_length: spec.max_episode_steps,
+                episode_length: length,
                 env_steps: summary.env_steps,
                 updates: policy.header.map_or(0, |h| h.updates),
                 episode_return: mean as f32,
@@ -332,24 +335,30 @@ fn step_batch(
     }
 }
 
-/// Mean return of `actor.eval_episodes` episodes with the deterministic policy, on environments of
-/// its own (their steps are not counted as training steps).
-fn evaluate(config: &RunConfig, policy: &ActorPolicy, rng: &mut StdRng) -> anyhow::Result<f64> {
-    let mut env = cash_sim::make(config.env.id);
+/// Mean return and mean length of `actor.eval_episodes` episodes with the deterministic policy, on
+/// an environment of its own (its steps are not counted as training steps).
+fn evaluate(
+    config: &RunConfig,
+    policy: &ActorPolicy,
+    rng: &mut StdRng,
+) -> anyhow::Result<(f64, u32)> {
+    let mut env = cash_sim::make(config.env.id).map_err(anyhow::Error::msg)?;
     let spec = env.spec().clone();
     let mut obs = vec![0.0; spec.obs_dim];
     let mut action = vec![0.0; spec.act_dim];
-    let mut total = 0.0;
+    let (mut total, mut steps) = (0.0, 0u64);
     for _ in 0..config.actor.eval_episodes {
         env.reset(rng.random(), &mut obs);
         loop {
             policy.act(&obs, 1, true, rng, &mut action)?;
             let out = env.step(&action, &mut obs)?;
             total += out.reward;
+            steps += 1;
             if out.terminated || out.truncated || obs.iter().any(|x| !x.is_finite()) {
                 break;
             }
         }
     }
-    Ok(total / config.actor.eval_episodes as f64)
+    let episodes = config.actor.eval_episodes as u64;
+    Ok((total / episodes as f64, (steps / episodes) as u32))
 }

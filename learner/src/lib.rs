@@ -103,7 +103,10 @@ pub fn run(
             checkpoint_dir.display()
         )
     })?;
-    let spec = cash_sim::make(config.env.id).spec().clone();
+    let spec = cash_sim::make(config.env.id)
+        .map_err(anyhow::Error::msg)?
+        .spec()
+        .clone();
     let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
     let sac = Sac::new(&shape, &config.sac, config.run.seed)?;
     let layout_hash = sac.policy.layout().hash();

@@ -100,13 +100,16 @@ pub enum EnvId {
     /// Gymnasium's Pendulum-v1 (pure Rust, Gymnasium's dynamics).
     #[serde(rename = "pendulum-v1")]
     PendulumV1,
+    /// Gymnasium's Walker2d-v5 (MuJoCo 3.17, bit-identical to Gymnasium).
+    #[serde(rename = "walker2d-v5")]
+    Walker2dV5,
 }
 
 /// The environment every actor simulates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnvSection {
-    /// Environment id, e.g. `"pendulum-v1"`.
+    /// Environment id: `"pendulum-v1"` or `"walker2d-v5"`.
     pub id: EnvId,
 }
 

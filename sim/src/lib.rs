@@ -91,11 +91,12 @@ pub trait Env: Send {
     fn restore(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
 }
 
-/// Creates the environment a run config names.
-pub fn make(id: EnvId) -> Box<dyn Env> {
-    match id {
+/// Creates the environment a run config names; fails only when a MuJoCo model does not load.
+pub fn make(id: EnvId) -> Result<Box<dyn Env>, String> {
+    Ok(match id {
         EnvId::PendulumV1 => Box::new(Pendulum::new()),
-    }
+        EnvId::Walker2dV5 => Box::new(Walker2d::new()?),
+    })
 }
 
 /// Checks an action's length and finiteness for environment `spec`.
@@ -114,5 +115,34 @@ pub fn check_action(spec: &EnvSpec, action: &[f32]) -> Result<(), EnvError> {
             value: action[index],
         }),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_config_id_makes_its_environment() {
+        let pendulum = make(EnvId::PendulumV1).unwrap();
+        assert_eq!(
+            (
+                pendulum.spec().id,
+                pendulum.spec().obs_dim,
+                pendulum.spec().act_dim
+            ),
+            ("pendulum-v1", 3, 1)
+        );
+        let walker = make(EnvId::Walker2dV5).unwrap();
+        assert_eq!(
+            (
+                walker.spec().id,
+                walker.spec().obs_dim,
+                walker.spec().act_dim
+            ),
+            ("walker2d-v5", 17, 6)
+        );
+        assert_eq!(walker.spec().action_low, vec![-1.0; 6]);
+        assert_eq!(walker.spec().max_episode_steps, 1000);
     }
 }
