@@ -109,15 +109,9 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
     let my_seed_steps = share(config.actor.seed_steps, config.actor.count, index);
 
     // A restarted actor resumes its count from what the learner received from it.
-    let take_params = |policy: &mut ActorPolicy| -> anyhow::Result<()> {
-        if let Some(Err(e)) = params.latest(|h, p| policy.load(h, p))? {
-            tracing::error!(error = %e, "parameters refused; keeping the policy in use");
-        }
-        Ok(())
-    };
     services::sleep_until_woken(&waitset, RESUME_WAIT)?;
     params.ready.clear();
-    take_params(&mut policy)?;
+    policy.take_latest(&params)?;
     let mut summary = ActorSummary {
         env_steps: policy
             .header
@@ -157,7 +151,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             tracing::info!("termination requested");
             break;
         }
-        take_params(&mut policy)?;
+        policy.take_latest(&params)?;
         if summary.env_steps >= my_total {
             break;
         }
@@ -259,8 +253,8 @@ fn wait_until_received(
             return;
         }
         params.ready.clear();
-        if let Ok(Some(Err(e))) = params.latest(|h, p| policy.load(h, p)) {
-            tracing::error!(error = %e, "parameters refused");
+        if let Err(e) = policy.take_latest(params) {
+            tracing::warn!(error = %e, "receiving parameters failed");
         }
     }
 }

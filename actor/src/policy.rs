@@ -4,6 +4,7 @@
 use cash_model::flat::{self, FlatLayout};
 use cash_model::sac::{Policy, SacShape};
 use cash_model::{Device, Tensor};
+use cash_proto::services::{ParamsIn, ServiceError};
 use cash_proto::{ParamsHeader, RunConfig};
 use cash_sim::EnvSpec;
 use rand::rngs::StdRng;
@@ -39,6 +40,15 @@ impl ActorPolicy {
         header.validate(self.layout.hash(), self.layout.len(), params.len())?;
         flat::import(&self.layout, self.policy.vars(), params)?;
         self.header = Some(*header);
+        Ok(())
+    }
+
+    /// Takes the newest parameter set waiting on `params`, if any; a refused one is logged and the
+    /// policy in use kept.
+    pub(crate) fn take_latest(&mut self, params: &ParamsIn) -> Result<(), ServiceError> {
+        if let Some(Err(e)) = params.latest(|h, p| self.load(h, p))? {
+            tracing::error!(error = %e, "parameters refused; keeping the policy in use");
+        }
         Ok(())
     }
 

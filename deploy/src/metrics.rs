@@ -123,6 +123,18 @@ impl RunStats {
     }
 }
 
+/// Takes one record into `stats` and, when accepted, appends it to `csv`.
+pub fn ingest(
+    stats: &mut RunStats,
+    csv: &mut CsvWriter,
+    record: &MetricsSample,
+) -> std::io::Result<()> {
+    match stats.add(record) {
+        Some(kind) => csv.write(kind, record, stats.env_steps()),
+        None => Ok(()),
+    }
+}
+
 /// metrics.csv, appended to as records arrive.
 pub struct CsvWriter {
     file: std::io::BufWriter<std::fs::File>,

@@ -69,6 +69,13 @@ struct Exit {
     status: String,
 }
 
+/// The process an exit report is about (`None` for a stale report of an earlier generation).
+fn exited<'a>(procs: &'a mut [Proc], exit: &Exit) -> Option<&'a mut Proc> {
+    procs
+        .iter_mut()
+        .find(|p| p.name == exit.name && p.generation == exit.generation)
+}
+
 fn send_signal(pid: u32, sig: libc::c_int) {
     // SAFETY: kill(2) has no memory effects; a stale pid at worst yields ESRCH.
     unsafe {
@@ -163,13 +170,11 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
             _ = sigterm.recv() => { interrupted = true; break; }
             _ = sigint.recv() => { interrupted = true; break; }
             Some(record) = metrics_rx.recv() => {
-                if let Some(kind) = stats.add(&record) {
-                    csv.write(kind, &record, stats.env_steps())?;
-                }
+                metrics::ingest(&mut stats, &mut csv, &record)?;
                 progress.update(&stats);
             }
             Some(exit) = exit_rx.recv() => {
-                let Some(p) = procs.iter_mut().find(|p| p.name == exit.name && p.generation == exit.generation) else { continue };
+                let Some(p) = exited(&mut procs, &exit) else { continue };
                 p.pid = None;
                 if exit.success && p.binary == "cash-actor" {
                     p.finished = true;
@@ -220,14 +225,12 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     while procs.iter().any(|p| p.pid.is_some()) {
         tokio::select! {
             Some(exit) = exit_rx.recv() => {
-                if let Some(p) = procs.iter_mut().find(|p| p.name == exit.name && p.generation == exit.generation) {
+                if let Some(p) = exited(&mut procs, &exit) {
                     p.pid = None;
                 }
             }
             Some(record) = metrics_rx.recv() => {
-                if let Some(kind) = stats.add(&record) {
-                    csv.write(kind, &record, stats.env_steps())?;
-                }
+                metrics::ingest(&mut stats, &mut csv, &record)?;
             }
             _ = tokio::time::sleep_until(deadline) => {
                 for p in procs.iter().filter(|p| p.pid.is_some()) {
@@ -242,10 +245,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     while let Ok(Some(exit)) =
         tokio::time::timeout(Duration::from_millis(500), exit_rx.recv()).await
     {
-        if let Some(p) = procs
-            .iter_mut()
-            .find(|p| p.name == exit.name && p.generation == exit.generation)
-        {
+        if let Some(p) = exited(&mut procs, &exit) {
             p.pid = None;
         }
         if procs.iter().all(|p| p.pid.is_none()) {
@@ -260,9 +260,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         Err(_) => tracing::warn!("metrics receiver panicked"),
     }
     while let Ok(record) = metrics_rx.try_recv() {
-        if let Some(kind) = stats.add(&record) {
-            csv.write(kind, &record, stats.env_steps())?;
-        }
+        metrics::ingest(&mut stats, &mut csv, &record)?;
     }
     csv.flush()?;
     if let Err(e) = plot::draw(

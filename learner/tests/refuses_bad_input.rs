@@ -9,6 +9,26 @@ use std::time::{Duration, Instant};
 use cash_proto::services::{self, Sizing, TransitionsOut};
 use cash_proto::{RunScope, TransitionLayout};
 
+/// Runs `between` every 50 ms until the learner's log satisfies `done`, failing after `secs`.
+fn wait_for_log(
+    read_log: &dyn Fn() -> String,
+    secs: u64,
+    what: &str,
+    done: impl Fn(&str) -> bool,
+    mut between: impl FnMut(),
+) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !done(&read_log()) {
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting for {what}: {}",
+            read_log()
+        );
+        between();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 #[test]
 fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
     let tmp = tempfile::tempdir().unwrap();
@@ -49,16 +69,15 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         0,
     );
     // The learner subscribes after its start-up; resend until it has seen the sample.
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while !read_log().contains("transitions sample refused") {
-        assert!(
-            Instant::now() < deadline,
-            "no refusal logged: {}",
-            read_log()
-        );
-        out.send(&records, 1).unwrap();
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_for_log(
+        &read_log,
+        20,
+        "a refusal",
+        |log| log.contains("transitions sample refused"),
+        || {
+            out.send(&records, 1).unwrap();
+        },
+    );
     assert!(read_log().contains("obs_dim"), "{}", read_log());
 
     // The right layout, one record with a NaN reward among good ones.
@@ -89,11 +108,13 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         0,
     );
     out.send(&records, 2).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !read_log().contains("transition refused") {
-        assert!(Instant::now() < deadline, "NaN not refused: {}", read_log());
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_log(
+        &read_log,
+        10,
+        "the NaN refusal",
+        |log| log.contains("transition refused"),
+        || {},
+    );
     assert!(
         read_log().contains("non-finite value NaN"),
         "{}",
@@ -116,17 +137,13 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
     // An actor index beyond actor.count (1 here) is refused.
     let stranger = TransitionsOut::open(&node, sizing, right, 5, 4).unwrap();
     stranger.send(&one, 1).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !(read_log().contains("gap in the transitions stream")
-        && read_log().contains("beyond actor.count"))
-    {
-        assert!(
-            Instant::now() < deadline,
-            "gap or stranger not reported: {}",
-            read_log()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_log(
+        &read_log,
+        10,
+        "the gap and the stranger",
+        |log| log.contains("gap in the transitions stream") && log.contains("beyond actor.count"),
+        || {},
+    );
     let gap = read_log()
         .lines()
         .find(|l| l.contains("gap in the transitions stream"))
