@@ -86,27 +86,22 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         act_dim: 1,
     };
     let out = TransitionsOut::open(&node, sizing, right, 0, 4).unwrap();
+    // One Pendulum-shaped record with the given reward.
+    let push_record = |out: &mut Vec<f32>, reward: f32| {
+        right.push(
+            out,
+            &[1.0, 0.0, 0.5],
+            &[0.3],
+            reward,
+            &[1.0, 0.1, 0.4],
+            false,
+            false,
+            0,
+        );
+    };
     let mut records = Vec::new();
-    right.push(
-        &mut records,
-        &[1.0, 0.0, 0.5],
-        &[0.3],
-        -1.0,
-        &[1.0, 0.1, 0.4],
-        false,
-        false,
-        0,
-    );
-    right.push(
-        &mut records,
-        &[1.0, 0.0, 0.5],
-        &[0.3],
-        f32::NAN,
-        &[1.0, 0.1, 0.4],
-        false,
-        false,
-        0,
-    );
+    push_record(&mut records, -1.0);
+    push_record(&mut records, f32::NAN);
     out.send(&records, 2).unwrap();
     wait_for_log(
         &read_log,
@@ -123,16 +118,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
 
     // A jump in the actor's step counter beyond the records sent is reported as a gap.
     let mut one = Vec::new();
-    right.push(
-        &mut one,
-        &[1.0, 0.0, 0.5],
-        &[0.3],
-        -1.0,
-        &[1.0, 0.1, 0.4],
-        false,
-        false,
-        0,
-    );
+    push_record(&mut one, -1.0);
     out.send(&one, 10).unwrap();
     // An actor index beyond actor.count (1 here) is refused.
     let stranger = TransitionsOut::open(&node, sizing, right, 5, 4).unwrap();
