@@ -72,7 +72,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
     let n_envs = config.actor.envs;
     let mut batch = Batch {
         envs: (0..n_envs)
-            .map(|_| cash_sim::make(config.env.id))
+            .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
             .collect::<Result<_, _>>()
             .map_err(anyhow::Error::msg)?,
         obs: Vec::new(),
@@ -276,27 +276,25 @@ fn step_batch(
     for e in 0..batch.envs.len() {
         let action = &batch.actions[e * a..(e + 1) * a];
         let next = &mut batch.next_obs[e * o..(e + 1) * o];
+        let obs = &mut batch.obs[e * o..(e + 1) * o];
         let outcome = match batch.envs[e].step(action, next) {
             Ok(out) => out,
+            Err(err @ cash_sim::EnvError::Diverged { .. }) => {
+                // The physics blew up (MuJoCo reset its data): the transition is meaningless,
+                // so it is not recorded and the episode starts over.
+                summary.bad_steps += 1;
+                tracing::warn!(error = %err, env = e, "episode ended and not recorded");
+                batch.envs[e].reset(rng.random(), obs);
+                batch.returns[e] = 0.0;
+                batch.lengths[e] = 0;
+                continue;
+            }
             Err(err) => {
                 summary.bad_steps += 1;
                 tracing::error!(error = %err, env = e, "step refused");
                 continue;
             }
         };
-        let diverged = !outcome.reward.is_finite() || next.iter().any(|x| !x.is_finite());
-        let obs = &mut batch.obs[e * o..(e + 1) * o];
-        if diverged {
-            summary.bad_steps += 1;
-            tracing::warn!(
-                env = e,
-                "non-finite observation or reward; episode ended and not recorded"
-            );
-            batch.envs[e].reset(rng.random(), obs);
-            batch.returns[e] = 0.0;
-            batch.lengths[e] = 0;
-            continue;
-        }
         layout.push(
             records,
             obs,
@@ -336,7 +334,8 @@ fn evaluate(
     policy: &ActorPolicy,
     rng: &mut StdRng,
 ) -> anyhow::Result<(f64, u32)> {
-    let mut env = cash_sim::make(config.env.id).map_err(anyhow::Error::msg)?;
+    let mut env =
+        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
     let spec = env.spec().clone();
     let mut obs = vec![0.0; spec.obs_dim];
     let mut action = vec![0.0; spec.act_dim];
@@ -345,10 +344,17 @@ fn evaluate(
         env.reset(rng.random(), &mut obs);
         loop {
             policy.act(&obs, 1, true, rng, &mut action)?;
-            let out = env.step(&action, &mut obs)?;
+            let out = match env.step(&action, &mut obs) {
+                Ok(out) => out,
+                Err(err @ cash_sim::EnvError::Diverged { .. }) => {
+                    tracing::warn!(error = %err, "evaluation episode cut short");
+                    break;
+                }
+                Err(err) => return Err(err.into()),
+            };
             total += out.reward;
             steps += 1;
-            if out.terminated || out.truncated || obs.iter().any(|x| !x.is_finite()) {
+            if out.terminated || out.truncated {
                 break;
             }
         }

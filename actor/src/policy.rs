@@ -92,7 +92,10 @@ mod tests {
     #[test]
     fn non_finite_or_mismatched_parameters_are_refused_and_the_old_policy_kept() {
         let config = RunConfig::default();
-        let spec = cash_sim::make(config.env.id).unwrap().spec().clone();
+        let spec = cash_sim::make(config.env.id, config.env.action_repeat)
+            .unwrap()
+            .spec()
+            .clone();
         let mut p = ActorPolicy::new(&config, &spec).unwrap();
         let mut params = Vec::new();
         flat::export(p.policy.vars(), &mut params).unwrap();

@@ -103,7 +103,7 @@ pub fn run(
             checkpoint_dir.display()
         )
     })?;
-    let spec = cash_sim::make(config.env.id)
+    let spec = cash_sim::make(config.env.id, config.env.action_repeat)
         .map_err(anyhow::Error::msg)?
         .spec()
         .clone();

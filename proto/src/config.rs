@@ -103,20 +103,79 @@ pub enum EnvId {
     /// Gymnasium's Walker2d-v5 (MuJoCo 3.17, bit-identical to Gymnasium).
     #[serde(rename = "walker2d-v5")]
     Walker2dV5,
+    /// Gymnasium's Humanoid-v5, the 3D biped (MuJoCo 3.17, bit-identical to Gymnasium).
+    #[serde(rename = "humanoid-v5")]
+    HumanoidV5,
+    /// dm_control's walker, stand task (reward for an upright torso above 1.2 m).
+    #[serde(rename = "dmc-walker-stand")]
+    DmcWalkerStand,
+    /// dm_control's walker, walk task (standing while moving forward at 1 m/s or more).
+    #[serde(rename = "dmc-walker-walk")]
+    DmcWalkerWalk,
+    /// dm_control's walker, run task (standing while moving forward at 8 m/s or more).
+    #[serde(rename = "dmc-walker-run")]
+    DmcWalkerRun,
+}
+
+impl EnvId {
+    /// Every environment, in the order the docs list them.
+    pub const ALL: [EnvId; 6] = [
+        EnvId::PendulumV1,
+        EnvId::Walker2dV5,
+        EnvId::HumanoidV5,
+        EnvId::DmcWalkerStand,
+        EnvId::DmcWalkerWalk,
+        EnvId::DmcWalkerRun,
+    ];
+
+    /// The id as run configs write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvId::PendulumV1 => "pendulum-v1",
+            EnvId::Walker2dV5 => "walker2d-v5",
+            EnvId::HumanoidV5 => "humanoid-v5",
+            EnvId::DmcWalkerStand => "dmc-walker-stand",
+            EnvId::DmcWalkerWalk => "dmc-walker-walk",
+            EnvId::DmcWalkerRun => "dmc-walker-run",
+        }
+    }
+}
+
+impl std::str::FromStr for EnvId {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        EnvId::ALL
+            .into_iter()
+            .find(|id| id.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = EnvId::ALL.iter().map(|id| id.name()).collect();
+                format!(
+                    "unknown environment `{s}`; expected one of {}",
+                    names.join(", ")
+                )
+            })
+    }
 }
 
 /// The environment every actor simulates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnvSection {
-    /// Environment id: `"pendulum-v1"` or `"walker2d-v5"`.
+    /// Environment id: `"pendulum-v1"`, `"walker2d-v5"`, `"humanoid-v5"`, `"dmc-walker-stand"`,
+    /// `"dmc-walker-walk"` or `"dmc-walker-run"`.
     pub id: EnvId,
+    /// Each agent step repeats its action this many environment steps and sums their rewards
+    /// (TD-MPC uses 2 on dm_control's walker: 500 agent steps per 1000-step episode).
+    /// `run.total_env_steps` counts agent steps.
+    pub action_repeat: u32,
 }
 
 impl Default for EnvSection {
     fn default() -> Self {
         Self {
             id: EnvId::PendulumV1,
+            action_repeat: 1,
         }
     }
 }
@@ -394,6 +453,11 @@ impl RunConfig {
             self.run.total_env_steps > 0,
             "run.total_env_steps",
             "must be ≥ 1",
+        )?;
+        check(
+            (1..=100).contains(&self.env.action_repeat),
+            "env.action_repeat",
+            "must be 1 to 100",
         )?;
         let a = &self.actor;
         check(

@@ -5,13 +5,26 @@
 //! conformance tests use to replay a reference trajectory from the same initial state and which
 //! CASH later uses for rollouts.
 
+mod action_repeat;
+mod dmc_walker;
+mod humanoid;
 mod pendulum;
+mod physics;
+pub mod replay;
+pub mod tolerance;
 mod walker2d;
 
+pub use action_repeat::ActionRepeat;
+pub use dmc_walker::{DmcWalker, WalkerTask};
+pub use humanoid::Humanoid;
 pub use pendulum::Pendulum;
 pub use walker2d::Walker2d;
 
 use cash_proto::config::EnvId;
+
+/// The MuJoCo release the environments are built and checked against (mujoco-rs refuses any other
+/// library at model load).
+pub const MUJOCO_VERSION: &str = "3.17.0";
 
 /// Shapes and bounds of an environment.
 #[derive(Debug, Clone, PartialEq)]
@@ -74,6 +87,55 @@ pub enum EnvError {
         /// Given length.
         got: usize,
     },
+    /// A snapshot's step count is not a whole number within the episode.
+    #[error("{env}: snapshot step count {step} is not a whole number within the episode")]
+    SnapshotStep {
+        /// Environment id.
+        env: &'static str,
+        /// The bad count.
+        step: f64,
+    },
+    /// A joint state of the wrong shape was given to start from.
+    #[error("{env}: joint state has {} qpos and {} qvel values, expected {} and {}", got.0, got.1, expected.0, expected.1)]
+    JointState {
+        /// Environment id.
+        env: &'static str,
+        /// Expected (qpos, qvel) lengths.
+        expected: (usize, usize),
+        /// Given lengths.
+        got: (usize, usize),
+    },
+    /// A state given from outside holds NaN or an infinity; nothing was changed.
+    #[error("{env}: {what}[{index}] is {value}, not a finite number; refused")]
+    NonFinite {
+        /// Environment id.
+        env: &'static str,
+        /// What was given ("snapshot", "joint state").
+        what: &'static str,
+        /// Index of the bad value.
+        index: usize,
+        /// The bad value.
+        value: f64,
+    },
+    /// The simulation diverged (MuJoCo found NaN or huge values in the state); the episode is
+    /// over and the environment must be reset before it is stepped again.
+    #[error("{env}: simulation diverged at episode step {step} (bad {what}); the episode ended")]
+    Diverged {
+        /// Environment id.
+        env: &'static str,
+        /// Episode step at which it was noticed.
+        step: u32,
+        /// Which quantity went bad.
+        what: &'static str,
+    },
+    /// MuJoCo refused a call.
+    #[error("{env}: MuJoCo: {detail}")]
+    Physics {
+        /// Environment id.
+        env: &'static str,
+        /// MuJoCo's message.
+        detail: String,
+    },
 }
 
 /// An environment, stepped by one thread.
@@ -82,21 +144,74 @@ pub trait Env: Send {
     fn spec(&self) -> &EnvSpec;
     /// Starts a new episode from `seed` and writes the first observation into `obs`.
     fn reset(&mut self, seed: u64, obs: &mut [f32]);
+    /// Starts a new episode from joint positions `qpos` and velocities `qvel`, the way the
+    /// reference resets to its randomised initial state (used to replay its trajectories).
+    fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
     /// Applies `action` (clipped to the bounds) and writes the next observation into `obs`.
-    /// A refused action leaves the environment as it was.
+    /// A refused action leaves the environment as it was; after [`EnvError::Diverged`] the
+    /// environment must be reset.
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError>;
+    /// The current observation at the precision the reference returns it (float64 for the
+    /// MuJoCo tasks, float32 widened for Pendulum).
+    fn observation_f64(&self) -> Vec<f64>;
+    /// Joint positions followed by joint velocities (MuJoCo's qpos ++ qvel; θ, θ̇ for Pendulum).
+    fn joint_state(&self) -> Vec<f64>;
     /// The full state, enough to continue the episode exactly.
     fn snapshot(&self) -> Vec<f64>;
     /// Continues from a state taken by [`Env::snapshot`] and writes its observation into `obs`.
+    /// A snapshot of the wrong length or with non-finite values is refused, changing nothing.
     fn restore(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
 }
 
-/// Creates the environment a run config names; fails only when a MuJoCo model does not load.
-pub fn make(id: EnvId) -> Result<Box<dyn Env>, String> {
-    Ok(match id {
+/// Creates the environment a run config names, its actions repeated `action_repeat` times
+/// (1: as the reference). Fails only when a MuJoCo model does not load.
+pub fn make(id: EnvId, action_repeat: u32) -> Result<Box<dyn Env>, String> {
+    let env: Box<dyn Env> = match id {
         EnvId::PendulumV1 => Box::new(Pendulum::new()),
         EnvId::Walker2dV5 => Box::new(Walker2d::new()?),
+        EnvId::HumanoidV5 => Box::new(Humanoid::new()?),
+        EnvId::DmcWalkerStand => Box::new(DmcWalker::new(WalkerTask::Stand)?),
+        EnvId::DmcWalkerWalk => Box::new(DmcWalker::new(WalkerTask::Walk)?),
+        EnvId::DmcWalkerRun => Box::new(DmcWalker::new(WalkerTask::Run)?),
+    };
+    Ok(if action_repeat > 1 {
+        Box::new(ActionRepeat::new(env, action_repeat))
+    } else {
+        env
     })
+}
+
+/// Fails with [`EnvError::NonFinite`] naming the first NaN or infinity in `values`.
+pub(crate) fn check_finite<'a>(
+    spec: &EnvSpec,
+    what: &'static str,
+    values: impl IntoIterator<Item = &'a f64>,
+) -> Result<(), EnvError> {
+    match values.into_iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        Some((index, &value)) => Err(EnvError::NonFinite {
+            env: spec.id,
+            what,
+            index,
+            value,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// A snapshot's step count, refused unless a whole number within the episode.
+pub(crate) fn snapshot_step(spec: &EnvSpec, step: f64) -> Result<u32, EnvError> {
+    if (0.0..=f64::from(spec.max_episode_steps)).contains(&step) && step.fract() == 0.0 {
+        Ok(step as u32)
+    } else {
+        Err(EnvError::SnapshotStep { env: spec.id, step })
+    }
+}
+
+/// Writes a float64 observation into an agent's float32 buffer.
+pub(crate) fn write_f32(obs: &mut [f32], values: &[f64]) {
+    for (o, v) in obs.iter_mut().zip(values) {
+        *o = *v as f32;
+    }
 }
 
 /// Checks an action's length and finiteness for environment `spec`.
@@ -124,25 +239,31 @@ mod tests {
 
     #[test]
     fn every_config_id_makes_its_environment() {
-        let pendulum = make(EnvId::PendulumV1).unwrap();
+        let shapes: Vec<_> = EnvId::ALL
+            .iter()
+            .map(|&id| {
+                let env = make(id, 1).unwrap();
+                let spec = env.spec();
+                assert_eq!(spec.id, id.name());
+                (spec.obs_dim, spec.act_dim, spec.max_episode_steps)
+            })
+            .collect();
         assert_eq!(
-            (
-                pendulum.spec().id,
-                pendulum.spec().obs_dim,
-                pendulum.spec().act_dim
-            ),
-            ("pendulum-v1", 3, 1)
+            shapes,
+            [
+                (3, 1, 200),
+                (17, 6, 1000),
+                (348, 17, 1000),
+                (24, 6, 1000),
+                (24, 6, 1000),
+                (24, 6, 1000)
+            ]
         );
-        let walker = make(EnvId::Walker2dV5).unwrap();
-        assert_eq!(
-            (
-                walker.spec().id,
-                walker.spec().obs_dim,
-                walker.spec().act_dim
-            ),
-            ("walker2d-v5", 17, 6)
-        );
+        let walker = make(EnvId::Walker2dV5, 1).unwrap();
         assert_eq!(walker.spec().action_low, vec![-1.0; 6]);
-        assert_eq!(walker.spec().max_episode_steps, 1000);
+        let humanoid = make(EnvId::HumanoidV5, 1).unwrap();
+        assert_eq!(humanoid.spec().action_high, vec![0.4; 17]);
+        let repeated = make(EnvId::DmcWalkerWalk, 2).unwrap();
+        assert_eq!(repeated.spec().max_episode_steps, 500);
     }
 }

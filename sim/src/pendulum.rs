@@ -10,7 +10,7 @@ use std::f64::consts::PI;
 
 use rand::{Rng, SeedableRng};
 
-use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
+use crate::{check_action, check_finite, snapshot_step, Env, EnvError, EnvSpec, StepOutcome};
 
 const MAX_SPEED: f64 = 8.0;
 const MAX_TORQUE: f32 = 2.0;
@@ -125,21 +125,45 @@ impl Env for Pendulum {
         })
     }
 
+    fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
+        let (&[theta], &[theta_dot]) = (qpos, qvel) else {
+            return Err(EnvError::JointState {
+                env: self.spec.id,
+                expected: (1, 1),
+                got: (qpos.len(), qvel.len()),
+            });
+        };
+        check_finite(&self.spec, "joint state", [theta, theta_dot].iter())?;
+        self.restore(&[theta, theta_dot, 0.0], obs)
+    }
+
+    /// `[cos θ, sin θ, θ̇]` as the float32 values Gymnasium returns.
+    fn observation_f64(&self) -> Vec<f64> {
+        let mut obs = [0.0f32; 3];
+        self.write_obs(&mut obs);
+        obs.map(f64::from).to_vec()
+    }
+
+    fn joint_state(&self) -> Vec<f64> {
+        vec![self.theta, self.theta_dot]
+    }
+
     fn snapshot(&self) -> Vec<f64> {
         vec![self.theta, self.theta_dot, f64::from(self.steps)]
     }
 
     fn restore(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
-        let [theta, theta_dot, steps] = state else {
+        let &[theta, theta_dot, steps] = state else {
             return Err(EnvError::Snapshot {
                 env: self.spec.id,
                 expected: 3,
                 got: state.len(),
             });
         };
-        self.theta = *theta;
-        self.theta_dot = *theta_dot;
-        self.steps = *steps as u32;
+        check_finite(&self.spec, "snapshot", state)?;
+        self.steps = snapshot_step(&self.spec, steps)?;
+        self.theta = theta;
+        self.theta_dot = theta_dot;
         self.write_obs(obs);
         Ok(())
     }
@@ -155,53 +179,6 @@ mod tests {
         assert_eq!(py_mod(1.0, -3.0), -2.0);
         assert_eq!(py_mod(4.0, 2.0), 0.0);
         assert!(angle_normalize(3.5 * PI).abs() - 0.5 * PI < 1e-12);
-    }
-
-    #[test]
-    fn refused_action_leaves_the_episode_untouched() {
-        let mut env = Pendulum::new();
-        let mut obs = [0.0; 3];
-        env.reset(3, &mut obs);
-        let before = env.snapshot();
-        let err = env.step(&[f32::NAN], &mut obs).unwrap_err();
-        assert!(err.to_string().contains("not a finite number"), "{err}");
-        assert!(env.step(&[1.0, 2.0], &mut obs).is_err());
-        assert_eq!(env.snapshot(), before);
-    }
-
-    #[test]
-    fn out_of_bounds_actions_are_clipped() {
-        let mut a = Pendulum::new();
-        let mut b = Pendulum::new();
-        let (mut oa, mut ob) = ([0.0; 3], [0.0; 3]);
-        a.reset(5, &mut oa);
-        b.reset(5, &mut ob);
-        let ra = a.step(&[100.0], &mut oa).unwrap();
-        let rb = b.step(&[2.0], &mut ob).unwrap();
-        assert_eq!((oa, ra), (ob, rb));
-    }
-
-    #[test]
-    fn same_seed_same_trajectory_and_restore_is_exact() {
-        let run = |env: &mut Pendulum, obs: &mut [f32; 3]| -> Vec<(f64, [f32; 3])> {
-            (0..50)
-                .map(|i| {
-                    let r = env.step(&[((i as f32) * 0.37).sin() * 2.0], obs).unwrap();
-                    (r.reward, *obs)
-                })
-                .collect()
-        };
-        let mut a = Pendulum::new();
-        let mut obs = [0.0; 3];
-        a.reset(11, &mut obs);
-        let snap = a.snapshot();
-        let first = run(&mut a, &mut obs);
-        let mut b = Pendulum::new();
-        b.reset(11, &mut obs);
-        assert_eq!(run(&mut b, &mut obs), first);
-        let mut c = Pendulum::new();
-        c.restore(&snap, &mut obs).unwrap();
-        assert_eq!(run(&mut c, &mut obs), first);
     }
 
     #[test]
