@@ -192,7 +192,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             index,
             &mut records,
             &mut summary,
-            &metrics,
+            &mut |sample| metrics.send(sample),
             &mut rng,
         );
         summary.env_steps += n_envs as u64;
@@ -260,7 +260,8 @@ fn wait_until_received(
 }
 
 /// Steps every environment once with `batch.actions`, records the transitions and finished
-/// episodes, and resets environments whose episode ended (or whose state became non-finite).
+/// episodes, and resets environments whose episode ended or whose simulation diverged (that
+/// step is not recorded).
 #[allow(clippy::too_many_arguments)]
 fn step_batch(
     batch: &mut Batch,
@@ -269,7 +270,7 @@ fn step_batch(
     index: usize,
     records: &mut Vec<f32>,
     summary: &mut ActorSummary,
-    metrics: &MetricsOut,
+    on_episode: &mut dyn FnMut(MetricsSample),
     rng: &mut StdRng,
 ) {
     let (o, a) = (spec.obs_dim, spec.act_dim);
@@ -310,7 +311,7 @@ fn step_batch(
         obs.copy_from_slice(next);
         if outcome.terminated || outcome.truncated {
             summary.episodes += 1;
-            metrics.send(MetricsSample {
+            on_episode(MetricsSample {
                 layout_version: LAYOUT_VERSION,
                 kind: MetricKind::Episode as u32,
                 source: index as u32,
@@ -361,4 +362,64 @@ fn evaluate(
     }
     let episodes = config.actor.eval_episodes as u64;
     Ok((total / episodes as f64, (steps / episodes) as u32))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash_proto::config::EnvId;
+
+    #[test]
+    fn a_diverged_environment_is_reset_and_its_step_not_recorded() {
+        let spec = cash_sim::make(EnvId::Walker2dV5, 1).unwrap().spec().clone();
+        let (o, a) = (spec.obs_dim, spec.act_dim);
+        let mut batch = Batch {
+            envs: (0..2)
+                .map(|_| cash_sim::make(EnvId::Walker2dV5, 1).unwrap())
+                .collect(),
+            obs: vec![0.0; 2 * o],
+            next_obs: vec![0.0; 2 * o],
+            actions: vec![0.1; 2 * a],
+            returns: vec![0.0; 2],
+            lengths: vec![0; 2],
+        };
+        for (e, env) in batch.envs.iter_mut().enumerate() {
+            env.reset(e as u64, &mut batch.obs[e * o..(e + 1) * o]);
+        }
+        // Env 1's velocities beyond MuJoCo's limit: its next step diverges.
+        let mut blown = batch.envs[1].snapshot();
+        let joints = batch.envs[1].joint_state().len();
+        blown[2..2 + joints].fill(1e12);
+        batch.envs[1]
+            .restore(&blown, &mut batch.obs[o..2 * o])
+            .unwrap();
+        let layout = TransitionLayout {
+            obs_dim: o,
+            act_dim: a,
+        };
+        let (mut records, mut summary) = (Vec::new(), ActorSummary::default());
+        let mut episodes = Vec::new();
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut step = |batch: &mut Batch, records: &mut Vec<f32>, summary: &mut ActorSummary| {
+            step_batch(
+                batch,
+                &spec,
+                layout,
+                0,
+                records,
+                summary,
+                &mut |m| episodes.push(m),
+                &mut rng,
+            )
+        };
+        step(&mut batch, &mut records, &mut summary);
+        assert_eq!(summary.bad_steps, 1);
+        assert_eq!(records.len(), layout.stride(), "only env 0's transition");
+        assert!(batch.obs.iter().all(|x| x.is_finite()));
+        step(&mut batch, &mut records, &mut summary);
+        assert_eq!((summary.bad_steps, records.len()), (1, 3 * layout.stride()));
+        assert_eq!(batch.lengths, vec![2, 1]);
+        drop(step);
+        assert!(episodes.is_empty());
+    }
 }

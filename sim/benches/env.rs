@@ -5,6 +5,10 @@
 //! - the references in Python: Gymnasium (`gym.make`, its wrappers included) for Walker2d-v5 and
 //!   Humanoid-v5, dm_control for the walker's walk task.
 //!
+//! Then the cost of a snapshot + restore pair of a mid-episode state, ours (MuJoCo's integration
+//! state through `mj_getState`/`mj_setState`, validated) against copying the whole `mjData` twice
+//! with `mj_copyData` into preallocated data, the exact alternative.
+//!
 //! The ways alternate over `ROUNDS` rounds of `SECONDS` each and the best round of each counts,
 //! which is what this shared, noisy machine can give.
 
@@ -109,6 +113,36 @@ fn reference(id: EnvId, seconds: f64) -> f64 {
     String::from_utf8_lossy(&out.stdout).trim().parse().unwrap()
 }
 
+/// Microseconds per snapshot + restore of Walker2d-v5 after 20 steps: (ours, mj_copyData).
+fn snapshot_restore() -> (f64, f64) {
+    const N: u32 = 20_000;
+    let mut env = cash_sim::make(EnvId::Walker2dV5, 1).unwrap();
+    let mut obs = vec![0.0f32; 17];
+    env.reset(0, &mut obs);
+    for t in 0..20 {
+        env.step(&[(t as f32 * 0.1).sin(); 6], &mut obs).unwrap();
+    }
+    let start = Instant::now();
+    for _ in 0..N {
+        let snapshot = std::hint::black_box(env.snapshot());
+        env.restore(&snapshot, &mut obs).unwrap();
+    }
+    let ours = start.elapsed().as_secs_f64() * 1e6 / f64::from(N);
+
+    let model = MjModel::from_xml_string(include_str!("../assets/walker2d_v5.xml")).unwrap();
+    let mut data = MjData::new(Box::new(model.clone()));
+    let mut saved = MjData::new(Box::new(model));
+    for _ in 0..80 {
+        data.step();
+    }
+    let start = Instant::now();
+    for _ in 0..N {
+        data.copy_to(&mut saved).unwrap();
+        std::hint::black_box(&mut saved).copy_to(&mut data).unwrap();
+    }
+    (ours, start.elapsed().as_secs_f64() * 1e6 / f64::from(N))
+}
+
 fn best(rounds: &[f64]) -> f64 {
     rounds.iter().copied().fold(0.0, f64::max)
 }
@@ -152,6 +186,9 @@ fn main() {
             ));
         }
     }
+    let pairs: Vec<(f64, f64)> = (0..ROUNDS).map(|_| snapshot_restore()).collect();
+    let ours_us = pairs.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+    let copy_us = pairs.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
     std::thread::sleep(Duration::from_millis(10));
     for (name, ours, reference) in figures {
         println!(
@@ -159,4 +196,8 @@ fn main() {
             ours / reference
         );
     }
+    println!(
+        "BENCH snapshot_restore_walker2d_v5_vs_mj_copydata ours={ours_us:.3} ref={copy_us:.3} ratio={:.2} unit=us",
+        copy_us / ours_us
+    );
 }
