@@ -419,7 +419,6 @@ mod tests {
         step(&mut batch, &mut records, &mut summary);
         assert_eq!((summary.bad_steps, records.len()), (1, 3 * layout.stride()));
         assert_eq!(batch.lengths, vec![2, 1]);
-        drop(step);
         assert!(episodes.is_empty());
     }
 }
