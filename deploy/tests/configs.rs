@@ -1,0 +1,24 @@
+//! Every shipped run config loads, passes validation and names an environment that builds.
+
+#[test]
+fn every_shipped_config_loads_and_its_environment_builds() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        let config = cash_proto::config::RunConfig::load(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let env = cash_sim::make(config.env.id, config.env.action_repeat)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(env.spec().obs_dim > 0);
+        names.push(config.run.name);
+    }
+    names.sort();
+    assert_eq!(
+        names,
+        ["sac-dmc-walker-walk", "sac-pendulum", "sac-walker2d"]
+    );
+}
