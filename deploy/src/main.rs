@@ -28,6 +28,11 @@ enum Command {
         #[arg(long)]
         runs_dir: Option<PathBuf>,
     },
+    /// Redraw a run's curves.png from its metrics.csv (and config.toml, for the title and scale).
+    Plot {
+        /// The run directory (runs/<run-id>).
+        run_dir: PathBuf,
+    },
     /// Remove the iceoryx2 resources a run left behind (after a supervisor was killed).
     Cleanup {
         /// The run id.
@@ -44,6 +49,7 @@ fn main() -> std::process::ExitCode {
             run_id,
             runs_dir,
         } => run(config, run_id, runs_dir),
+        Command::Plot { run_dir } => plot(&run_dir),
         Command::Cleanup { run_id } => cash_proto::RunScope::new(&run_id)
             .map_err(anyhow::Error::msg)
             .and_then(|s| Ok(s.remove_resources()?))
@@ -56,6 +62,15 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+fn plot(run_dir: &std::path::Path) -> anyhow::Result<()> {
+    let config = cash_proto::RunConfig::load(&run_dir.join("config.toml"))?;
+    let stats = cash_deploy::metrics::RunStats::from_csv(&run_dir.join("metrics.csv"))?;
+    let path = run_dir.join("curves.png");
+    cash_deploy::plot::draw(&path, &config.run.name, &stats, config.run.total_env_steps)?;
+    println!("wrote {}", path.display());
+    Ok(())
 }
 
 fn run(config: PathBuf, run_id: Option<String>, runs_dir: Option<PathBuf>) -> anyhow::Result<()> {

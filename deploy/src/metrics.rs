@@ -123,6 +123,40 @@ impl RunStats {
     }
 }
 
+impl RunStats {
+    /// Rebuilds the stats of a finished (or running) run from its `metrics.csv`, for redrawing its
+    /// curves. Rows that do not parse are reported with their line number.
+    pub fn from_csv(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let mut stats = RunStats::default();
+        for (n, line) in text.lines().enumerate().skip(1) {
+            let f: Vec<&str> = line.split(',').collect();
+            let bad = || anyhow::anyhow!("{}:{}: not a metrics row: {line}", path.display(), n + 1);
+            let num = |i: usize| -> anyhow::Result<f64> {
+                f.get(i).and_then(|v| v.parse().ok()).ok_or_else(bad)
+            };
+            match f.get(1).copied() {
+                Some("episode") => stats.episodes.push((num(3)? as u64, num(5)?)),
+                Some("eval") => stats.evals.push((num(3)? as u64, num(5)?)),
+                Some("train") => {
+                    stats.updates = num(4)? as u64;
+                    stats.losses.push((stats.updates, num(7)?, num(8)?));
+                }
+                _ => return Err(bad()),
+            }
+        }
+        stats.actor_steps = vec![stats
+            .episodes
+            .iter()
+            .chain(&stats.evals)
+            .map(|e| e.0)
+            .max()
+            .unwrap_or(0)];
+        Ok(stats)
+    }
+}
+
 /// Takes one record into `stats` and, when accepted, appends it to `csv`.
 pub fn ingest(
     stats: &mut RunStats,

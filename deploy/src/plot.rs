@@ -60,6 +60,19 @@ struct Axes {
     y: (&'static str, std::ops::Range<f64>),
 }
 
+/// An axis label short enough not to run into its neighbours: 25000 → "25k", 0.5 → "0.5".
+fn compact(v: f64) -> String {
+    if v.abs() >= 1e6 {
+        format!("{}M", v / 1e6)
+    } else if v.abs() >= 1e4 {
+        format!("{}k", v / 1e3)
+    } else if v.fract() == 0.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.1}")
+    }
+}
+
 /// A panel with its mesh drawn; without a font, without any text.
 fn panel<'a, 'b>(
     area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
@@ -77,7 +90,11 @@ fn panel<'a, 'b>(
     let mut chart = builder.build_cartesian_2d(axes.x.1, axes.y.1)?;
     let mut mesh = chart.configure_mesh();
     if labels {
-        mesh.x_desc(axes.x.0).y_desc(axes.y.0);
+        mesh.x_desc(axes.x.0)
+            .y_desc(axes.y.0)
+            .x_labels(6)
+            .x_label_formatter(&|x| compact(*x))
+            .y_label_formatter(&|y| compact(*y));
     } else {
         mesh.x_labels(0).y_labels(0);
     }

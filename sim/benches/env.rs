@@ -21,8 +21,8 @@ use mujoco_rs::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-const ROUNDS: usize = 3;
-const SECONDS: f64 = 2.0;
+const ROUNDS: usize = 5;
+const SECONDS: f64 = 1.5;
 /// Envs in our actor's batch (the actor steps them one after another on its thread).
 const BATCH: usize = 8;
 

@@ -1,0 +1,146 @@
+//! TD-MPC2's building blocks over named [`Var`]s: a linear layer, a differentiable LayerNorm
+//! (candle's fused `LayerNorm` has no backward pass: gradients would silently stop there), Mish,
+//! SimNorm, and the `NormedLinear` = Linear → (dropout) → LayerNorm → activation stack.
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::Result;
+
+/// What follows a [`NormedLinear`]'s LayerNorm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    /// `x · tanh(softplus(x))` (TD-MPC2's hidden activation).
+    Mish,
+    /// `max(0, x)` for x ≥ 0, `eˣ − 1` below (TD-MPC's hidden activation).
+    Elu,
+    /// Softmax over groups of this many values (TD-MPC2's latent normalisation).
+    SimNorm(usize),
+    /// No activation (TD-MPC's latent: LayerNorm only... kept for completeness).
+    Identity,
+}
+
+impl Activation {
+    /// Applies the activation to `x` (last dimension = features).
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Activation::Mish => (x * softplus(x)?.tanh()?)?,
+            Activation::Elu => x.elu(1.0)?,
+            Activation::SimNorm(group) => simnorm(x, group)?,
+            Activation::Identity => x.clone(),
+        })
+    }
+}
+
+/// `ln(1 + eˣ)`, written to stay finite for large |x|: `max(x, 0) + ln(1 + e^{−|x|})`.
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
+}
+
+/// Softmax within consecutive groups of `group` features.
+pub fn simnorm(x: &Tensor, group: usize) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let features = *dims.last().expect("a tensor with a feature dimension");
+    let mut grouped = dims[..dims.len() - 1].to_vec();
+    grouped.extend([features / group, group]);
+    let g = x.reshape(grouped)?;
+    Ok(candle_nn::ops::softmax_last_dim(&g)?.reshape(dims)?)
+}
+
+/// `x·Wᵀ + b`.
+#[derive(Debug)]
+pub struct Linear {
+    /// `[out, in]`.
+    pub weight: Var,
+    /// `[out]`.
+    pub bias: Var,
+}
+
+impl Linear {
+    /// TD-MPC2's initialisation: weights from a normal of std 0.02 truncated at ±2 std (here by
+    /// redrawing), biases zero; `zero` makes the weights zero too (its reward and Q heads).
+    pub fn new(fan_in: usize, fan_out: usize, zero: bool, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        let normal = Normal::new(0.0f32, 0.02).expect("a valid standard deviation");
+        let weights: Vec<f32> = (0..fan_in * fan_out)
+            .map(|_| {
+                if zero {
+                    return 0.0;
+                }
+                loop {
+                    let w = normal.sample(rng);
+                    if w.abs() <= 0.04 {
+                        break w;
+                    }
+                }
+            })
+            .collect();
+        Ok(Self {
+            weight: Var::from_tensor(&Tensor::from_vec(weights, (fan_out, fan_in), device)?)?,
+            bias: Var::zeros(fan_out, DType::F32, device)?,
+        })
+    }
+
+    /// Forward pass over any leading dimensions.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.broadcast_matmul(&self.weight.as_tensor().t()?)?
+            .broadcast_add(self.bias.as_tensor())?)
+    }
+}
+
+/// LayerNorm over the last dimension with a learned scale and shift, from differentiable ops.
+#[derive(Debug)]
+pub struct LayerNorm {
+    /// Scale, initialised to 1.
+    pub gamma: Var,
+    /// Shift, initialised to 0.
+    pub beta: Var,
+}
+
+/// PyTorch's default LayerNorm epsilon.
+const LN_EPS: f64 = 1e-5;
+
+impl LayerNorm {
+    /// Scale 1, shift 0, over `features` values.
+    pub fn new(features: usize, device: &Device) -> Result<Self> {
+        Ok(Self {
+            gamma: Var::ones(features, DType::F32, device)?,
+            beta: Var::zeros(features, DType::F32, device)?,
+        })
+    }
+
+    /// `(x − mean) / sqrt(var + ε) · γ + β` over the last dimension.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(self.gamma.as_tensor())?
+            .broadcast_add(self.beta.as_tensor())?)
+    }
+}
+
+/// Linear → dropout (training only) → LayerNorm → activation.
+#[derive(Debug)]
+pub struct NormedLinear {
+    /// The linear map.
+    pub linear: Linear,
+    /// The normalisation.
+    pub norm: LayerNorm,
+    /// The activation after it.
+    pub activation: Activation,
+    /// Dropout probability during training (0: none).
+    pub dropout: f32,
+}
+
+impl NormedLinear {
+    /// Forward pass; `train` applies the dropout.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = self.linear.forward(x)?;
+        if train && self.dropout > 0.0 {
+            h = candle_nn::ops::dropout(&h, self.dropout)?;
+        }
+        self.activation.apply(&self.norm.forward(&h)?)
+    }
+}
