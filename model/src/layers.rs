@@ -17,8 +17,6 @@ pub enum Activation {
     Elu,
     /// Softmax over groups of this many values (TD-MPC2's latent normalisation).
     SimNorm(usize),
-    /// No activation (TD-MPC's latent: LayerNorm only... kept for completeness).
-    Identity,
 }
 
 impl Activation {
@@ -28,7 +26,6 @@ impl Activation {
             Activation::Mish => (x * softplus(x)?.tanh()?)?,
             Activation::Elu => x.elu(1.0)?,
             Activation::SimNorm(group) => simnorm(x, group)?,
-            Activation::Identity => x.clone(),
         })
     }
 }
@@ -38,14 +35,15 @@ pub fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
 }
 
-/// Softmax within consecutive groups of `group` features.
+/// Softmax within consecutive groups of `group` features. (candle_nn's fused `softmax_last_dim`
+/// has no backward pass, like its LayerNorm; the composed `softmax` has one.)
 pub fn simnorm(x: &Tensor, group: usize) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let features = *dims.last().expect("a tensor with a feature dimension");
     let mut grouped = dims[..dims.len() - 1].to_vec();
     grouped.extend([features / group, group]);
     let g = x.reshape(grouped)?;
-    Ok(candle_nn::ops::softmax_last_dim(&g)?.reshape(dims)?)
+    Ok(candle_nn::ops::softmax(&g, D::Minus1)?.reshape(dims)?)
 }
 
 /// `x·Wᵀ + b`.
@@ -60,7 +58,13 @@ pub struct Linear {
 impl Linear {
     /// TD-MPC2's initialisation: weights from a normal of std 0.02 truncated at ±2 std (here by
     /// redrawing), biases zero; `zero` makes the weights zero too (its reward and Q heads).
-    pub fn new(fan_in: usize, fan_out: usize, zero: bool, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+    pub fn new(
+        fan_in: usize,
+        fan_out: usize,
+        zero: bool,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Result<Self> {
         let normal = Normal::new(0.0f32, 0.02).expect("a valid standard deviation");
         let weights: Vec<f32> = (0..fan_in * fan_out)
             .map(|_| {
@@ -121,26 +125,120 @@ impl LayerNorm {
     }
 }
 
-/// Linear → dropout (training only) → LayerNorm → activation.
+/// Linear → dropout (training only) → LayerNorm (optional) → activation (optional): TD-MPC2's
+/// `NormedLinear` with both, a plain output layer with neither, TD-MPC's hidden layer with the
+/// activation only.
 #[derive(Debug)]
-pub struct NormedLinear {
+pub struct Block {
     /// The linear map.
     pub linear: Linear,
     /// The normalisation.
-    pub norm: LayerNorm,
+    pub norm: Option<LayerNorm>,
     /// The activation after it.
-    pub activation: Activation,
+    pub activation: Option<Activation>,
     /// Dropout probability during training (0: none).
     pub dropout: f32,
 }
 
-impl NormedLinear {
+impl Block {
     /// Forward pass; `train` applies the dropout.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = self.linear.forward(x)?;
         if train && self.dropout > 0.0 {
             h = candle_nn::ops::dropout(&h, self.dropout)?;
         }
-        self.activation.apply(&self.norm.forward(&h)?)
+        if let Some(norm) = &self.norm {
+            h = norm.forward(&h)?;
+        }
+        match self.activation {
+            Some(a) => a.apply(&h),
+            None => Ok(h),
+        }
+    }
+}
+
+/// How a [`Net`]'s hidden layers and its output layer are built.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetStyle {
+    /// LayerNorm on hidden layers (TD-MPC2) or not (TD-MPC).
+    pub hidden_norm: bool,
+    /// Activation of the hidden layers.
+    pub hidden: Activation,
+    /// `Some(a)`: the output layer is LayerNorm → `a` (SimNorm for TD-MPC2's latents); `None`:
+    /// a plain linear output.
+    pub output: Option<Activation>,
+    /// Zero-initialised output weights (TD-MPC2's reward and Q heads start at 0).
+    pub zero_output: bool,
+    /// Dropout on the first layer.
+    pub dropout: f32,
+}
+
+/// A stack of [`Block`]s with named parameters.
+#[derive(Debug)]
+pub struct Net {
+    blocks: Vec<Block>,
+    name: String,
+}
+
+impl Net {
+    /// Widths `sizes[0] → … → sizes[n]` in `style`, initialised from `rng`.
+    pub fn new(
+        name: &str,
+        sizes: &[usize],
+        style: NetStyle,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Result<Self> {
+        let last = sizes.len() - 2;
+        let blocks = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| {
+                let output = i == last;
+                let norm = if output {
+                    style.output.is_some()
+                } else {
+                    style.hidden_norm
+                };
+                Ok(Block {
+                    linear: Linear::new(w[0], w[1], output && style.zero_output, rng, device)?,
+                    norm: norm.then(|| LayerNorm::new(w[1], device)).transpose()?,
+                    activation: if output {
+                        style.output
+                    } else {
+                        Some(style.hidden)
+                    },
+                    dropout: if i == 0 { style.dropout } else { 0.0 },
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            blocks,
+            name: name.to_owned(),
+        })
+    }
+
+    /// Forward pass over any leading dimensions; `train` applies dropout.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        for block in &self.blocks {
+            h = block.forward(&h, train)?;
+        }
+        Ok(h)
+    }
+
+    /// The parameters with their names (`<net>.<layer>.weight|bias|ln_gamma|ln_beta`), in layout
+    /// order.
+    pub fn named_vars(&self) -> Vec<(String, &Var)> {
+        let mut out = Vec::new();
+        for (i, b) in self.blocks.iter().enumerate() {
+            out.push((format!("{}.{i}.weight", self.name), &b.linear.weight));
+            out.push((format!("{}.{i}.bias", self.name), &b.linear.bias));
+            if let Some(n) = &b.norm {
+                out.push((format!("{}.{i}.ln_gamma", self.name), &n.gamma));
+                out.push((format!("{}.{i}.ln_beta", self.name), &n.beta));
+            }
+        }
+        out
     }
 }

@@ -5,8 +5,11 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod flat;
+pub mod layers;
 pub mod mlp;
 pub mod sac;
+pub mod tdmpc;
+pub mod twohot;
 
 pub use candle_core::{DType, Device, Tensor, Var};
 

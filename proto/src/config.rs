@@ -46,6 +46,9 @@ pub enum ConfigError {
     },
 }
 
+mod tdmpc;
+pub use tdmpc::{TdmpcConfig, TdmpcFormulation};
+
 /// A whole run: which environment, how many actors, which algorithm with which settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -60,6 +63,8 @@ pub struct RunConfig {
     pub learner: LearnerConfig,
     /// Soft Actor-Critic hyperparameters (learner algorithm `sac`).
     pub sac: SacConfig,
+    /// TD-MPC's world model and training (learner algorithm `tdmpc`).
+    pub tdmpc: TdmpcConfig,
     /// The planner service (served from the TD-MPC issue on; not started yet).
     pub planner: PlannerConfig,
     /// The policy cache service (served from the CASH issue on; not started yet).
@@ -531,6 +536,7 @@ impl RunConfig {
             "sac.log_std_min",
             "must be finite and below sac.log_std_max",
         )?;
+        self.tdmpc.validate()?;
         let p = &self.planner;
         check(
             p.samples >= 1 && p.iterations >= 1 && p.horizon >= 1,

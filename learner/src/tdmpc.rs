@@ -1,0 +1,394 @@
+//! TD-MPC's learner (Hansen et al. 2022; TD-MPC2, 2024), read top to bottom: on a batch of
+//! sub-trajectories of length H it unrolls the latent dynamics from the first encoded state and
+//! trains, with weights ρ^t over the horizon,
+//! - consistency: d(z_t, a_t) towards sg(h(s_{t+1}));
+//! - reward: R(z_t, a_t) towards r_t (two-hot cross-entropy or squared error);
+//! - value: every Q(z_t, a_t) towards r_t + γ·(1 − terminated)·min of two random target Qs at
+//!   (h(s_{t+1}), π(h(s_{t+1})));
+//!
+//! then the policy on the detached latents, maximising Q (scaled by its running 5–95 % range, as
+//! TD-MPC2 does so that one entropy weight fits every task's reward scale) plus an entropy bonus.
+//! Every hyperparameter is a field of `[tdmpc]`.
+
+use cash_model::adam::{clip_grad_norm, Adam};
+use cash_model::tdmpc::WorldModel;
+use cash_model::{Device, Tensor, Var};
+use cash_proto::config::TdmpcConfig;
+use rand::rngs::StdRng;
+use rand::seq::index::sample;
+use rand_distr::{Distribution, StandardNormal};
+
+/// A batch of sub-trajectories, time-major: `obs` `[H+1, B, obs]`, `actions` `[H, B, act]`,
+/// `rewards` and `terminated` (1.0 where s_{t+1} is terminal) `[H, B, 1]`.
+#[derive(Debug)]
+pub struct SubTrajectories {
+    /// Observations s_0 … s_H.
+    pub obs: Tensor,
+    /// Actions a_0 … a_{H−1}, in [-1, 1].
+    pub actions: Tensor,
+    /// Rewards r_0 … r_{H−1}.
+    pub rewards: Tensor,
+    /// 1.0 where the step ended the episode in a terminal state.
+    pub terminated: Tensor,
+}
+
+/// Means of the losses of one update.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TdmpcStats {
+    /// Latent consistency loss.
+    pub consistency: f32,
+    /// Reward loss.
+    pub reward: f32,
+    /// Value loss (all Qs).
+    pub value: f32,
+    /// Policy loss.
+    pub policy: f32,
+    /// Global gradient norm of the model before clipping.
+    pub grad_norm: f32,
+}
+
+/// TD-MPC2's running scale of Q: an exponential average of the batch's 5–95 % percentile range.
+#[derive(Debug, Clone, Copy)]
+struct RunningScale {
+    value: f64,
+    tau: f64,
+}
+
+impl RunningScale {
+    fn update(&mut self, q: &[f32]) -> f64 {
+        let mut sorted: Vec<f32> = q.to_vec();
+        sorted.sort_by(f32::total_cmp);
+        let at = |p: f64| f64::from(sorted[((sorted.len() - 1) as f64 * p).round() as usize]);
+        let range = (at(0.95) - at(0.05)).max(1.0);
+        self.value = if self.value == 0.0 {
+            range
+        } else {
+            self.value + self.tau * (range - self.value)
+        };
+        self.value
+    }
+}
+
+/// The learning state of TD-MPC.
+pub struct Tdmpc {
+    /// The world model (published to the planner and actors).
+    pub model: WorldModel,
+    encoder_opt: Adam,
+    model_opt: Adam,
+    policy_opt: Adam,
+    model_vars: Vec<Var>,
+    scale: RunningScale,
+    config: TdmpcConfig,
+}
+
+fn normal(rng: &mut StdRng, dims: &[usize]) -> cash_model::Result<Tensor> {
+    let n = dims.iter().product();
+    let eps: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
+    Ok(Tensor::from_vec(eps, dims, &Device::Cpu)?)
+}
+
+fn scalar(t: &Tensor) -> cash_model::Result<f32> {
+    Ok(t.to_scalar::<f32>()?)
+}
+
+impl Tdmpc {
+    /// Optimisers for `model`: the encoder at `lr · enc_lr_scale`, dynamics, reward and Qs at `lr`,
+    /// the policy at `lr`.
+    pub fn new(model: WorldModel, config: &TdmpcConfig) -> cash_model::Result<Self> {
+        let encoder = model.encoder_vars();
+        let policy = model.policy_vars();
+        let is_in = |set: &[Var], v: &Var| set.iter().any(|s| s.id() == v.id());
+        let rest: Vec<Var> = model
+            .named_vars()
+            .into_iter()
+            .map(|(_, v)| v.clone())
+            .filter(|v| !is_in(&encoder, v) && !is_in(&policy, v))
+            .collect();
+        let mut model_vars = encoder.clone();
+        model_vars.extend(rest.iter().cloned());
+        Ok(Self {
+            encoder_opt: Adam::new(encoder, config.lr * config.enc_lr_scale)?,
+            model_opt: Adam::new(rest, config.lr)?,
+            policy_opt: Adam::new(policy, config.lr)?,
+            model,
+            model_vars,
+            scale: RunningScale {
+                value: 0.0,
+                tau: 0.01,
+            },
+            config: config.clone(),
+        })
+    }
+
+    /// Mean of two randomly chosen Qs (`min`: their minimum) at (z, a), decoded to scalars.
+    fn two_q(
+        &self,
+        z: &Tensor,
+        a: &Tensor,
+        target: bool,
+        min: bool,
+        rng: &mut StdRng,
+    ) -> cash_model::Result<Tensor> {
+        let pair = sample(rng, self.model.shape.config.num_q, 2);
+        let logits = self.model.q_logits(z, a, target, false)?;
+        let h = self.model.two_hot();
+        let (q1, q2) = (
+            h.decode(&logits[pair.index(0)])?,
+            h.decode(&logits[pair.index(1)])?,
+        );
+        Ok(if min {
+            q1.minimum(&q2)?
+        } else {
+            ((q1 + q2)? * 0.5)?
+        })
+    }
+
+    /// One update of the world model and then of the policy on `batch`.
+    pub fn update(
+        &mut self,
+        batch: &SubTrajectories,
+        rng: &mut StdRng,
+    ) -> cash_model::Result<TdmpcStats> {
+        let c = self.config.clone();
+        let horizon = batch.actions.dims()[0];
+        let (b, act_dim) = (batch.actions.dims()[1], self.model.shape.act_dim);
+        let h = self.model.two_hot();
+
+        // 1. Targets, without gradients: the encoded next states and the TD targets.
+        let next_z = self
+            .model
+            .encode(&batch.obs.narrow(0, 1, horizon)?)?
+            .detach();
+        let next_pi = self
+            .model
+            .pi(&next_z, &normal(rng, &[horizon, b, act_dim])?)?;
+        let next_q = self.two_q(&next_z, &next_pi.action.detach(), true, true, rng)?;
+        let not_done = (1.0 - &batch.terminated)?;
+        let td_target = (&batch.rewards + (not_done * next_q)?.affine(c.discount, 0.0)?)?.detach();
+
+        // 2. Unroll the latent dynamics from h(s_0) and accumulate the ρ-weighted losses.
+        let mut z = self.model.encode(&batch.obs.get(0)?)?;
+        let mut latents = vec![z.clone()];
+        let (mut consistency, mut reward_loss, mut value_loss) = (
+            Tensor::zeros((), cash_model::DType::F32, &Device::Cpu)?,
+            None,
+            None,
+        );
+        for t in 0..horizon {
+            let weight = c.rho.powi(t as i32);
+            let a = batch.actions.get(t)?;
+            let r = batch.rewards.get(t)?;
+            let target = td_target.get(t)?;
+            let rl = h.loss(&self.model.reward_logits(&z, &a)?, &r)?.mean_all()?;
+            let qs = self.model.q_logits(&z, &a, false, true)?;
+            let mut vl = Tensor::zeros((), cash_model::DType::F32, &Device::Cpu)?;
+            for q in &qs {
+                vl = (vl + h.loss(q, &target)?.mean_all()?)?;
+            }
+            z = self.model.next(&z, &a)?;
+            let cl = (&z - next_z.get(t)?)?.sqr()?.mean_all()?;
+            consistency = (consistency + (cl * weight)?)?;
+            reward_loss = Some(match reward_loss {
+                None => (rl * weight)?,
+                Some(acc) => (acc + (rl * weight)?)?,
+            });
+            value_loss = Some(match value_loss {
+                None => (vl * weight)?,
+                Some(acc) => (acc + (vl * weight)?)?,
+            });
+            latents.push(z.clone());
+        }
+        let inv_h = 1.0 / horizon as f64;
+        let consistency = (consistency * inv_h)?;
+        let reward_loss = (reward_loss.expect("horizon ≥ 1") * inv_h)?;
+        let value_loss =
+            (value_loss.expect("horizon ≥ 1") * (inv_h / self.model.shape.config.num_q as f64))?;
+        let total = ((&consistency * c.consistency_coef)?
+            + (&reward_loss * c.reward_coef)?
+            + (&value_loss * c.value_coef)?)?;
+        let mut grads = total.backward()?;
+        let grad_norm = clip_grad_norm(&mut grads, &self.model_vars, c.grad_clip_norm)?;
+        self.encoder_opt.step(&grads)?;
+        self.model_opt.step(&grads)?;
+
+        // 3. Policy on the detached latents: maximise scaled Q + entropy, ρ-weighted over time.
+        let policy_loss = self.policy_loss(&latents, rng)?;
+        let mut grads = policy_loss.backward()?;
+        clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
+        self.policy_opt.step(&grads)?;
+
+        // 4. Targets: Q̄ ← (1 − τ)·Q̄ + τ·Q.
+        self.model.update_targets(c.tau)?;
+
+        Ok(TdmpcStats {
+            consistency: scalar(&consistency)?,
+            reward: scalar(&reward_loss)?,
+            value: scalar(&value_loss)?,
+            policy: scalar(&policy_loss)?,
+            grad_norm: grad_norm as f32,
+        })
+    }
+
+    /// `mean_t ρ^t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over detached
+    /// latents (only the policy's optimiser steps on it).
+    pub fn policy_loss(
+        &mut self,
+        latents: &[Tensor],
+        rng: &mut StdRng,
+    ) -> cash_model::Result<Tensor> {
+        let (entropy_coef, rho) = (self.config.entropy_coef, self.config.rho);
+        let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
+        let dims = zs.dims().to_vec();
+        let pi = self.model.pi(
+            &zs,
+            &normal(rng, &[dims[0], dims[1], self.model.shape.act_dim])?,
+        )?;
+        let q = self.two_q(&zs, &pi.action, false, false, rng)?;
+        let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
+        let scale = self.scale.update(&first);
+        let per_step = ((pi.log_prob * entropy_coef)? - (q / scale)?)?.mean((1, 2))?;
+        let rho: Vec<f32> = (0..dims[0]).map(|t| rho.powi(t as i32) as f32).collect();
+        let rho = Tensor::from_vec(rho, dims[0], &Device::Cpu)?;
+        Ok((per_step * rho)?.mean_all()?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash_model::tdmpc::TdmpcShape;
+    use cash_proto::config::TdmpcFormulation;
+    use rand::{Rng, SeedableRng};
+
+    fn shape(formulation: TdmpcFormulation) -> TdmpcShape {
+        TdmpcShape {
+            obs_dim: 5,
+            act_dim: 2,
+            config: TdmpcConfig {
+                formulation,
+                latent_dim: 16,
+                enc_dim: 32,
+                mlp_dim: 32,
+                bins: 21,
+                ..TdmpcConfig::cpu()
+            },
+        }
+    }
+
+    /// A batch from a fixed linear system: s' = 0.9 s + B a, r = −|s|² (learnable, not trivial).
+    fn batch(rng: &mut StdRng, horizon: usize, b: usize) -> SubTrajectories {
+        let (o, a) = (5, 2);
+        let mut obs = vec![0.0f32; (horizon + 1) * b * o];
+        let mut actions = vec![0.0f32; horizon * b * a];
+        let mut rewards = vec![0.0f32; horizon * b];
+        for i in 0..b {
+            let mut s: Vec<f32> = (0..o).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for t in 0..=horizon {
+                obs[(t * b + i) * o..(t * b + i + 1) * o].copy_from_slice(&s);
+                if t == horizon {
+                    break;
+                }
+                let act: Vec<f32> = (0..a).map(|_| rng.random_range(-1.0..1.0)).collect();
+                actions[(t * b + i) * a..(t * b + i + 1) * a].copy_from_slice(&act);
+                rewards[t * b + i] = -s.iter().map(|x| x * x).sum::<f32>();
+                s = s
+                    .iter()
+                    .enumerate()
+                    .map(|(k, x)| 0.9 * x + 0.3 * act[k % a])
+                    .collect();
+            }
+        }
+        let d = &Device::Cpu;
+        SubTrajectories {
+            obs: Tensor::from_vec(obs, (horizon + 1, b, o), d).unwrap(),
+            actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
+            rewards: Tensor::from_vec(rewards, (horizon, b, 1), d).unwrap(),
+            terminated: Tensor::zeros((horizon, b, 1), cash_model::DType::F32, d).unwrap(),
+        }
+    }
+
+    #[test]
+    fn every_parameter_receives_a_gradient() {
+        for formulation in [TdmpcFormulation::TdMpc2, TdmpcFormulation::TdMpc] {
+            let mut rng = StdRng::seed_from_u64(1);
+            let model = WorldModel::new(&shape(formulation), 3, &Device::Cpu).unwrap();
+            let mut learner = Tdmpc::new(model, &TdmpcConfig::cpu()).unwrap();
+            // TD-MPC2's zero-initialised heads pass no gradient back until their first step.
+            let data = batch(&mut rng, 3, 16);
+            learner.update(&data, &mut rng).unwrap();
+            // The model's losses reach the encoder, dynamics, reward and Qs; the policy loss the policy.
+            let z = learner.model.encode(&data.obs.get(0).unwrap()).unwrap();
+            let a = data.actions.get(0).unwrap();
+            let h = learner.model.two_hot();
+            let mut loss = (learner
+                .model
+                .next(&z, &a)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                + h.loss(
+                    &learner.model.reward_logits(&z, &a).unwrap(),
+                    &data.rewards.get(0).unwrap(),
+                )
+                .unwrap()
+                .mean_all()
+                .unwrap())
+            .unwrap();
+            for q in learner.model.q_logits(&z, &a, false, false).unwrap() {
+                loss = (loss + q.sqr().unwrap().mean_all().unwrap()).unwrap();
+            }
+            let model_grads = loss.backward().unwrap();
+            let policy_grads = learner
+                .policy_loss(&[z.detach()], &mut rng)
+                .unwrap()
+                .backward()
+                .unwrap();
+            let policy_ids: Vec<_> = learner.model.policy_vars().iter().map(|v| v.id()).collect();
+            for (name, var) in learner.model.named_vars() {
+                let grads = if policy_ids.contains(&var.id()) {
+                    &policy_grads
+                } else {
+                    &model_grads
+                };
+                let g = grads
+                    .get(var.as_tensor())
+                    .unwrap_or_else(|| panic!("{formulation:?}: {name} has no gradient"));
+                let norm = g
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(norm > 0.0, "{formulation:?}: {name} has a zero gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn updates_fit_a_fixed_batch() {
+        for formulation in [TdmpcFormulation::TdMpc2, TdmpcFormulation::TdMpc] {
+            let mut rng = StdRng::seed_from_u64(2);
+            let model = WorldModel::new(&shape(formulation), 4, &Device::Cpu).unwrap();
+            let config = TdmpcConfig {
+                lr: 3e-3,
+                ..TdmpcConfig::cpu()
+            };
+            let mut learner = Tdmpc::new(model, &config).unwrap();
+            let data = batch(&mut rng, 3, 64);
+            let first = learner.update(&data, &mut rng).unwrap();
+            let mut last = first;
+            for _ in 0..150 {
+                last = learner.update(&data, &mut rng).unwrap();
+            }
+            assert!(
+                last.reward < 0.5 * first.reward && last.consistency.is_finite(),
+                "{formulation:?}: reward loss {} → {}",
+                first.reward,
+                last.reward
+            );
+        }
+    }
+}

@@ -1,0 +1,248 @@
+//! TD-MPC's task-oriented latent world model: encoder h(s) → z, latent dynamics d(z, a) → z',
+//! reward R(z, a), an ensemble of Q(z, a) with moving-average target copies, and a tanh-Gaussian
+//! policy π(z). Two formulations (`tdmpc.formulation`):
+//! - **TD-MPC2** (default): LayerNorm + Mish hidden layers, SimNorm latents, reward and Q as
+//!   two-hot symlog regressions over `bins`, dropout on the Qs' first layer, zero-initialised heads;
+//! - **TD-MPC**: ELU hidden layers without normalisation, unnormalised latents, scalar reward and Q
+//!   heads trained by squared error (`bins = 1`).
+
+use candle_core::{Device, Tensor, Var, D};
+use rand::SeedableRng;
+
+use cash_proto::config::{TdmpcConfig, TdmpcFormulation};
+
+use crate::flat::FlatLayout;
+use crate::layers::{Activation, Net, NetStyle};
+use crate::twohot::TwoHot;
+use crate::Result;
+
+/// Shapes of the world model: an environment's dimensions and the run's `[tdmpc]` section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TdmpcShape {
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub act_dim: usize,
+    /// Widths, formulation, bins, log-std bounds (the training fields are not read here).
+    pub config: TdmpcConfig,
+}
+
+/// What π(z) gives.
+#[derive(Debug)]
+pub struct PolicyOutput {
+    /// tanh of the Gaussian's mean (the deterministic action).
+    pub mean: Tensor,
+    /// tanh of a sample.
+    pub action: Tensor,
+    /// log π(action | z), with the tanh correction, `[..., 1]`.
+    pub log_prob: Tensor,
+}
+
+/// The world model.
+#[derive(Debug)]
+pub struct WorldModel {
+    /// Its shapes.
+    pub shape: TdmpcShape,
+    encoder: Net,
+    dynamics: Net,
+    reward: Net,
+    policy: Net,
+    qs: Vec<Net>,
+    target_qs: Vec<Net>,
+}
+
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+impl WorldModel {
+    /// A freshly initialised model; the target Qs start equal to the Qs.
+    pub fn new(shape: &TdmpcShape, seed: u64, device: &Device) -> Result<Self> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let (obs_dim, act_dim, s) = (shape.obs_dim, shape.act_dim, &shape.config);
+        let v2 = s.formulation == TdmpcFormulation::TdMpc2;
+        let hidden = NetStyle {
+            hidden_norm: v2,
+            hidden: if v2 {
+                Activation::Mish
+            } else {
+                Activation::Elu
+            },
+            output: None,
+            zero_output: false,
+            dropout: 0.0,
+        };
+        let latent = NetStyle {
+            output: v2.then_some(Activation::SimNorm(s.simnorm_dim)),
+            ..hidden
+        };
+        let head = NetStyle {
+            zero_output: v2,
+            ..hidden
+        };
+        let q_style = NetStyle {
+            dropout: if v2 { s.dropout as f32 } else { 0.0 },
+            ..head
+        };
+        let za = s.latent_dim + act_dim;
+        let mut enc_sizes = vec![obs_dim];
+        enc_sizes.extend(std::iter::repeat_n(s.enc_dim, s.enc_layers.max(2) - 1));
+        enc_sizes.push(s.latent_dim);
+        let two = |input: usize, output: usize| [input, s.mlp_dim, s.mlp_dim, output];
+        let out = if v2 { s.bins } else { 1 };
+        let mut net =
+            |name: &str, sizes: &[usize], style| Net::new(name, sizes, style, &mut rng, device);
+        let encoder = net("encoder", &enc_sizes, latent)?;
+        let dynamics = net("dynamics", &two(za, s.latent_dim), latent)?;
+        let reward = net("reward", &two(za, out), head)?;
+        let policy = net("policy", &two(s.latent_dim, 2 * act_dim), hidden)?;
+        let qs = (0..s.num_q)
+            .map(|i| net(&format!("q{i}"), &two(za, out), q_style))
+            .collect::<Result<Vec<_>>>()?;
+        let target_qs = (0..s.num_q)
+            .map(|i| net(&format!("target_q{i}"), &two(za, out), q_style))
+            .collect::<Result<Vec<_>>>()?;
+        let model = Self {
+            shape: shape.clone(),
+            encoder,
+            dynamics,
+            reward,
+            policy,
+            qs,
+            target_qs,
+        };
+        model.update_targets(1.0)?;
+        Ok(model)
+    }
+
+    /// The reward/Q regression.
+    pub fn two_hot(&self) -> TwoHot {
+        let c = &self.shape.config;
+        TwoHot {
+            bins: if c.formulation == TdmpcFormulation::TdMpc2 {
+                c.bins
+            } else {
+                1
+            },
+            vmin: c.vmin,
+            vmax: c.vmax,
+        }
+    }
+
+    /// z = h(s).
+    pub fn encode(&self, obs: &Tensor) -> Result<Tensor> {
+        self.encoder.forward(obs, false)
+    }
+
+    /// z' = d(z, a).
+    pub fn next(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.dynamics
+            .forward(&Tensor::cat(&[z, a], D::Minus1)?, false)
+    }
+
+    /// Reward logits R(z, a) (`[..., bins]`; decode with [`WorldModel::two_hot`]).
+    pub fn reward_logits(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.reward
+            .forward(&Tensor::cat(&[z, a], D::Minus1)?, false)
+    }
+
+    /// Logits of every Q (or every target Q) at (z, a); `train` applies the dropout.
+    pub fn q_logits(
+        &self,
+        z: &Tensor,
+        a: &Tensor,
+        target: bool,
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        let za = Tensor::cat(&[z, a], D::Minus1)?;
+        let nets = if target { &self.target_qs } else { &self.qs };
+        nets.iter().map(|q| q.forward(&za, train)).collect()
+    }
+
+    /// π(z): the squashed mean, a squashed sample (noise from `noise`, standard normal of the
+    /// action's shape) and its log-probability.
+    pub fn pi(&self, z: &Tensor, noise: &Tensor) -> Result<PolicyOutput> {
+        let a = self.shape.act_dim;
+        let out = self.policy.forward(z, false)?;
+        let mean = out.narrow(D::Minus1, 0, a)?;
+        let raw = out.narrow(D::Minus1, a, a)?;
+        let (lo, hi) = (self.shape.config.log_std_min, self.shape.config.log_std_max);
+        // TD-MPC2's bounded log-std: lo + (hi − lo)·(tanh(raw) + 1)/2.
+        let log_std = ((raw.tanh()? + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?;
+        let sample = (&mean + (noise * log_std.exp()?)?)?;
+        let gaussian = ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LN_2PI)?;
+        let action = sample.tanh()?;
+        let squash = ((1.0 - action.sqr()?)?.relu()? + 1e-6)?.log()?;
+        let log_prob = (gaussian - squash)?.sum_keepdim(D::Minus1)?;
+        Ok(PolicyOutput {
+            mean: mean.tanh()?,
+            action,
+            log_prob,
+        })
+    }
+
+    /// target ← (1 − τ)·target + τ·Q for every Q.
+    pub fn update_targets(&self, tau: f64) -> Result<()> {
+        for (target, online) in self.target_qs.iter().zip(&self.qs) {
+            for ((_, t), (_, o)) in target.named_vars().iter().zip(online.named_vars()) {
+                let mixed = ((t.as_tensor() * (1.0 - tau))? + (o.as_tensor() * tau)?)?;
+                t.set(&mixed)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Every trained parameter with its name, in layout order: encoder, dynamics, reward, policy,
+    /// Qs (the target Qs are not trained; see [`WorldModel::named_target_vars`]).
+    pub fn named_vars(&self) -> Vec<(String, &Var)> {
+        let mut v = Vec::new();
+        for net in [&self.encoder, &self.dynamics, &self.reward, &self.policy] {
+            v.extend(net.named_vars());
+        }
+        for q in &self.qs {
+            v.extend(q.named_vars());
+        }
+        v
+    }
+
+    /// The target Qs' parameters with their names.
+    pub fn named_target_vars(&self) -> Vec<(String, &Var)> {
+        self.target_qs.iter().flat_map(Net::named_vars).collect()
+    }
+
+    /// The encoder's parameters (TD-MPC2 trains them at a scaled learning rate).
+    pub fn encoder_vars(&self) -> Vec<Var> {
+        self.encoder
+            .named_vars()
+            .into_iter()
+            .map(|(_, v)| v.clone())
+            .collect()
+    }
+
+    /// The policy's parameters (trained by their own optimiser on the policy loss).
+    pub fn policy_vars(&self) -> Vec<Var> {
+        self.policy
+            .named_vars()
+            .into_iter()
+            .map(|(_, v)| v.clone())
+            .collect()
+    }
+
+    /// Everything the planner, actors and cache-server load: the trained parameters and the
+    /// target Qs (the planner's terminal value), in one flat layout.
+    pub fn layout(&self) -> FlatLayout {
+        let all: Vec<(String, &Var)> = self
+            .named_vars()
+            .into_iter()
+            .chain(self.named_target_vars())
+            .collect();
+        FlatLayout::of(all.iter().map(|(n, v)| (n.as_str(), *v)))
+    }
+
+    /// The variables of [`WorldModel::layout`], in its order.
+    pub fn layout_vars(&self) -> Vec<&Var> {
+        self.named_vars()
+            .into_iter()
+            .chain(self.named_target_vars())
+            .map(|(_, v)| v)
+            .collect()
+    }
+}

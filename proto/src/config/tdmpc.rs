@@ -1,0 +1,187 @@
+//! TD-MPC's settings: the world model's shapes and its training. Two presets: [`TdmpcConfig::paper`]
+//! (TD-MPC2's official 5 M-parameter model and training, shared/notes/anchors.md) and
+//! [`TdmpcConfig::cpu`] (the default, sized for a 2-core machine).
+
+use serde::{Deserialize, Serialize};
+
+/// Which paper's world model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TdmpcFormulation {
+    /// TD-MPC2: SimNorm latents, LayerNorm + Mish, two-hot symlog reward and value, Q dropout.
+    #[serde(rename = "tdmpc2")]
+    TdMpc2,
+    /// TD-MPC: ELU MLPs, unnormalised latents, reward and value by squared error.
+    #[serde(rename = "tdmpc")]
+    TdMpc,
+}
+
+/// The world model and how it trains (learner algorithm `tdmpc`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TdmpcConfig {
+    /// `"tdmpc2"` (default) or `"tdmpc"`.
+    pub formulation: TdmpcFormulation,
+    /// Latent length (a multiple of `simnorm_dim`).
+    pub latent_dim: usize,
+    /// Encoder hidden width.
+    pub enc_dim: usize,
+    /// Encoder layers, output included (≥ 2).
+    pub enc_layers: usize,
+    /// Hidden width of dynamics, reward, policy and Q networks (two hidden layers each).
+    pub mlp_dim: usize,
+    /// SimNorm group size.
+    pub simnorm_dim: usize,
+    /// Q networks in the ensemble (two of them, drawn at random, form each target).
+    pub num_q: usize,
+    /// Dropout on each Q's first layer.
+    pub dropout: f64,
+    /// Two-hot bins of reward and value (TD-MPC2; `tdmpc` uses 1).
+    pub bins: usize,
+    /// Lowest bin, symlog space.
+    pub vmin: f64,
+    /// Highest bin, symlog space.
+    pub vmax: f64,
+    /// Lower bound of the policy's log standard deviation.
+    pub log_std_min: f64,
+    /// Upper bound of the policy's log standard deviation.
+    pub log_std_max: f64,
+    /// Length H of the sub-trajectories the model is trained on (and the planner's horizon).
+    pub horizon: usize,
+    /// ρ: weight ρ^t of the losses at step t of a sub-trajectory.
+    pub rho: f64,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// The encoder's learning rate is `lr · enc_lr_scale`.
+    pub enc_lr_scale: f64,
+    /// Global-norm gradient clipping.
+    pub grad_clip_norm: f64,
+    /// Polyak rate of the target Qs.
+    pub tau: f64,
+    /// Discount γ.
+    pub discount: f64,
+    /// Weight of the latent consistency loss.
+    pub consistency_coef: f64,
+    /// Weight of the reward loss.
+    pub reward_coef: f64,
+    /// Weight of the value loss.
+    pub value_coef: f64,
+    /// Weight of the policy's entropy bonus.
+    pub entropy_coef: f64,
+}
+
+impl TdmpcConfig {
+    /// TD-MPC2's official model (latent 512, MLPs 512, 5 Qs) and training (lr 3e-4, encoder ×0.3,
+    /// clip 20, τ 0.01, ρ 0.5, H 3, coefficients 20 / 0.1 / 0.1, entropy 1e-4).
+    pub fn paper() -> Self {
+        Self {
+            formulation: TdmpcFormulation::TdMpc2,
+            latent_dim: 512,
+            enc_dim: 256,
+            enc_layers: 2,
+            mlp_dim: 512,
+            simnorm_dim: 8,
+            num_q: 5,
+            dropout: 0.01,
+            bins: 101,
+            vmin: -10.0,
+            vmax: 10.0,
+            log_std_min: -10.0,
+            log_std_max: 2.0,
+            horizon: 3,
+            rho: 0.5,
+            lr: 3e-4,
+            enc_lr_scale: 0.3,
+            grad_clip_norm: 20.0,
+            tau: 0.01,
+            discount: 0.99,
+            consistency_coef: 20.0,
+            reward_coef: 0.1,
+            value_coef: 0.1,
+            entropy_coef: 1e-4,
+        }
+    }
+
+    /// The paper's training with a model a 2-core machine updates several times per env step's
+    /// worth of wall time: latent 128 and MLPs 256 (≈ 16× fewer multiply-adds per layer than 512),
+    /// 5 Qs kept (the ensemble is what makes the value estimate pessimistic enough), 101 bins kept.
+    pub fn cpu() -> Self {
+        Self {
+            latent_dim: 128,
+            enc_dim: 256,
+            mlp_dim: 256,
+            ..Self::paper()
+        }
+    }
+
+    /// Checks ranges; `(field, message)` on the first bad one.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let fail = |field: &str, message: &str| Err((format!("tdmpc.{field}"), message.to_owned()));
+        let positive = [
+            ("latent_dim", self.latent_dim),
+            ("enc_dim", self.enc_dim),
+            ("mlp_dim", self.mlp_dim),
+            ("simnorm_dim", self.simnorm_dim),
+            ("bins", self.bins),
+            ("horizon", self.horizon),
+        ];
+        if let Some((field, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return fail(field, "must be ≥ 1");
+        }
+        if !self.latent_dim.is_multiple_of(self.simnorm_dim) {
+            return fail("latent_dim", "must be a multiple of tdmpc.simnorm_dim");
+        }
+        if self.enc_layers < 2 {
+            return fail("enc_layers", "must be ≥ 2");
+        }
+        if self.num_q < 2 {
+            return fail("num_q", "must be ≥ 2 (targets take the minimum of two)");
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return fail("dropout", "must lie in [0, 1)");
+        }
+        if !(self.vmin.is_finite() && self.vmax.is_finite() && self.vmin < self.vmax) {
+            return fail("vmin", "must be finite and below tdmpc.vmax");
+        }
+        if !(self.log_std_min.is_finite()
+            && self.log_std_max.is_finite()
+            && self.log_std_min < self.log_std_max)
+        {
+            return fail("log_std_min", "must be finite and below tdmpc.log_std_max");
+        }
+        for (field, v) in [
+            ("rho", self.rho),
+            ("tau", self.tau),
+            ("discount", self.discount),
+        ] {
+            if !(v > 0.0 && v <= 1.0) {
+                return fail(field, "must lie in (0, 1]");
+            }
+        }
+        for (field, v) in [
+            ("lr", self.lr),
+            ("enc_lr_scale", self.enc_lr_scale),
+            ("grad_clip_norm", self.grad_clip_norm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return fail(field, "must be a positive number");
+            }
+        }
+        for (field, v) in [
+            ("consistency_coef", self.consistency_coef),
+            ("reward_coef", self.reward_coef),
+            ("value_coef", self.value_coef),
+            ("entropy_coef", self.entropy_coef),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return fail(field, "must be a non-negative number");
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Default for TdmpcConfig {
+    fn default() -> Self {
+        Self::cpu()
+    }
+}
