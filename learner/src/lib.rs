@@ -7,6 +7,7 @@
 
 pub mod replay;
 pub mod sac;
+pub mod sequences;
 pub mod tdmpc;
 
 use std::path::{Path, PathBuf};
