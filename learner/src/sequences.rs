@@ -196,8 +196,34 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    /// Pushes an episode of `len` steps whose observations are `[episode, t]` and rewards the
-    /// episode id; the last step ends it (terminated or truncated).
+    /// Pushes steps `ts` with observations `[obs_id, t]` and reward `reward`; `end` says how
+    /// the last one ends the episode (`Some(true)` terminal, `Some(false)` truncated, `None`: it
+    /// does not, as when an actor stops mid-episode).
+    fn steps(
+        replay: &mut SequenceReplay,
+        stream: (u32, u32),
+        (obs_id, reward): (f32, f32),
+        ts: std::ops::Range<usize>,
+        end: Option<bool>,
+    ) {
+        let last_t = ts.end - 1;
+        for t in ts {
+            let last = t == last_t;
+            replay.push(
+                stream,
+                Step {
+                    obs: &[obs_id, t as f32],
+                    action: &[t as f32],
+                    reward,
+                    next_obs: &[obs_id, (t + 1) as f32],
+                    terminated: last && end == Some(true),
+                    truncated: last && end == Some(false),
+                },
+            );
+        }
+    }
+
+    /// An episode `id` of `len` steps (observations `[id, t]`, rewards `id`).
     fn episode(
         replay: &mut SequenceReplay,
         stream: (u32, u32),
@@ -205,20 +231,7 @@ mod tests {
         len: usize,
         terminal: bool,
     ) {
-        for t in 0..len {
-            let last = t + 1 == len;
-            replay.push(
-                stream,
-                Step {
-                    obs: &[id, t as f32],
-                    action: &[t as f32],
-                    reward: id,
-                    next_obs: &[id, (t + 1) as f32],
-                    terminated: last && terminal,
-                    truncated: last && !terminal,
-                },
-            );
-        }
+        steps(replay, stream, (id, id), 0..len, Some(terminal));
     }
 
     #[test]
@@ -232,36 +245,12 @@ mod tests {
         episode(&mut replay, (0, 0), 2.0, 3, false);
         episode(&mut replay, (1, 0), 3.0, 2, true);
         episode(&mut replay, (1, 0), 4.0, 9, false);
-        for t in 0..4 {
-            replay.push(
-                (0, 0),
-                Step {
-                    obs: &[7.0, t as f32],
-                    action: &[t as f32],
-                    reward: 7.0,
-                    next_obs: &[7.0, (t + 1) as f32],
-                    terminated: false,
-                    truncated: false,
-                },
-            );
-        }
+        steps(&mut replay, (0, 0), (7.0, 7.0), 0..4, None);
         episode(&mut replay, (0, 0), 8.0, 6, true);
         // Episode 6 ends (truncated) where episode 9 starts: the same observation [5, 3], so only
         // the flag separates them (9's rewards say which episode a step is from).
         episode(&mut replay, (1, 0), 5.0, 3, false);
-        for t in 3..7 {
-            replay.push(
-                (1, 0),
-                Step {
-                    obs: &[5.0, t as f32],
-                    action: &[t as f32],
-                    reward: 9.0,
-                    next_obs: &[5.0, (t + 1) as f32],
-                    terminated: false,
-                    truncated: false,
-                },
-            );
-        }
+        steps(&mut replay, (1, 0), (5.0, 9.0), 3..7, None);
         let h = 3;
         let batch = replay.sample(256, h, &mut rng).unwrap().unwrap();
         let obs: Vec<f32> = batch.obs.flatten_all().unwrap().to_vec1().unwrap();
@@ -281,7 +270,11 @@ mod tests {
                 );
             }
             for t in 0..h {
-                assert_eq!(rewards[t * 256 + b], rewards[b], "window {b} mixes episodes");
+                assert_eq!(
+                    rewards[t * 256 + b],
+                    rewards[b],
+                    "window {b} mixes episodes"
+                );
                 // Only the last transition of a window may end its episode.
                 if t + 1 < h {
                     assert_eq!(terminated[t * 256 + b], 0.0);
