@@ -1,6 +1,7 @@
-//! The planner service (TD-MPC's MPPI and LOOP's ARC over iceoryx2 request-response).
-//!
-//! Only its settings exist so far, in the run config's `[planner]` section; the service itself
-//! comes with the TD-MPC issue. Nothing here pretends to plan.
+//! The planner (TD-MPC's MPPI; LOOP's ARC later): [`mppi::plan`] plans a batch of environments in
+//! one batched computation. The iceoryx2 request-response service around it comes next (see the
+//! README's status table); its settings are the run config's `[planner]` section.
+
+pub mod mppi;
 
 pub use cash_proto::config::PlannerConfig;

@@ -1,0 +1,238 @@
+//! TD-MPC's planner as one batched function: MPPI over a learned latent model for B environments
+//! at once.
+//!
+//! For each environment: encode s to z; roll `policy_trajectories` action sequences out with π;
+//! then `iterations` times sample `samples` sequences around the mean (clamped to [-1, 1]), score
+//! every sequence by `Σ γ^t R(z_t, a_t) + γ^H·Q(z_H, π(z_H))` (Q: the mean of two of the ensemble,
+//! at π's mean action),
+//! keep the `elites` best, and move the mean and std to their exp(temperature·(score − max))-
+//! weighted moments (std clamped to [min_std, max_std]). The executed action is an elite's first
+//! action drawn by weight (plus std noise when exploring); the mean, shifted one step, warm-starts
+//! the next plan.
+//!
+//! All environments' samples go through the networks as one `[B·(N+P), ·]` batch. Sampling noise
+//! comes from each environment's own generator, so a plan does not depend on which other
+//! environments share its batch (tests/mppi.rs checks it).
+
+use cash_model::tdmpc::WorldModel;
+use cash_model::{Device, Tensor};
+use cash_proto::config::PlannerConfig;
+use rand::rngs::StdRng;
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+
+/// What the planner keeps per environment between plans.
+#[derive(Debug, Clone)]
+pub struct WarmStart {
+    /// The shifted mean of the last plan, `[horizon · act_dim]` (zeros after a reset).
+    pub mean: Vec<f32>,
+    /// The environment's sampling noise.
+    pub rng: StdRng,
+}
+
+impl WarmStart {
+    /// A fresh warm start for an environment of `act_dim` actions, noise seeded with `seed`.
+    pub fn new(horizon: usize, act_dim: usize, seed: u64) -> Self {
+        Self {
+            mean: vec![0.0; horizon * act_dim],
+            rng: StdRng::seed_from_u64(seed),
+        }
+    }
+
+    /// Forgets the last plan (its environment was reset).
+    pub fn reset(&mut self) {
+        self.mean.fill(0.0);
+    }
+}
+
+/// One plan's settings that change over a run (TD-MPC's horizon and std schedules).
+#[derive(Debug, Clone, Copy)]
+pub struct PlanStep {
+    /// Horizon H of this plan.
+    pub horizon: usize,
+    /// Discount γ.
+    pub discount: f64,
+    /// Add the final std as exploration noise to the executed action.
+    pub explore: bool,
+}
+
+fn normal(rng: &mut StdRng) -> f32 {
+    StandardNormal.sample(rng)
+}
+
+/// `[rows, cols]` tensor from a row-major vector.
+fn tensor(v: Vec<f32>, rows: usize, cols: usize) -> cash_model::Result<Tensor> {
+    Ok(Tensor::from_vec(v, (rows, cols), &Device::Cpu)?)
+}
+
+fn rows(t: &Tensor) -> cash_model::Result<Vec<f32>> {
+    Ok(t.flatten_all()?.to_vec1()?)
+}
+
+/// Plans for every environment of `obs` (`[B, obs_dim]`), updating `warm` (one per environment),
+/// and returns the actions `[B · act_dim]` in [-1, 1] and the final means `[B · H · act_dim]`.
+/// `q_pair` draws the two Qs of the value estimate.
+pub fn plan(
+    model: &WorldModel,
+    obs: &Tensor,
+    warm: &mut [WarmStart],
+    config: &PlannerConfig,
+    step: PlanStep,
+    q_pair: &mut StdRng,
+) -> cash_model::Result<(Vec<f32>, Vec<f32>)> {
+    let b = warm.len();
+    let a = model.shape.act_dim;
+    let h = step.horizon;
+    let (n, p) = (config.samples, config.policy_trajectories);
+    let per_env = n + p;
+    let latent = model.encode(obs)?;
+    let latent_dim = latent.dims()[1];
+    // Every env's latent repeated for its N + P sequences: rows [env·(N+P) + k].
+    let z0 = latent
+        .unsqueeze(1)?
+        .broadcast_as((b, per_env, latent_dim))?
+        .reshape((b * per_env, latent_dim))?;
+    let pair = sample(q_pair, model.shape.config.num_q, 2);
+    let pair = [pair.index(0), pair.index(1)];
+
+    // Policy-guided sequences (the same for every iteration).
+    let mut pi_actions = vec![0.0f32; h * b * p * a];
+    if p > 0 {
+        let mut z = latent
+            .unsqueeze(1)?
+            .broadcast_as((b, p, latent_dim))?
+            .reshape((b * p, latent_dim))?;
+        for t in 0..h {
+            let noise: Vec<f32> = warm
+                .iter_mut()
+                .flat_map(|w| (0..p * a).map(|_| normal(&mut w.rng)).collect::<Vec<_>>())
+                .collect();
+            let act = model.pi(&z, &tensor(noise, b * p, a)?)?.action;
+            pi_actions[t * b * p * a..(t + 1) * b * p * a].copy_from_slice(&rows(&act)?);
+            if t + 1 < h {
+                z = model.next(&z, &act)?;
+            }
+        }
+    }
+
+    let mut mean: Vec<f32> = warm.iter().flat_map(|w| w.mean[..h * a].to_vec()).collect();
+    let mut std = vec![config.max_std as f32; b * h * a];
+    // actions[t][env·(N+P) + k][j]
+    let mut actions = vec![0.0f32; h * b * per_env * a];
+    let mut elite_actions = vec![0.0f32; b * config.elites * h * a];
+    let mut weights = vec![0.0f32; b * config.elites];
+    for _ in 0..config.iterations {
+        for (e, w) in warm.iter_mut().enumerate() {
+            for t in 0..h {
+                let row = |k: usize| ((t * b + e) * per_env + k) * a;
+                for k in 0..p {
+                    let from = ((t * b + e) * p + k) * a;
+                    let at = row(k);
+                    actions[at..at + a].copy_from_slice(&pi_actions[from..from + a]);
+                }
+                for k in p..per_env {
+                    let at = row(k);
+                    for j in 0..a {
+                        let m = (e * h + t) * a + j;
+                        actions[at + j] = (mean[m] + std[m] * normal(&mut w.rng)).clamp(-1.0, 1.0);
+                    }
+                }
+            }
+        }
+        let value = estimate_value(model, &z0, &actions, h, step.discount, pair)?;
+        // Elites and their weights, per environment.
+        for e in 0..b {
+            let scores = &value[e * per_env..(e + 1) * per_env];
+            let mut order: Vec<usize> = (0..per_env).collect();
+            order.sort_by(|&x, &y| scores[y].total_cmp(&scores[x]));
+            let elite = &order[..config.elites];
+            let best = scores[elite[0]];
+            let w = &mut weights[e * config.elites..(e + 1) * config.elites];
+            for (slot, &k) in w.iter_mut().zip(elite) {
+                *slot = ((config.temperature as f32) * (scores[k] - best)).exp();
+            }
+            let total: f32 = w.iter().sum::<f32>() + 1e-9;
+            w.iter_mut().for_each(|x| *x /= total);
+            for (i, &k) in elite.iter().enumerate() {
+                for t in 0..h {
+                    let from = ((t * b + e) * per_env + k) * a;
+                    let to = ((e * config.elites + i) * h + t) * a;
+                    elite_actions[to..to + a].copy_from_slice(&actions[from..from + a]);
+                }
+            }
+            for t in 0..h {
+                for j in 0..a {
+                    let m = (e * h + t) * a + j;
+                    let at = |i: usize| elite_actions[((e * config.elites + i) * h + t) * a + j];
+                    let mu: f32 = (0..config.elites).map(|i| w[i] * at(i)).sum();
+                    let var: f32 = (0..config.elites)
+                        .map(|i| w[i] * (at(i) - mu).powi(2))
+                        .sum();
+                    mean[m] = mu;
+                    std[m] = var
+                        .sqrt()
+                        .clamp(config.min_std as f32, config.max_std as f32);
+                }
+            }
+        }
+    }
+
+    // The executed action: an elite drawn by weight, its first action (+ std noise).
+    let mut chosen = vec![0.0f32; b * a];
+    for (e, warm_e) in warm.iter_mut().enumerate() {
+        let w = &weights[e * config.elites..(e + 1) * config.elites];
+        let mut u: f32 = warm_e.rng.random();
+        let i = w
+            .iter()
+            .position(|&x| {
+                u -= x;
+                u <= 0.0
+            })
+            .unwrap_or(config.elites - 1);
+        for j in 0..a {
+            let first = elite_actions[((e * config.elites + i) * h) * a + j];
+            let noise = if step.explore {
+                std[(e * h) * a + j] * normal(&mut warm_e.rng)
+            } else {
+                0.0
+            };
+            chosen[e * a + j] = (first + noise).clamp(-1.0, 1.0);
+        }
+        // Warm start: the mean shifted one step, zero at the end.
+        let m = &mean[e * h * a..(e + 1) * h * a];
+        warm_e.mean.fill(0.0);
+        warm_e.mean[..(h - 1) * a].copy_from_slice(&m[a..]);
+    }
+    Ok((chosen, mean))
+}
+
+/// `Σ_t γ^t R(z_t, a_t) + γ^H · ½(Q_i + Q_j)(z_H, π(z_H))` for every row of `z0`, actions
+/// `[H][rows][act]`.
+fn estimate_value(
+    model: &WorldModel,
+    z0: &Tensor,
+    actions: &[f32],
+    horizon: usize,
+    discount: f64,
+    pair: [usize; 2],
+) -> cash_model::Result<Vec<f32>> {
+    let n = z0.dims()[0];
+    let a = model.shape.act_dim;
+    let two_hot = model.two_hot();
+    let mut z = z0.clone();
+    let mut total = Tensor::zeros((n, 1), cash_model::DType::F32, &Device::Cpu)?;
+    let mut weight = 1.0;
+    for t in 0..horizon {
+        let act = tensor(actions[t * n * a..(t + 1) * n * a].to_vec(), n, a)?;
+        let reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
+        total = (total + (reward * weight)?)?;
+        z = model.next(&z, &act)?;
+        weight *= discount;
+    }
+    let zeros = Tensor::zeros((n, a), cash_model::DType::F32, &Device::Cpu)?;
+    let pi = model.pi(&z, &zeros)?.action;
+    let qs = model.q_logits(&z, &pi, false, false)?;
+    let q = ((two_hot.decode(&qs[pair[0]])? + two_hot.decode(&qs[pair[1]])?)? * 0.5)?;
+    rows(&(total + (q * weight)?)?)
+}

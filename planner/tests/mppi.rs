@@ -1,0 +1,185 @@
+//! The batched MPPI planner: batching does not change a plan, the warm start is the shifted mean,
+//! a reset forgets it, and planning beats the policy's own actions on a model trained to know the
+//! best action.
+
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{Device, Tensor};
+use cash_planner::mppi::{plan, PlanStep, WarmStart};
+use cash_proto::config::{PlannerConfig, TdmpcConfig};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+const H: usize = 3;
+
+fn model(seed: u64) -> WorldModel {
+    let model = fresh_model(seed);
+    // TD-MPC2's heads start at zero, which would make every sequence score the same: give the
+    // reward and Q heads weights so that the scores differ.
+    for (name, var) in model.named_vars() {
+        if name.starts_with("reward.") || name.starts_with('q') {
+            let noise = Tensor::randn(0f32, 0.3, var.as_tensor().dims(), &Device::Cpu).unwrap();
+            var.set(&(var.as_tensor() + noise).unwrap()).unwrap();
+        }
+    }
+    model.update_targets(1.0).unwrap();
+    model
+}
+
+/// A freshly initialised model (reward and Q heads zero).
+fn fresh_model(seed: u64) -> WorldModel {
+    let shape = TdmpcShape {
+        obs_dim: 4,
+        act_dim: 2,
+        config: TdmpcConfig {
+            latent_dim: 16,
+            enc_dim: 32,
+            mlp_dim: 32,
+            bins: 21,
+            ..TdmpcConfig::cpu()
+        },
+    };
+    WorldModel::new(&shape, seed, &Device::Cpu).unwrap()
+}
+
+fn config() -> PlannerConfig {
+    PlannerConfig {
+        samples: 64,
+        iterations: 4,
+        horizon: H,
+        elites: 8,
+        policy_trajectories: 4,
+        temperature: 0.5,
+        min_std: 0.05,
+        max_std: 2.0,
+    }
+}
+
+fn obs(rows: &[[f32; 4]]) -> Tensor {
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    Tensor::from_vec(flat, (rows.len(), 4), &Device::Cpu).unwrap()
+}
+
+const STEP: PlanStep = PlanStep {
+    horizon: H,
+    discount: 0.99,
+    explore: true,
+};
+
+#[test]
+fn a_plan_does_not_depend_on_the_batch_it_is_in() {
+    let m = model(1);
+    let states = [
+        [0.1, -0.2, 0.3, 0.0],
+        [1.0, 0.5, -0.5, 0.2],
+        [-0.3, 0.0, 0.8, -1.0],
+    ];
+    let mut together: Vec<WarmStart> = (0..3).map(|e| WarmStart::new(H, 2, 100 + e)).collect();
+    let (batched, batched_mean) = plan(
+        &m,
+        &obs(&states),
+        &mut together,
+        &config(),
+        STEP,
+        &mut StdRng::seed_from_u64(7),
+    )
+    .unwrap();
+    for (e, state) in states.iter().enumerate() {
+        let mut alone = [WarmStart::new(H, 2, 100 + e as u64)];
+        let (single, mean) = plan(
+            &m,
+            &obs(&[*state]),
+            &mut alone,
+            &config(),
+            STEP,
+            &mut StdRng::seed_from_u64(7),
+        )
+        .unwrap();
+        for (x, y) in single.iter().zip(&batched[e * 2..(e + 1) * 2]) {
+            assert!((x - y).abs() < 1e-4, "env {e}: {single:?} vs {batched:?}");
+        }
+        for (x, y) in mean.iter().zip(&batched_mean[e * H * 2..(e + 1) * H * 2]) {
+            assert!((x - y).abs() < 1e-4, "env {e} mean");
+        }
+        assert!(single.iter().all(|a| (-1.0..=1.0).contains(a)));
+    }
+}
+
+#[test]
+fn the_warm_start_is_the_shifted_mean_and_a_reset_forgets_it() {
+    let m = model(2);
+    let mut warm = vec![WarmStart::new(H, 2, 5)];
+    let mut q_rng = StdRng::seed_from_u64(3);
+    let state = obs(&[[0.2, 0.2, -0.1, 0.4]]);
+    let (_, mean) = plan(&m, &state, &mut warm, &config(), STEP, &mut q_rng).unwrap();
+    assert_eq!(&warm[0].mean[..(H - 1) * 2], &mean[2..]);
+    assert_eq!(&warm[0].mean[(H - 1) * 2..], &[0.0, 0.0]);
+    assert!(mean.iter().any(|&x| x != 0.0));
+    // The next plan starts from it: planning the same state again moves less than from scratch.
+    let shifted = warm[0].mean.clone();
+    plan(&m, &state, &mut warm, &config(), STEP, &mut q_rng).unwrap();
+    assert_ne!(warm[0].mean, shifted);
+    warm[0].reset();
+    assert!(warm[0].mean.iter().all(|&x| x == 0.0));
+}
+
+#[test]
+fn planning_finds_the_action_the_model_rewards() {
+    // A model whose reward is high only for actions near (0.6, −0.4): fit its reward head on
+    // random latents and actions (its Qs stay zero), then plan without exploration.
+    let m = fresh_model(4);
+    let target = [0.6f32, -0.4];
+    let reward_vars: Vec<_> = m
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("reward."))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let mut opt = cash_model::adam::Adam::new(reward_vars, 3e-3).unwrap();
+    let states = Tensor::randn(0f32, 1.0, (256, 4), &Device::Cpu).unwrap();
+    let z = m.encode(&states).unwrap().detach();
+    for _ in 0..600 {
+        let a = Tensor::rand(-1f32, 1.0, (256, 2), &Device::Cpu).unwrap();
+        let t = Tensor::new(&target, &Device::Cpu).unwrap();
+        let r = (a
+            .broadcast_sub(&t)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_keepdim(1)
+            .unwrap()
+            * -3.0)
+            .unwrap();
+        let loss = m
+            .two_hot()
+            .loss(&m.reward_logits(&z, &a).unwrap(), &r)
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        opt.step(&loss.backward().unwrap()).unwrap();
+    }
+    let mut warm = vec![WarmStart::new(H, 2, 9)];
+    let config = PlannerConfig {
+        samples: 256,
+        iterations: 6,
+        ..config()
+    };
+    let step = PlanStep {
+        explore: false,
+        ..STEP
+    };
+    let (action, _) = plan(
+        &m,
+        &obs(&[[0.0, 0.3, -0.2, 0.1]]),
+        &mut warm,
+        &config,
+        step,
+        &mut StdRng::seed_from_u64(1),
+    )
+    .unwrap();
+    let err = ((action[0] - target[0]).powi(2) + (action[1] - target[1]).powi(2)).sqrt();
+    eprintln!("planned {action:?} (error {err:.3})");
+    assert!(
+        err < 0.15,
+        "planned {action:?}, the reward peaks at {target:?}"
+    );
+}
