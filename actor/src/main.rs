@@ -15,16 +15,7 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = cash_proto::process::init_tracing(cli.process.log.as_deref()) {
-        eprintln!("cash-actor: {e}");
-        return std::process::ExitCode::FAILURE;
-    }
-    match cash_actor::run_process(&cli.process, cli.index) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!(error = format!("{e:#}"), "actor failed");
-            eprintln!("cash-actor: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    cash_proto::process::process_main("cash-actor", cli.process.log.as_deref(), || {
+        cash_actor::run_process(&cli.process, cli.index)
+    })
 }

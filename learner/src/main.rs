@@ -12,16 +12,7 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = cash_proto::process::init_tracing(cli.process.log.as_deref()) {
-        eprintln!("cash-learner: {e}");
-        return std::process::ExitCode::FAILURE;
-    }
-    match cash_learner::run_process(&cli.process) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!(error = format!("{e:#}"), "learner failed");
-            eprintln!("cash-learner: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    cash_proto::process::process_main("cash-learner", cli.process.log.as_deref(), || {
+        cash_learner::run_process(&cli.process)
+    })
 }

@@ -3,5 +3,6 @@
 //! README's status table); its settings are the run config's `[planner]` section.
 
 pub mod mppi;
+pub mod service;
 
 pub use cash_proto::config::PlannerConfig;

@@ -330,7 +330,10 @@ impl MetricsSample {
     }
 }
 
-/// Header of a plan request (the planner's service; served from the TD-MPC issue on).
+/// Environments one plan request may hold (one bit each in [`PlanRequestHeader::reset_mask`]).
+pub const MAX_PLAN_ENVS: usize = 32;
+
+/// Header of a plan request: the observations of one actor's environment batch.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct PlanRequestHeader {
@@ -338,14 +341,87 @@ pub struct PlanRequestHeader {
     pub layout_version: u32,
     /// Observation length.
     pub obs_dim: u32,
-    /// Environments in the request; the slice holds `envs × obs_dim` observations.
+    /// Environments in the request (1 to [`MAX_PLAN_ENVS`]); the slice holds `envs × obs_dim`
+    /// observations.
     pub envs: u32,
     /// Bit i set: environment i has just been reset (its warm start is dropped).
     pub reset_mask: u32,
     /// Requesting actor.
     pub actor: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// 1: add the plan's std as exploration noise (training); 0: act on the plan (evaluation).
+    pub explore: u32,
+    /// The actor's env steps so far (for the planner's horizon and std schedules).
+    pub env_steps: u64,
+}
+
+impl PlanRequestHeader {
+    /// Checks the header against the planner's observation length and the slice it came with.
+    pub fn validate(&self, obs_dim: usize, slice_len: usize) -> Result<(), ProtocolError> {
+        const S: &str = "plan request";
+        expect(
+            S,
+            "layout_version",
+            LAYOUT_VERSION.into(),
+            self.layout_version.into(),
+        )?;
+        expect(S, "obs_dim", obs_dim as u64, self.obs_dim.into())?;
+        expect(
+            S,
+            "envs (1 to MAX_PLAN_ENVS)",
+            1,
+            u64::from((1..=MAX_PLAN_ENVS).contains(&(self.envs as usize))),
+        )?;
+        expect(
+            S,
+            "actor (< MAX_ACTORS)",
+            1,
+            u64::from((self.actor as usize) < MAX_ACTORS),
+        )?;
+        expect(
+            S,
+            "envs × obs_dim (slice length)",
+            slice_len as u64,
+            u64::from(self.envs) * u64::from(self.obs_dim),
+        )
+    }
+}
+
+/// Header of a plan response: the actions, or why there are none.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct PlanResponseHeader {
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// 0: the slice holds `envs × act_dim` actions in [-1, 1]; otherwise a [`PlanRefusal`] code and
+    /// an empty slice.
+    pub status: u32,
+    /// Action length.
+    pub act_dim: u32,
+    /// Environments answered.
+    pub envs: u32,
+    /// Version of the parameters the plan used (0: none received yet).
+    pub params_version: u64,
+}
+
+/// Why the planner refused a request (a [`PlanResponseHeader::status`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PlanRefusal {
+    /// The request's header did not fit (the planner logs which field).
+    BadHeader = 1,
+    /// An observation was NaN or infinite.
+    NonFinite = 2,
+    /// The planner has no parameters yet.
+    NoParameters = 3,
+}
+
+impl PlanRefusal {
+    /// The refusal a status code stands for (`None` for 0 or an unknown code).
+    pub fn from_status(status: u32) -> Option<Self> {
+        [Self::BadHeader, Self::NonFinite, Self::NoParameters]
+            .into_iter()
+            .find(|r| *r as u32 == status)
+    }
 }
 
 /// Header of a cache query (the cache-server's service; served from the CASH issue on).

@@ -64,6 +64,27 @@ pub fn share(total: u64, parts: usize, index: usize) -> u64 {
     total / parts + u64::from(index < total % parts)
 }
 
+/// The body of every process's `main`: starts logging to `log`, runs `body`, and reports its
+/// error (with its causes) to the log and to stderr, prefixed with the process name.
+pub fn process_main<E: std::fmt::Display>(
+    name: &str,
+    log: Option<&std::path::Path>,
+    body: impl FnOnce() -> Result<(), E>,
+) -> std::process::ExitCode {
+    if let Err(e) = init_tracing(log) {
+        eprintln!("{name}: {e}");
+        return std::process::ExitCode::FAILURE;
+    }
+    match body() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = format!("{e:#}"), "{name} failed");
+            eprintln!("{name}: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

@@ -23,6 +23,9 @@ use crate::messages::{
 };
 use crate::scope::RunScope;
 
+mod plan;
+pub use plan::{PlanAnswer, PlanClient, PlanRequest, PlanServer, PLAN};
+
 /// The iceoryx2 service flavour of every process (inter-process, single-threaded ports).
 pub type Ipc = ipc::Service;
 

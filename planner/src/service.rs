@@ -1,0 +1,261 @@
+//! The planner process: answers every actor's plan requests with MPPI over the latest world
+//! model. Each wake-up it takes all requests that are waiting, validates them, plans all their
+//! environments in one batched [`plan`] call, and answers each; parameters are swapped in between
+//! two batches as they arrive, so planning never waits on the learner.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use cash_model::flat;
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{Device, Tensor};
+use cash_proto::messages::PlanRefusal;
+use cash_proto::process::ProcessArgs;
+use cash_proto::services::{self, Ipc, ParamsIn, PlanRequest, PlanServer, Sizing};
+use cash_proto::{check_finite, RunConfig, RunScope};
+use iceoryx2::prelude::*;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use crate::mppi::{plan, PlanStep, WarmStart};
+
+/// How long the planner sleeps at most before it looks at stop signals again.
+const IDLE_WAKE: Duration = Duration::from_secs(1);
+
+/// What a planner did, for its log and for tests.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PlannerSummary {
+    /// Requests answered with actions.
+    pub answered: u64,
+    /// Requests refused (bad header, non-finite observations, no parameters yet).
+    pub refused: u64,
+    /// Batched planning calls.
+    pub batches: u64,
+    /// Environments planned over all batches.
+    pub envs_planned: u64,
+    /// Parameter sets loaded.
+    pub params_loaded: u64,
+}
+
+impl PlannerSummary {
+    /// Mean number of requests per batched planning call.
+    pub fn mean_batch_requests(&self) -> f64 {
+        self.answered as f64 / self.batches.max(1) as f64
+    }
+}
+
+/// Loads the config and runs the planner until it is told to stop.
+pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
+    let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
+    let summary = run(&config, &scope)?;
+    tracing::info!(
+        ?summary,
+        mean_batch = summary.mean_batch_requests(),
+        "planner stopped"
+    );
+    Ok(())
+}
+
+/// The planner's loop (see the module comment).
+pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummary> {
+    let spec = cash_sim::make(config.env.id, config.env.action_repeat)
+        .map_err(anyhow::Error::msg)?
+        .spec()
+        .clone();
+    let shape = TdmpcShape {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        config: config.tdmpc.clone(),
+    };
+    let model = WorldModel::new(&shape, config.run.seed, &Device::Cpu)?;
+    let layout = model.layout();
+    let node = services::node(scope, "planner")?;
+    let sizing = Sizing {
+        actors: config.actor.count,
+    };
+    let max_envs = config.actor.count * config.actor.envs;
+    let server = PlanServer::open(&node, sizing, spec.act_dim, max_envs)?;
+    let params = ParamsIn::open(&node, sizing)?;
+    let waitset = WaitSetBuilder::new()
+        .create::<Ipc>()
+        .map_err(|e| anyhow::anyhow!("creating the planner's wait set: {e:?}"))?;
+    let _plan_guard = waitset
+        .attach_notification(server.ready.port())
+        .map_err(|e| anyhow::anyhow!("attaching the plan listener: {e:?}"))?;
+    let _params_guard = waitset
+        .attach_notification(params.ready.port())
+        .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
+
+    let mut planner = Batcher {
+        model,
+        config,
+        obs_dim: spec.obs_dim,
+        params_version: 0,
+        warm: HashMap::new(),
+        q_pair: StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9),
+        summary: PlannerSummary::default(),
+    };
+    let mut last_report = Instant::now();
+    tracing::info!(
+        obs_dim = spec.obs_dim,
+        act_dim = spec.act_dim,
+        params = layout.len(),
+        "planner ready"
+    );
+    while services::sleep_until_woken(&waitset, IDLE_WAKE)? {
+        server.ready.clear();
+        params.ready.clear();
+        // Newest parameters first, so that this batch plans with them.
+        let loaded = params.latest(|header, values| {
+            header
+                .validate(layout.hash(), layout.len(), values.len())
+                .map_err(anyhow::Error::from)
+                .and_then(|()| {
+                    flat::import(&layout, planner.model.layout_vars(), values)?;
+                    Ok(header.version)
+                })
+        })?;
+        match loaded {
+            Some(Ok(version)) => {
+                planner.params_version = version;
+                planner.summary.params_loaded += 1;
+            }
+            Some(Err(e)) => {
+                tracing::error!(error = %e, "parameters refused; planning with the previous ones")
+            }
+            None => {}
+        }
+        let requests = server.receive_all()?;
+        if requests.is_empty() {
+            continue;
+        }
+        planner.answer_batch(&server, requests)?;
+        if last_report.elapsed() > Duration::from_secs(10) {
+            last_report = Instant::now();
+            let summary = &planner.summary;
+            tracing::info!(
+                ?summary,
+                mean_batch = summary.mean_batch_requests(),
+                "planning"
+            );
+        }
+    }
+    Ok(planner.summary)
+}
+
+/// The planner's state between batches.
+struct Batcher<'c> {
+    model: WorldModel,
+    config: &'c RunConfig,
+    obs_dim: usize,
+    /// Version of the loaded parameters (0: none yet).
+    params_version: u64,
+    /// Warm start of every (actor, environment) seen.
+    warm: HashMap<(u32, u32), WarmStart>,
+    q_pair: StdRng,
+    summary: PlannerSummary,
+}
+
+impl Batcher<'_> {
+    /// Validates `requests`, refuses the bad ones, plans the rest and answers them.
+    fn answer_batch(
+        &mut self,
+        server: &PlanServer,
+        requests: Vec<PlanRequest>,
+    ) -> anyhow::Result<()> {
+        let mut valid = Vec::new();
+        for request in requests {
+            let header = *request.user_header();
+            let refusal = if let Err(e) = header.validate(self.obs_dim, request.payload().len()) {
+                tracing::error!(error = %e, actor = header.actor, "plan request refused");
+                Some(PlanRefusal::BadHeader)
+            } else if let Err(e) = check_finite("plan request", request.payload()) {
+                tracing::error!(error = %e, actor = header.actor, "plan request refused");
+                Some(PlanRefusal::NonFinite)
+            } else if self.params_version == 0 {
+                Some(PlanRefusal::NoParameters)
+            } else {
+                None
+            };
+            match refusal {
+                Some(r) => {
+                    self.summary.refused += 1;
+                    server.answer(request, Err(r), self.params_version)?;
+                }
+                None => valid.push(request),
+            }
+        }
+        // Training requests explore, evaluation ones do not: one batched call for each kind.
+        let (explore, exploit): (Vec<_>, Vec<_>) = valid
+            .into_iter()
+            .partition(|r| r.user_header().explore != 0);
+        for (group, explore) in [(explore, true), (exploit, false)] {
+            if !group.is_empty() {
+                self.plan_group(server, group, explore)?;
+            }
+        }
+        server.notify_answered();
+        Ok(())
+    }
+
+    /// Plans every environment of `group` in one call and answers each request.
+    fn plan_group(
+        &mut self,
+        server: &PlanServer,
+        group: Vec<PlanRequest>,
+        explore: bool,
+    ) -> anyhow::Result<()> {
+        // One row per environment of every request; their warm starts in the same order.
+        let horizon = self.config.planner.horizon;
+        let act_dim = self.model.shape.act_dim;
+        let mut obs = Vec::new();
+        let mut keys = Vec::new();
+        for request in &group {
+            let h = request.user_header();
+            obs.extend_from_slice(request.payload());
+            for e in 0..h.envs {
+                keys.push((h.actor, e));
+                let seed = self.config.run.seed ^ (u64::from(h.actor) << 32) ^ u64::from(e);
+                let w = self
+                    .warm
+                    .entry((h.actor, e))
+                    .or_insert_with(|| WarmStart::new(horizon, act_dim, seed));
+                if h.reset_mask & (1 << e) != 0 {
+                    w.reset();
+                }
+            }
+        }
+        let mut batch: Vec<WarmStart> = keys.iter().map(|k| self.warm[k].clone()).collect();
+        let step = PlanStep {
+            horizon,
+            discount: self.config.tdmpc.discount,
+            explore,
+        };
+        let rows = keys.len();
+        let obs = Tensor::from_vec(obs, (rows, self.obs_dim), &Device::Cpu)?;
+        let (actions, _) = plan(
+            &self.model,
+            &obs,
+            &mut batch,
+            &self.config.planner,
+            step,
+            &mut self.q_pair,
+        )
+        .context("planning a batch")?;
+        for (key, w) in keys.iter().zip(batch) {
+            self.warm.insert(*key, w);
+        }
+        self.summary.batches += 1;
+        self.summary.envs_planned += rows as u64;
+        let mut row = 0;
+        for request in group {
+            let envs = request.user_header().envs as usize;
+            let answer = &actions[row * act_dim..(row + envs) * act_dim];
+            server.answer(request, Ok(answer), self.params_version)?;
+            row += envs;
+            self.summary.answered += 1;
+        }
+        Ok(())
+    }
+}
