@@ -6,7 +6,7 @@ use cash_model::adam::Adam;
 use cash_model::checkpoint::Checkpoint;
 use cash_model::flat;
 use cash_model::sac::{Policy, SacShape, TwinQ};
-use cash_model::{Device, ModelError, Tensor, Var};
+use cash_model::{Device, Tensor, Var};
 use cash_proto::config::SacConfig;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -161,7 +161,6 @@ impl Sac {
         optimizer_steps: [u64; 3],
     ) -> cash_model::Result<()> {
         let get = |name: &str| checkpoint.tensors.get(name).cloned();
-        let missing = |name: &str| ModelError::Layout(format!("checkpoint lacks tensor {name}"));
         let named: Vec<(String, Var)> = self
             .policy
             .named_vars()
@@ -169,17 +168,7 @@ impl Sac {
             .map(|(n, v)| (n.to_owned(), v.clone()))
             .chain([("log_alpha".to_owned(), self.log_alpha.clone())])
             .collect();
-        for (name, var) in &named {
-            let t = get(name).ok_or_else(|| missing(name))?;
-            if t.dims() != var.dims() {
-                return Err(ModelError::Layout(format!(
-                    "tensor {name} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    var.dims()
-                )));
-            }
-            var.set(&t)?;
-        }
+        checkpoint.restore_vars(&named)?;
         self.policy_opt
             .load_state("adam.policy", &get, optimizer_steps[0])?;
         self.q_opt.load_state("adam.q", &get, optimizer_steps[1])?;

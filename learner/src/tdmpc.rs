@@ -130,7 +130,7 @@ impl Tdmpc {
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let pair = sample(rng, self.model.shape.config.num_q, 2);
-        let logits = self.model.q_logits(z, a, target, false)?;
+        let logits = self.model.q_logits(z, a, target, None)?;
         let h = self.model.two_hot();
         let (q1, q2) = (
             h.decode(&logits[pair.index(0)])?,
@@ -180,7 +180,7 @@ impl Tdmpc {
             let r = batch.rewards.get(t)?;
             let target = td_target.get(t)?;
             let rl = h.loss(&self.model.reward_logits(&z, &a)?, &r)?.mean_all()?;
-            let qs = self.model.q_logits(&z, &a, false, true)?;
+            let qs = self.model.q_logits(&z, &a, false, Some(rng))?;
             let mut vl = Tensor::zeros((), cash_model::DType::F32, &Device::Cpu)?;
             for q in &qs {
                 vl = (vl + h.loss(q, &target)?.mean_all()?)?;
@@ -227,6 +227,63 @@ impl Tdmpc {
             policy: scalar(&policy_loss)?,
             grad_norm: grad_norm as f32,
         })
+    }
+
+    /// Every tensor of the learning state: the networks, the target Qs, the optimisers' moments
+    /// and the running Q scale.
+    pub fn state_tensors(&self) -> cash_model::Result<Vec<(String, Tensor)>> {
+        let mut out: Vec<(String, Tensor)> = self
+            .named_state_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        out.extend(self.encoder_opt.state("adam.encoder"));
+        out.extend(self.model_opt.state("adam.model"));
+        out.extend(self.policy_opt.state("adam.policy"));
+        out.push((
+            "q_scale".into(),
+            Tensor::new(&[self.scale.value as f32], &Device::Cpu)?,
+        ));
+        Ok(out)
+    }
+
+    fn named_state_vars(&self) -> Vec<(String, Var)> {
+        self.model
+            .named_vars()
+            .into_iter()
+            .chain(self.model.named_target_vars())
+            .map(|(n, v)| (n, v.clone()))
+            .collect()
+    }
+
+    /// Step counts of the encoder, model and policy optimisers.
+    pub fn optimizer_steps(&self) -> [u64; 3] {
+        [
+            self.encoder_opt.steps(),
+            self.model_opt.steps(),
+            self.policy_opt.steps(),
+        ]
+    }
+
+    /// Restores the learning state from a checkpoint written from [`Tdmpc::state_tensors`].
+    pub fn restore(
+        &mut self,
+        checkpoint: &cash_model::checkpoint::Checkpoint,
+        optimizer_steps: [u64; 3],
+    ) -> cash_model::Result<()> {
+        checkpoint.restore_vars(&self.named_state_vars())?;
+        let get = |name: &str| checkpoint.tensors.get(name).cloned();
+        self.encoder_opt
+            .load_state("adam.encoder", &get, optimizer_steps[0])?;
+        self.model_opt
+            .load_state("adam.model", &get, optimizer_steps[1])?;
+        self.policy_opt
+            .load_state("adam.policy", &get, optimizer_steps[2])?;
+        let scale = get("q_scale").ok_or_else(|| {
+            cash_model::ModelError::Layout("checkpoint lacks tensor q_scale".into())
+        })?;
+        self.scale.value = f64::from(scale.flatten_all()?.to_vec1::<f32>()?[0]);
+        Ok(())
     }
 
     /// `mean_t ρ^t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over detached
@@ -336,7 +393,7 @@ mod tests {
                 .mean_all()
                 .unwrap())
             .unwrap();
-            for q in learner.model.q_logits(&z, &a, false, false).unwrap() {
+            for q in learner.model.q_logits(&z, &a, false, None).unwrap() {
                 loss = (loss + q.sqr().unwrap().mean_all().unwrap()).unwrap();
             }
             let model_grads = loss.backward().unwrap();
@@ -365,6 +422,46 @@ mod tests {
                 assert!(norm > 0.0, "{formulation:?}: {name} has a zero gradient");
             }
         }
+    }
+
+    #[test]
+    fn a_restored_checkpoint_continues_exactly() {
+        let mut rng = StdRng::seed_from_u64(5);
+        let config = TdmpcConfig::cpu();
+        let new = || {
+            let model = WorldModel::new(&shape(TdmpcFormulation::TdMpc2), 6, &Device::Cpu).unwrap();
+            Tdmpc::new(model, &config).unwrap()
+        };
+        let mut a = new();
+        let data = batch(&mut rng, 3, 32);
+        for _ in 0..5 {
+            a.update(&data, &mut rng).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("learner.safetensors");
+        cash_model::checkpoint::save(&path, &a.state_tensors().unwrap(), &serde_json::json!({}))
+            .unwrap();
+        let mut b = new();
+        b.restore(
+            &cash_model::checkpoint::load(&path).unwrap(),
+            a.optimizer_steps(),
+        )
+        .unwrap();
+        let (mut ra, mut rb) = (StdRng::seed_from_u64(9), StdRng::seed_from_u64(9));
+        for _ in 0..3 {
+            let (sa, sb) = (
+                a.update(&data, &mut ra).unwrap(),
+                b.update(&data, &mut rb).unwrap(),
+            );
+            assert_eq!(
+                (sa.consistency, sa.reward, sa.value, sa.policy),
+                (sb.consistency, sb.reward, sb.value, sb.policy)
+            );
+        }
+        let mut broken = cash_model::checkpoint::load(&path).unwrap();
+        broken.tensors.remove("q0.0.weight");
+        let err = new().restore(&broken, a.optimizer_steps()).unwrap_err();
+        assert!(err.to_string().contains("q0.0.weight"), "{err}");
     }
 
     #[test]

@@ -85,6 +85,28 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], counters: &serde_json::Va
     write().map_err(|e| err(path, format!("write failed: {e}")))
 }
 
+impl Checkpoint {
+    /// Sets every named variable from the tensor of the same name, refusing a missing tensor or
+    /// one of another shape (naming it) before the caller goes on.
+    pub fn restore_vars(&self, named: &[(String, candle_core::Var)]) -> Result<()> {
+        for (name, var) in named {
+            let t = self
+                .tensors
+                .get(name)
+                .ok_or_else(|| ModelError::Layout(format!("checkpoint lacks tensor {name}")))?;
+            if t.dims() != var.dims() {
+                return Err(ModelError::Layout(format!(
+                    "tensor {name} has shape {:?}, expected {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(t)?;
+        }
+        Ok(())
+    }
+}
+
 /// Reads and verifies a checkpoint written by [`save`].
 pub fn load(path: &Path) -> Result<Checkpoint> {
     let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;

@@ -141,11 +141,23 @@ pub struct Block {
 }
 
 impl Block {
-    /// Forward pass; `train` applies the dropout.
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// Forward pass; with `dropout` (training) the block's dropout draws its mask from that
+    /// generator, so that a seeded run is reproducible (candle's own dropout is not seedable).
+    pub fn forward(&self, x: &Tensor, dropout: Option<&mut rand::rngs::StdRng>) -> Result<Tensor> {
         let mut h = self.linear.forward(x)?;
-        if train && self.dropout > 0.0 {
-            h = candle_nn::ops::dropout(&h, self.dropout)?;
+        if let (Some(rng), true) = (dropout, self.dropout > 0.0) {
+            let keep = 1.0 - self.dropout;
+            let mask: Vec<f32> = (0..h.elem_count())
+                .map(|_| {
+                    if rng.random::<f32>() < keep {
+                        1.0 / keep
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let mask = Tensor::from_vec(mask, h.dims(), h.device())?;
+            h = (h * mask)?;
         }
         if let Some(norm) = &self.norm {
             h = norm.forward(&h)?;
@@ -218,11 +230,15 @@ impl Net {
         })
     }
 
-    /// Forward pass over any leading dimensions; `train` applies dropout.
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// Forward pass over any leading dimensions; `dropout` (training) supplies the dropout masks.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mut dropout: Option<&mut rand::rngs::StdRng>,
+    ) -> Result<Tensor> {
         let mut h = x.clone();
         for block in &self.blocks {
-            h = block.forward(&h, train)?;
+            h = block.forward(&h, dropout.as_deref_mut())?;
         }
         Ok(h)
     }

@@ -129,39 +129,41 @@ impl WorldModel {
 
     /// z = h(s).
     pub fn encode(&self, obs: &Tensor) -> Result<Tensor> {
-        self.encoder.forward(obs, false)
+        self.encoder.forward(obs, None)
     }
 
     /// z' = d(z, a).
     pub fn next(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
         self.dynamics
-            .forward(&Tensor::cat(&[z, a], D::Minus1)?, false)
+            .forward(&Tensor::cat(&[z, a], D::Minus1)?, None)
     }
 
     /// Reward logits R(z, a) (`[..., bins]`; decode with [`WorldModel::two_hot`]).
     pub fn reward_logits(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
-        self.reward
-            .forward(&Tensor::cat(&[z, a], D::Minus1)?, false)
+        self.reward.forward(&Tensor::cat(&[z, a], D::Minus1)?, None)
     }
 
-    /// Logits of every Q (or every target Q) at (z, a); `train` applies the dropout.
+    /// Logits of every Q (or every target Q) at (z, a); `dropout` (training) supplies the
+    /// dropout masks.
     pub fn q_logits(
         &self,
         z: &Tensor,
         a: &Tensor,
         target: bool,
-        train: bool,
+        mut dropout: Option<&mut rand::rngs::StdRng>,
     ) -> Result<Vec<Tensor>> {
         let za = Tensor::cat(&[z, a], D::Minus1)?;
         let nets = if target { &self.target_qs } else { &self.qs };
-        nets.iter().map(|q| q.forward(&za, train)).collect()
+        nets.iter()
+            .map(|q| q.forward(&za, dropout.as_deref_mut()))
+            .collect()
     }
 
     /// π(z): the squashed mean, a squashed sample (noise from `noise`, standard normal of the
     /// action's shape) and its log-probability.
     pub fn pi(&self, z: &Tensor, noise: &Tensor) -> Result<PolicyOutput> {
         let a = self.shape.act_dim;
-        let out = self.policy.forward(z, false)?;
+        let out = self.policy.forward(z, None)?;
         let mean = out.narrow(D::Minus1, 0, a)?;
         let raw = out.narrow(D::Minus1, a, a)?;
         let (lo, hi) = (self.shape.config.log_std_min, self.shape.config.log_std_max);
