@@ -10,9 +10,10 @@ mod policy;
 use std::time::Duration;
 
 use anyhow::Context;
+use cash_proto::config::ActorMode;
 use cash_proto::messages::MAX_ACTORS;
 use cash_proto::process::{share, ProcessArgs};
-use cash_proto::services::{self, Ipc, MetricsOut, ParamsIn, Sizing, TransitionsOut};
+use cash_proto::services::{self, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut};
 use cash_proto::{
     MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
 };
@@ -28,6 +29,8 @@ use policy::ActorPolicy;
 const RESUME_WAIT: Duration = Duration::from_millis(1500);
 /// Longest sleep while waiting for budget, after which the actor checks for termination again.
 const BUDGET_WAIT: Duration = Duration::from_millis(500);
+/// Longest wait for the planner's answer before the actor acts with the policy network instead.
+const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// What an actor did, returned when it finishes.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -55,6 +58,18 @@ struct Batch {
     actions: Vec<f32>,
     returns: Vec<f64>,
     lengths: Vec<u32>,
+    /// Environments reset since the last plan (their planner warm starts are dropped).
+    just_reset: Vec<bool>,
+}
+
+impl Batch {
+    /// `just_reset` as a plan request's bit mask.
+    fn reset_mask(&self) -> u32 {
+        self.just_reset
+            .iter()
+            .enumerate()
+            .fold(0, |m, (e, &r)| if r { m | (1 << e) } else { m })
+    }
 }
 
 /// Runs actor `index` of a run until its share of `run.total_env_steps` is done or it is told
@@ -80,6 +95,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         actions: Vec::new(),
         returns: vec![0.0; n_envs],
         lengths: vec![0; n_envs],
+        just_reset: vec![true; n_envs],
     };
     let spec = batch.envs[0].spec().clone();
     let layout = TransitionLayout {
@@ -102,6 +118,16 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         .attach_notification(params.ready.port())
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
     let mut policy = ActorPolicy::new(config, &spec)?;
+    let planner = match config.actor.mode {
+        ActorMode::Planner => Some(PlanClient::open(
+            &node,
+            sizing,
+            index as u32,
+            (spec.obs_dim, spec.act_dim, n_envs),
+        )?),
+        ActorMode::Policy => None,
+    };
+    let mut unit = vec![0.0f32; n_envs * spec.act_dim];
 
     let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
     let mut rng = StdRng::seed_from_u64(base_seed);
@@ -182,6 +208,25 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
                 let d = i % spec.act_dim;
                 *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
             }
+        } else if let Some(client) = &planner {
+            let mask = batch.reset_mask();
+            match client.plan(
+                &batch.obs,
+                mask,
+                true,
+                summary.env_steps,
+                &mut unit,
+                PLAN_TIMEOUT,
+            ) {
+                Ok(_) => {
+                    policy.to_bounds(&unit, &mut batch.actions);
+                    batch.just_reset.fill(false);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "no plan; acting with the policy network");
+                    policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
+                }
+            }
         } else {
             policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
         }
@@ -201,7 +246,8 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         }
         if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
             next_eval += config.actor.eval_every;
-            let (mean, length) = evaluate(config, &policy, &mut eval_rng).context("evaluation")?;
+            let (mean, length) =
+                evaluate(config, &policy, planner.as_ref(), &mut eval_rng).context("evaluation")?;
             metrics.send(MetricsSample {
                 layout_version: LAYOUT_VERSION,
                 kind: MetricKind::Eval as u32,
@@ -288,6 +334,7 @@ fn step_batch(
                 batch.envs[e].reset(rng.random(), obs);
                 batch.returns[e] = 0.0;
                 batch.lengths[e] = 0;
+                batch.just_reset[e] = true;
                 continue;
             }
             Err(err) => {
@@ -324,6 +371,7 @@ fn step_batch(
             batch.envs[e].reset(rng.random(), obs);
             batch.returns[e] = 0.0;
             batch.lengths[e] = 0;
+            batch.just_reset[e] = true;
         }
     }
 }
@@ -333,6 +381,7 @@ fn step_batch(
 fn evaluate(
     config: &RunConfig,
     policy: &ActorPolicy,
+    planner: Option<&PlanClient>,
     rng: &mut StdRng,
 ) -> anyhow::Result<(f64, u32)> {
     let mut env =
@@ -343,8 +392,23 @@ fn evaluate(
     let (mut total, mut steps) = (0.0, 0u64);
     for _ in 0..config.actor.eval_episodes {
         env.reset(rng.random(), &mut obs);
+        let mut first = true;
+        let mut unit = vec![0.0f32; spec.act_dim];
         loop {
-            policy.act(&obs, 1, true, rng, &mut action)?;
+            // In planner mode the evaluation acts on the plan without exploration noise.
+            let planned = planner.map(|client| {
+                let mask = u32::from(first);
+                client.plan(&obs, mask, false, 0, &mut unit, PLAN_TIMEOUT)
+            });
+            match planned {
+                Some(Ok(_)) => policy.to_bounds(&unit, &mut action),
+                Some(Err(e)) => {
+                    tracing::warn!(error = %e, "no plan for the evaluation; acting with the policy");
+                    policy.act(&obs, 1, true, rng, &mut action)?;
+                }
+                None => policy.act(&obs, 1, true, rng, &mut action)?,
+            }
+            first = false;
             let out = match env.step(&action, &mut obs) {
                 Ok(out) => out,
                 Err(err @ cash_sim::EnvError::Diverged { .. }) => {
@@ -382,6 +446,7 @@ mod tests {
             actions: vec![0.1; 2 * a],
             returns: vec![0.0; 2],
             lengths: vec![0; 2],
+            just_reset: vec![true; 2],
         };
         for (e, env) in batch.envs.iter_mut().enumerate() {
             env.reset(e as u64, &mut batch.obs[e * o..(e + 1) * o]);

@@ -1,9 +1,12 @@
-//! The actor's copy of the policy: loaded from the flat parameters the learner publishes, and
-//! asked for actions in the environment's bounds.
+//! The actor's copy of the policy: loaded from the flat parameters the learner publishes (SAC's
+//! policy, or TD-MPC's whole world model, whose π acts on the encoded observation), and asked for
+//! actions in the environment's bounds.
 
 use cash_model::flat::{self, FlatLayout};
 use cash_model::sac::{Policy, SacShape};
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor};
+use cash_proto::config::Algorithm;
 use cash_proto::services::{ParamsIn, ServiceError};
 use cash_proto::{ParamsHeader, RunConfig};
 use cash_sim::EnvSpec;
@@ -12,7 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 /// The latest policy this actor received, with what it knows of the learner's progress.
 pub(crate) struct ActorPolicy {
-    policy: Policy,
+    net: Net,
     layout: FlatLayout,
     low: Vec<f32>,
     high: Vec<f32>,
@@ -20,13 +23,34 @@ pub(crate) struct ActorPolicy {
     pub(crate) header: Option<ParamsHeader>,
 }
 
+/// The network that acts.
+enum Net {
+    Sac(Policy),
+    Tdmpc(Box<WorldModel>),
+}
+
 impl ActorPolicy {
     pub(crate) fn new(config: &RunConfig, spec: &EnvSpec) -> anyhow::Result<Self> {
-        let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
-        let policy = Policy::new(&shape, 0, &Device::Cpu)?;
-        let layout = policy.layout();
+        let net = match config.learner.algorithm {
+            Algorithm::Sac => {
+                let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
+                Net::Sac(Policy::new(&shape, 0, &Device::Cpu)?)
+            }
+            Algorithm::Tdmpc => {
+                let shape = TdmpcShape {
+                    obs_dim: spec.obs_dim,
+                    act_dim: spec.act_dim,
+                    config: config.tdmpc.clone(),
+                };
+                Net::Tdmpc(Box::new(WorldModel::new(&shape, 0, &Device::Cpu)?))
+            }
+        };
+        let layout = match &net {
+            Net::Sac(p) => p.layout(),
+            Net::Tdmpc(m) => m.layout(),
+        };
         Ok(Self {
-            policy,
+            net,
             layout,
             low: spec.action_low.clone(),
             high: spec.action_high.clone(),
@@ -38,7 +62,10 @@ impl ActorPolicy {
     /// policy in use is kept.
     pub(crate) fn load(&mut self, header: &ParamsHeader, params: &[f32]) -> anyhow::Result<()> {
         header.validate(self.layout.hash(), self.layout.len(), params.len())?;
-        flat::import(&self.layout, self.policy.vars(), params)?;
+        match &self.net {
+            Net::Sac(p) => flat::import(&self.layout, p.vars(), params)?,
+            Net::Tdmpc(m) => flat::import(&self.layout, m.layout_vars(), params)?,
+        }
         self.header = Some(*header);
         Ok(())
     }
@@ -64,22 +91,35 @@ impl ActorPolicy {
     ) -> anyhow::Result<()> {
         let act_dim = self.low.len();
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
-        let unit = if deterministic {
-            self.policy.mean_action(&obs)?
-        } else {
+        let mut noise = || -> anyhow::Result<Tensor> {
             let eps: Vec<f32> = (0..n * act_dim)
-                .map(|_| StandardNormal.sample(rng))
+                .map(|_| StandardNormal.sample(&mut *rng))
                 .collect();
-            self.policy
-                .sample(&obs, &Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)?
-                .0
+            Ok(Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)
         };
-        let unit = unit.flatten_all()?.to_vec1::<f32>()?;
+        let unit = match &self.net {
+            Net::Sac(p) if deterministic => p.mean_action(&obs)?,
+            Net::Sac(p) => p.sample(&obs, &noise()?)?.0,
+            Net::Tdmpc(m) => {
+                let out = m.pi(&m.encode(&obs)?, &noise()?)?;
+                if deterministic {
+                    out.mean
+                } else {
+                    out.action
+                }
+            }
+        };
+        self.to_bounds(&unit.flatten_all()?.to_vec1::<f32>()?, out);
+        Ok(())
+    }
+
+    /// Maps actions in [-1, 1] (the networks' and the planner's) to the environment's bounds.
+    pub(crate) fn to_bounds(&self, unit: &[f32], out: &mut [f32]) {
+        let act_dim = self.low.len();
         for (i, (o, u)) in out.iter_mut().zip(unit).enumerate() {
             let (lo, hi) = (self.low[i % act_dim], self.high[i % act_dim]);
             *o = lo + (u + 1.0) * 0.5 * (hi - lo);
         }
-        Ok(())
     }
 }
 
@@ -98,7 +138,10 @@ mod tests {
             .clone();
         let mut p = ActorPolicy::new(&config, &spec).unwrap();
         let mut params = Vec::new();
-        flat::export(p.policy.vars(), &mut params).unwrap();
+        let Net::Sac(policy) = &p.net else {
+            unreachable!("the default config trains SAC")
+        };
+        flat::export(policy.vars(), &mut params).unwrap();
         let header = ParamsHeader {
             layout_hash: p.layout.hash(),
             len: params.len() as u32,

@@ -62,6 +62,23 @@ struct Proc {
     restart_at: Option<tokio::time::Instant>,
 }
 
+impl Proc {
+    /// A process not started yet.
+    fn new(name: String, binary: &'static str, extra: Vec<String>, threads: usize) -> Self {
+        Self {
+            name,
+            binary,
+            extra,
+            threads,
+            pid: None,
+            generation: 0,
+            restarts: 0,
+            finished: false,
+            restart_at: None,
+        }
+    }
+}
+
 struct Exit {
     name: String,
     generation: u32,
@@ -96,7 +113,13 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         .unwrap_or_else(|| RunDir::new_id(&config.run.name));
     let scope = RunScope::new(&id).map_err(anyhow::Error::msg)?;
     let dir = RunDir::create(&runs_dir, &id, &config)?;
-    for name in ["cash-actor", "cash-learner"] {
+    let planner = config.actor.mode == cash_proto::config::ActorMode::Planner;
+    let binaries: &[&str] = if planner {
+        &["cash-actor", "cash-learner", "cash-planner"]
+    } else {
+        &["cash-actor", "cash-learner"]
+    };
+    for name in binaries {
         let path = opts.bin_dir.join(name);
         anyhow::ensure!(
             path.is_file(),
@@ -106,29 +129,22 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     }
     tracing::info!(run_id = %id, dir = %dir.root.display(), "run starting");
 
-    let mut procs = vec![Proc {
-        name: "learner".into(),
-        binary: "cash-learner",
-        extra: vec![],
-        threads: config.learner.threads,
-        pid: None,
-        generation: 0,
-        restarts: 0,
-        finished: false,
-        restart_at: None,
-    }];
+    let mut procs = vec![Proc::new(
+        "learner".into(),
+        "cash-learner",
+        vec![],
+        config.learner.threads,
+    )];
+    if planner {
+        procs.push(Proc::new("planner".into(), "cash-planner", vec![], 1));
+    }
     for i in 0..config.actor.count {
-        procs.push(Proc {
-            name: format!("actor-{i}"),
-            binary: "cash-actor",
-            extra: vec!["--index".into(), i.to_string()],
-            threads: 1,
-            pid: None,
-            generation: 0,
-            restarts: 0,
-            finished: false,
-            restart_at: None,
-        });
+        procs.push(Proc::new(
+            format!("actor-{i}"),
+            "cash-actor",
+            vec!["--index".into(), i.to_string()],
+            1,
+        ));
     }
 
     let (metrics_tx, mut metrics_rx) = mpsc::unbounded_channel();

@@ -19,6 +19,11 @@ fn every_shipped_config_loads_and_its_environment_builds() {
     names.sort();
     assert_eq!(
         names,
-        ["sac-dmc-walker-walk", "sac-pendulum", "sac-walker2d"]
+        [
+            "sac-dmc-walker-walk",
+            "sac-pendulum",
+            "sac-walker2d",
+            "tdmpc-pendulum"
+        ]
     );
 }

@@ -2,8 +2,7 @@
 //! 5 000 env steps must lift the deterministic evaluation return far above a random policy's
 //! (about −1 200 to −1 600) — the full 20 000-step run reaches about −150.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
 
 #[test]
 fn sac_learns_pendulum_through_the_supervisor() {
@@ -26,18 +25,7 @@ fn sac_learns_pendulum_through_the_supervisor() {
         "default config changed shape"
     );
     std::fs::write(&config, text).unwrap();
-    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor")))
-        .args(["run", "--config"])
-        .arg(&config)
-        .args(["--run-id", &format!("tlearn{}", std::process::id())])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = common::run_to_end(&config, &format!("tlearn{}", std::process::id()));
     let eval: f64 = stdout
         .split("last evaluation return ")
         .nth(1)

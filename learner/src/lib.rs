@@ -1,10 +1,11 @@
-//! The learner: drains the actors' transitions into a replay, trains SAC, broadcasts the policy
-//! parameters every `learner.publish_every` updates, and checkpoints so that a restarted learner
+//! The learner: drains the actors' transitions into a replay, trains SAC or TD-MPC, broadcasts
+//! the policy (SAC) or world model (TD-MPC) parameters every `learner.publish_every` updates, and checkpoints so that a restarted learner
 //! resumes where the last checkpoint left it.
 //!
 //! It also enforces the update-to-data ratio: each publication grants the actors an env-step
 //! budget, and the learner never sleeps without having granted every step it can train on.
 
+mod algorithm;
 pub mod replay;
 pub mod sac;
 pub mod sequences;
@@ -14,7 +15,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use cash_model::checkpoint;
-use cash_model::sac::SacShape;
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsOut, Sizing, TransitionsIn};
 use cash_proto::{
@@ -26,8 +26,9 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use replay::Replay;
-use sac::{Sac, UpdateStats};
+use algorithm::Algorithm;
+use sac::UpdateStats;
+use sequences::Step;
 
 /// File stem of the learner's checkpoints in `<run>/checkpoints/`.
 pub const CHECKPOINT_STEM: &str = "learner";
@@ -45,9 +46,10 @@ pub struct Counters {
     pub actor_env_steps: Vec<u64>,
     /// Parameter publications made.
     pub publications: u64,
-    /// Step counts of the policy, Q and temperature optimisers.
+    /// Step counts of the three optimisers (SAC: policy, Q, temperature; TD-MPC: encoder,
+    /// model, policy).
     pub optimizer_steps: [u64; 3],
-    /// Hash of the published policy layout.
+    /// Hash of the published parameter layout.
     pub layout_hash: u64,
 }
 
@@ -76,8 +78,7 @@ pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
 
 struct Learner<'a> {
     config: &'a RunConfig,
-    sac: Sac,
-    replay: Replay,
+    algorithm: Algorithm,
     layout: TransitionLayout,
     act_low: Vec<f32>,
     act_high: Vec<f32>,
@@ -109,13 +110,11 @@ pub fn run(
         .map_err(anyhow::Error::msg)?
         .spec()
         .clone();
-    let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
-    let sac = Sac::new(&shape, &config.sac, config.run.seed)?;
-    let layout_hash = sac.policy.layout().hash();
+    let algorithm = Algorithm::new(config, spec.obs_dim, spec.act_dim)?;
+    let layout_hash = algorithm.layout().hash();
     let mut learner = Learner {
         config,
-        sac,
-        replay: Replay::new(spec.obs_dim, spec.act_dim, config.learner.replay_capacity),
+        algorithm,
         layout: TransitionLayout {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
@@ -142,7 +141,7 @@ pub fn run(
         actors: config.actor.count,
     };
     let transitions = TransitionsIn::open(&node, sizing, learner.layout)?;
-    let params = ParamsOut::open(&node, sizing, learner.sac.policy.layout().len())?;
+    let params = ParamsOut::open(&node, sizing, learner.algorithm.layout().len())?;
     let metrics = MetricsOut::open(&node, sizing)?;
     let waitset = WaitSetBuilder::new()
         .create::<Ipc>()
@@ -169,16 +168,19 @@ pub fn run(
         learner.refused += refused_samples;
         tracing::debug!(
             received = learner.received(),
-            replay = learner.replay.len(),
+            replay = learner.algorithm.replay_len(),
             updates = learner.counters.updates,
             granted = learner.granted,
             "loop"
         );
-        if learner.can_train() {
-            let batch = learner
-                .replay
-                .sample(config.learner.batch_size, &mut learner.rng)?;
-            let stats = learner.sac.update(&batch, &mut learner.rng)?;
+        let stats = if learner.can_train() {
+            learner
+                .algorithm
+                .update(config.learner.batch_size, &mut learner.rng)?
+        } else {
+            None
+        };
+        if let Some(stats) = stats {
             learner.counters.updates += 1;
             window.add(stats);
             let updates = learner.counters.updates;
@@ -228,7 +230,7 @@ impl Learner<'_> {
         let l = &self.config.learner;
         let received = self.received();
         let seed = self.config.actor.seed_steps;
-        self.replay.len() >= l.batch_size
+        self.algorithm.replay_len() >= l.batch_size
             && received >= seed
             && (self.counters.updates as f64) < l.updates_per_env_step * (received - seed) as f64
     }
@@ -243,7 +245,7 @@ impl Learner<'_> {
             + ((self.counters.updates + l.publish_every) as f64 / l.updates_per_env_step).ceil()
                 as u64;
         let for_replay = self.received()
-            + (l.batch_size.saturating_sub(self.replay.len()) as u64)
+            + (l.batch_size.saturating_sub(self.algorithm.replay_len()) as u64)
             + per_publication;
         for_updates.max(for_replay).max(seed)
     }
@@ -273,12 +275,16 @@ impl Learner<'_> {
                 let env_action = record[layout.action() + d].clamp(lo, hi);
                 *x = 2.0 * (env_action - lo) / (hi - lo) - 1.0;
             }
-            self.replay.push(
-                &record[..o],
-                &action,
-                record[layout.reward()],
-                &record[layout.next_obs()..layout.next_obs() + o],
-                record[layout.terminated()] != 0.0,
+            self.algorithm.push(
+                (header.actor, record[layout.env()] as u32),
+                Step {
+                    obs: &record[..o],
+                    action: &action,
+                    reward: record[layout.reward()],
+                    next_obs: &record[layout.next_obs()..layout.next_obs() + o],
+                    terminated: record[layout.terminated()] != 0.0,
+                    truncated: record[layout.truncated()] != 0.0,
+                },
             );
         }
         let actor = header.actor as usize;
@@ -302,9 +308,9 @@ impl Learner<'_> {
 
     fn publish(&mut self, params: &ParamsOut) -> anyhow::Result<()> {
         self.flat.clear();
-        self.sac.export_policy(&mut self.flat)?;
-        if let Err(e) = check_finite("policy parameters", &self.flat) {
-            anyhow::bail!("the policy diverged, not publishing it: {e}");
+        self.algorithm.export(&mut self.flat)?;
+        if let Err(e) = check_finite("parameters", &self.flat) {
+            anyhow::bail!("the networks diverged, not publishing them: {e}");
         }
         self.counters.publications += 1;
         let budget = self.budget();
@@ -337,11 +343,11 @@ impl Learner<'_> {
     }
 
     fn checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
-        self.counters.optimizer_steps = self.sac.optimizer_steps();
+        self.counters.optimizer_steps = self.algorithm.optimizer_steps();
         let path = checkpoint::path_of(dir, CHECKPOINT_STEM, self.counters.updates);
         checkpoint::save(
             &path,
-            &self.sac.state_tensors(),
+            &self.algorithm.state_tensors()?,
             &serde_json::to_value(&self.counters)?,
         )?;
         checkpoint::prune(dir, CHECKPOINT_STEM, self.config.learner.keep_checkpoints)?;
@@ -366,7 +372,7 @@ impl Learner<'_> {
             "{}: written for another network layout or actor count than this config's",
             path.display()
         );
-        self.sac.restore(&ckpt, counters.optimizer_steps)?;
+        self.algorithm.restore(&ckpt, counters.optimizer_steps)?;
         self.rng = StdRng::seed_from_u64(self.config.run.seed ^ counters.updates);
         tracing::info!(path = %path.display(), updates = counters.updates, "resumed from checkpoint");
         self.counters = counters;
@@ -418,7 +424,7 @@ impl Window {
                 self.sum.alpha,
                 self.sum.entropy / n,
                 rate,
-                learner.replay.len() as f32,
+                learner.algorithm.replay_len() as f32,
             ],
         };
         *self = Window::new(learner.counters.updates);

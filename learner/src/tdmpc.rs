@@ -120,6 +120,11 @@ impl Tdmpc {
         })
     }
 
+    /// Length H of the sub-trajectories it trains on.
+    pub fn horizon(&self) -> usize {
+        self.config.horizon
+    }
+
     /// Mean of two randomly chosen Qs (`min`: their minimum) at (z, a), decoded to scalars.
     fn two_q(
         &self,

@@ -151,8 +151,9 @@ struct Batcher<'c> {
     obs_dim: usize,
     /// Version of the loaded parameters (0: none yet).
     params_version: u64,
-    /// Warm start of every (actor, environment) seen.
-    warm: HashMap<(u32, u32), WarmStart>,
+    /// Warm start of every (actor, environment, exploring) seen: an actor's evaluation episodes
+    /// plan apart from its training environments.
+    warm: HashMap<(u32, u32, bool), WarmStart>,
     q_pair: StdRng,
     summary: PlannerSummary,
 }
@@ -215,11 +216,11 @@ impl Batcher<'_> {
             let h = request.user_header();
             obs.extend_from_slice(request.payload());
             for e in 0..h.envs {
-                keys.push((h.actor, e));
+                keys.push((h.actor, e, explore));
                 let seed = self.config.run.seed ^ (u64::from(h.actor) << 32) ^ u64::from(e);
                 let w = self
                     .warm
-                    .entry((h.actor, e))
+                    .entry((h.actor, e, explore))
                     .or_insert_with(|| WarmStart::new(horizon, act_dim, seed));
                 if h.reset_mask & (1 << e) != 0 {
                     w.reset();

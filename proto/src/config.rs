@@ -201,6 +201,20 @@ pub struct ActorConfig {
     pub eval_every: u64,
     /// Episodes per evaluation.
     pub eval_episodes: usize,
+    /// How the actor chooses actions after the seed phase: `"policy"` (the learner's policy
+    /// network alone) or `"planner"` (ask the planner process; learner algorithm `tdmpc`).
+    pub mode: ActorMode,
+}
+
+/// How an actor acts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ActorMode {
+    /// The published policy network (SAC's policy, or TD-MPC's π over the encoded state).
+    #[serde(rename = "policy")]
+    Policy,
+    /// MPPI plans from the planner service (TD-MPC).
+    #[serde(rename = "planner")]
+    Planner,
 }
 
 impl Default for ActorConfig {
@@ -212,6 +226,7 @@ impl Default for ActorConfig {
             publish_batch: 64,
             eval_every: 2000,
             eval_episodes: 5,
+            mode: ActorMode::Policy,
         }
     }
 }
@@ -222,6 +237,9 @@ pub enum Algorithm {
     /// Soft Actor-Critic (Haarnoja et al. 2018, automatic temperature).
     #[serde(rename = "sac")]
     Sac,
+    /// TD-MPC's world model (Hansen et al. 2022/2024), settings in `[tdmpc]`.
+    #[serde(rename = "tdmpc")]
+    Tdmpc,
 }
 
 /// The learner process.
@@ -473,6 +491,16 @@ impl RunConfig {
         check(a.envs >= 1, "actor.envs", "must be ≥ 1")?;
         check(a.publish_batch >= 1, "actor.publish_batch", "must be ≥ 1")?;
         check(a.eval_episodes >= 1, "actor.eval_episodes", "must be ≥ 1")?;
+        check(
+            a.mode == ActorMode::Policy || self.learner.algorithm == Algorithm::Tdmpc,
+            "actor.mode",
+            "\"planner\" needs learner.algorithm = \"tdmpc\"",
+        )?;
+        check(
+            a.mode == ActorMode::Policy || a.envs <= crate::messages::MAX_PLAN_ENVS,
+            "actor.envs",
+            "must be at most 32 in planner mode (one plan request per actor batch)",
+        )?;
         let l = &self.learner;
         check(l.batch_size >= 1, "learner.batch_size", "must be ≥ 1")?;
         check(
