@@ -5,13 +5,12 @@
 use cash_model::flat::{self, FlatLayout};
 use cash_model::sac::{Policy, SacShape};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
-use cash_model::{Device, Tensor};
+use cash_model::{standard_normal, Device, Tensor};
 use cash_proto::config::Algorithm;
 use cash_proto::services::{ParamsIn, ServiceError};
 use cash_proto::{ParamsHeader, RunConfig};
 use cash_sim::EnvSpec;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, StandardNormal};
 
 /// The latest policy this actor received, with what it knows of the learner's progress.
 pub(crate) struct ActorPolicy {
@@ -61,10 +60,9 @@ impl ActorPolicy {
     /// Takes a published parameter set; a mismatched or non-finite one is refused and the
     /// policy in use is kept.
     pub(crate) fn load(&mut self, header: &ParamsHeader, params: &[f32]) -> anyhow::Result<()> {
-        header.validate(self.layout.hash(), self.layout.len(), params.len())?;
         match &self.net {
-            Net::Sac(p) => flat::import(&self.layout, p.vars(), params)?,
-            Net::Tdmpc(m) => flat::import(&self.layout, m.layout_vars(), params)?,
+            Net::Sac(p) => flat::import_published(&self.layout, p.vars(), header, params)?,
+            Net::Tdmpc(m) => flat::import_published(&self.layout, m.layout_vars(), header, params)?,
         }
         self.header = Some(*header);
         Ok(())
@@ -91,17 +89,11 @@ impl ActorPolicy {
     ) -> anyhow::Result<()> {
         let act_dim = self.low.len();
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
-        let mut noise = || -> anyhow::Result<Tensor> {
-            let eps: Vec<f32> = (0..n * act_dim)
-                .map(|_| StandardNormal.sample(&mut *rng))
-                .collect();
-            Ok(Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)
-        };
         let unit = match &self.net {
             Net::Sac(p) if deterministic => p.mean_action(&obs)?,
-            Net::Sac(p) => p.sample(&obs, &noise()?)?.0,
+            Net::Sac(p) => p.sample(&obs, &standard_normal(rng, &[n, act_dim])?)?.0,
             Net::Tdmpc(m) => {
-                let out = m.pi(&m.encode(&obs)?, &noise()?)?;
+                let out = m.pi(&m.encode(&obs)?, &standard_normal(rng, &[n, act_dim])?)?;
                 if deterministic {
                     out.mean
                 } else {

@@ -122,6 +122,16 @@ fn assert_nothing_left(run_id: &str) {
     );
 }
 
+/// SIGKILLs `process` (the `what` of the messages) of the run in `dir` and waits until the
+/// supervisor has started another.
+fn kill_and_await_restart(dir: &Path, process: &str, what: &str) {
+    let first = pid_of(dir, process).unwrap_or_else(|| panic!("{what} pid listed"));
+    kill(first, libc::SIGKILL);
+    wait_for(30, &format!("a restarted {what}"), || {
+        pid_of(dir, process).is_some_and(|p| p != first)
+    });
+}
+
 fn log_of(dir: &Path, process: &str) -> String {
     std::fs::read_to_string(dir.join("logs").join(format!("{process}.jsonl"))).unwrap_or_default()
 }
@@ -134,11 +144,7 @@ fn killed_actor_is_restarted_and_learning_goes_on() {
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
     wait_for(60, "learner updates", || reported_updates(&dir) >= 100);
-    let first = pid_of(&dir, "actor-0").expect("actor pid listed");
-    kill(first, libc::SIGKILL);
-    wait_for(30, "a restarted actor", || {
-        pid_of(&dir, "actor-0").is_some_and(|p| p != first)
-    });
+    kill_and_await_restart(&dir, "actor-0", "actor");
     let at_restart = reported_updates(&dir);
     let (ok, out) = finish(child);
     assert!(ok, "supervisor failed: {out}");
@@ -163,11 +169,7 @@ fn killed_learner_resumes_from_its_latest_checkpoint() {
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
     wait_for(90, "two checkpoints", || cash_model_checkpoints(&dir) >= 2);
-    let first = pid_of(&dir, "learner").expect("learner pid listed");
-    kill(first, libc::SIGKILL);
-    wait_for(30, "a restarted learner", || {
-        pid_of(&dir, "learner").is_some_and(|p| p != first)
-    });
+    kill_and_await_restart(&dir, "learner", "learner");
     wait_for(30, "the resume message", || {
         log_of(&dir, "learner").contains("resumed from checkpoint")
     });

@@ -6,10 +6,9 @@ use cash_model::adam::Adam;
 use cash_model::checkpoint::Checkpoint;
 use cash_model::flat;
 use cash_model::sac::{Policy, SacShape, TwinQ};
-use cash_model::{Device, Tensor, Var};
+use cash_model::{scalar, standard_normal, Device, Tensor, Var};
 use cash_proto::config::SacConfig;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, StandardNormal};
 
 use crate::replay::Batch;
 
@@ -39,17 +38,6 @@ pub struct Sac {
     gamma: f64,
     tau: f64,
     act_dim: usize,
-}
-
-fn noise(rng: &mut StdRng, n: usize, act_dim: usize) -> cash_model::Result<Tensor> {
-    let eps: Vec<f32> = (0..n * act_dim)
-        .map(|_| StandardNormal.sample(rng))
-        .collect();
-    Ok(Tensor::from_vec(eps, (n, act_dim), &Device::Cpu)?)
-}
-
-fn scalar(t: &Tensor) -> cash_model::Result<f32> {
-    Ok(t.to_dtype(cash_model::DType::F32)?.to_scalar::<f32>()?)
 }
 
 impl Sac {
@@ -87,7 +75,7 @@ impl Sac {
         // 1. Critic: y = r + γ·(1 − terminated)·(min Q̄(s′, a′) − α·log π(a′|s′)), a′ ~ π(·|s′).
         let (next_action, next_log_prob) = self
             .policy
-            .sample(&batch.next_obs, &noise(rng, n, self.act_dim)?)?;
+            .sample(&batch.next_obs, &standard_normal(rng, &[n, self.act_dim])?)?;
         let next_value =
             (self.q.target_min(&batch.next_obs, &next_action)? - (next_log_prob * alpha)?)?;
         let target = (&batch.reward + (batch.not_done.mul(&next_value)? * self.gamma)?)?.detach();
@@ -99,7 +87,7 @@ impl Sac {
         //    The Q gradients this produces are discarded: only the policy's optimiser steps.
         let (action, log_prob) = self
             .policy
-            .sample(&batch.obs, &noise(rng, n, self.act_dim)?)?;
+            .sample(&batch.obs, &standard_normal(rng, &[n, self.act_dim])?)?;
         let (q1, q2) = self.q.online(&batch.obs, &action)?;
         let policy_loss = ((&log_prob * alpha)? - q1.minimum(&q2)?)?.mean_all()?;
         self.policy_opt.step(&policy_loss.backward()?)?;

@@ -12,11 +12,10 @@
 
 use cash_model::adam::{clip_grad_norm, Adam};
 use cash_model::tdmpc::WorldModel;
-use cash_model::{Device, Tensor, Var};
+use cash_model::{scalar, standard_normal, Device, Tensor, Var};
 use cash_proto::config::TdmpcConfig;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
-use rand_distr::{Distribution, StandardNormal};
 
 /// A batch of sub-trajectories, time-major: `obs` `[H+1, B, obs]`, `actions` `[H, B, act]`,
 /// `rewards` and `terminated` (1.0 where s_{t+1} is terminal) `[H, B, 1]`.
@@ -81,29 +80,13 @@ pub struct Tdmpc {
     config: TdmpcConfig,
 }
 
-fn normal(rng: &mut StdRng, dims: &[usize]) -> cash_model::Result<Tensor> {
-    let n = dims.iter().product();
-    let eps: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
-    Ok(Tensor::from_vec(eps, dims, &Device::Cpu)?)
-}
-
-fn scalar(t: &Tensor) -> cash_model::Result<f32> {
-    Ok(t.to_scalar::<f32>()?)
-}
-
 impl Tdmpc {
     /// Optimisers for `model`: the encoder at `lr · enc_lr_scale`, dynamics, reward and Qs at `lr`,
     /// the policy at `lr`.
     pub fn new(model: WorldModel, config: &TdmpcConfig) -> cash_model::Result<Self> {
         let encoder = model.encoder_vars();
+        let rest = model.dynamics_reward_q_vars();
         let policy = model.policy_vars();
-        let is_in = |set: &[Var], v: &Var| set.iter().any(|s| s.id() == v.id());
-        let rest: Vec<Var> = model
-            .named_vars()
-            .into_iter()
-            .map(|(_, v)| v.clone())
-            .filter(|v| !is_in(&encoder, v) && !is_in(&policy, v))
-            .collect();
         let mut model_vars = encoder.clone();
         model_vars.extend(rest.iter().cloned());
         Ok(Self {
@@ -135,12 +118,9 @@ impl Tdmpc {
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let pair = sample(rng, self.model.shape.config.num_q, 2);
-        let logits = self.model.q_logits(z, a, target, None)?;
-        let h = self.model.two_hot();
-        let (q1, q2) = (
-            h.decode(&logits[pair.index(0)])?,
-            h.decode(&logits[pair.index(1)])?,
-        );
+        let [q1, q2] = self
+            .model
+            .q_values(z, a, target, [pair.index(0), pair.index(1)])?;
         Ok(if min {
             q1.minimum(&q2)?
         } else {
@@ -166,7 +146,7 @@ impl Tdmpc {
             .detach();
         let next_pi = self
             .model
-            .pi(&next_z, &normal(rng, &[horizon, b, act_dim])?)?;
+            .pi(&next_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
         let next_q = self.two_q(&next_z, &next_pi.action.detach(), true, true, rng)?;
         let not_done = (1.0 - &batch.terminated)?;
         let td_target = (&batch.rewards + (not_done * next_q)?.affine(c.discount, 0.0)?)?.detach();
@@ -174,40 +154,30 @@ impl Tdmpc {
         // 2. Unroll the latent dynamics from h(s_0) and accumulate the ρ-weighted losses.
         let mut z = self.model.encode(&batch.obs.get(0)?)?;
         let mut latents = vec![z.clone()];
-        let (mut consistency, mut reward_loss, mut value_loss) = (
-            Tensor::zeros((), cash_model::DType::F32, &Device::Cpu)?,
-            None,
-            None,
-        );
+        let zero = || Tensor::zeros((), cash_model::DType::F32, &Device::Cpu);
+        let (mut consistency, mut reward_loss, mut value_loss) = (zero()?, zero()?, zero()?);
         for t in 0..horizon {
             let weight = c.rho.powi(t as i32);
             let a = batch.actions.get(t)?;
-            let r = batch.rewards.get(t)?;
             let target = td_target.get(t)?;
-            let rl = h.loss(&self.model.reward_logits(&z, &a)?, &r)?.mean_all()?;
-            let qs = self.model.q_logits(&z, &a, false, Some(rng))?;
-            let mut vl = Tensor::zeros((), cash_model::DType::F32, &Device::Cpu)?;
-            for q in &qs {
-                vl = (vl + h.loss(q, &target)?.mean_all()?)?;
+            let rl = h
+                .loss(&self.model.reward_logits(&z, &a)?, &batch.rewards.get(t)?)?
+                .mean_all()?;
+            reward_loss = (reward_loss + (rl * weight)?)?;
+            let mut vl = zero()?;
+            for q in self.model.q_logits(&z, &a, false, Some(rng))? {
+                vl = (vl + h.loss(&q, &target)?.mean_all()?)?;
             }
+            value_loss = (value_loss + (vl * weight)?)?;
             z = self.model.next(&z, &a)?;
             let cl = (&z - next_z.get(t)?)?.sqr()?.mean_all()?;
             consistency = (consistency + (cl * weight)?)?;
-            reward_loss = Some(match reward_loss {
-                None => (rl * weight)?,
-                Some(acc) => (acc + (rl * weight)?)?,
-            });
-            value_loss = Some(match value_loss {
-                None => (vl * weight)?,
-                Some(acc) => (acc + (vl * weight)?)?,
-            });
             latents.push(z.clone());
         }
         let inv_h = 1.0 / horizon as f64;
         let consistency = (consistency * inv_h)?;
-        let reward_loss = (reward_loss.expect("horizon ≥ 1") * inv_h)?;
-        let value_loss =
-            (value_loss.expect("horizon ≥ 1") * (inv_h / self.model.shape.config.num_q as f64))?;
+        let reward_loss = (reward_loss * inv_h)?;
+        let value_loss = (value_loss * (inv_h / self.model.shape.config.num_q as f64))?;
         let total = ((&consistency * c.consistency_coef)?
             + (&reward_loss * c.reward_coef)?
             + (&value_loss * c.value_coef)?)?;
@@ -254,9 +224,8 @@ impl Tdmpc {
 
     fn named_state_vars(&self) -> Vec<(String, Var)> {
         self.model
-            .named_vars()
+            .named_published_vars()
             .into_iter()
-            .chain(self.model.named_target_vars())
             .map(|(n, v)| (n, v.clone()))
             .collect()
     }
@@ -303,7 +272,7 @@ impl Tdmpc {
         let dims = zs.dims().to_vec();
         let pi = self.model.pi(
             &zs,
-            &normal(rng, &[dims[0], dims[1], self.model.shape.act_dim])?,
+            &standard_normal(rng, &[dims[0], dims[1], self.model.shape.act_dim])?,
         )?;
         let q = self.two_q(&zs, &pi.action, false, false, rng)?;
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;

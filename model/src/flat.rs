@@ -65,6 +65,18 @@ pub fn export<'a>(vars: impl IntoIterator<Item = &'a Var>, out: &mut Vec<f32>) -
     Ok(())
 }
 
+/// Sets `vars` (which must follow `layout`) from a parameter set the learner published, refusing
+/// one whose header names another layout, length or version (what every reader does).
+pub fn import_published<'a>(
+    layout: &FlatLayout,
+    vars: impl IntoIterator<Item = &'a Var>,
+    header: &cash_proto::ParamsHeader,
+    flat: &[f32],
+) -> Result<()> {
+    header.validate(layout.hash(), layout.len(), flat.len())?;
+    import(layout, vars, flat)
+}
+
 /// Sets `vars` (which must follow `layout`) from `flat`, refusing a wrong length or non-finite
 /// values before anything is changed.
 pub fn import<'a>(

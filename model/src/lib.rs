@@ -22,6 +22,9 @@ pub enum ModelError {
     /// A flat parameter slice does not fit the layout.
     #[error("parameters: {0}")]
     Layout(String),
+    /// A published parameter set's header does not fit the layout.
+    #[error(transparent)]
+    Protocol(#[from] cash_proto::ProtocolError),
     /// A checkpoint could not be written or read.
     #[error("checkpoint {file}: {message}")]
     Checkpoint {
@@ -34,3 +37,19 @@ pub enum ModelError {
 
 /// Result of this crate.
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+/// A tensor of shape `dims` of standard normal draws from `rng` (row-major order), the noise of
+/// every reparameterised sample in the project, so that a seed fixes it.
+pub fn standard_normal(rng: &mut impl rand::Rng, dims: &[usize]) -> Result<Tensor> {
+    use rand_distr::Distribution;
+    let n = dims.iter().product();
+    let eps: Vec<f32> = (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(rng))
+        .collect();
+    Ok(Tensor::from_vec(eps, dims, &Device::Cpu)?)
+}
+
+/// The value of a one-element tensor as f32.
+pub fn scalar(t: &Tensor) -> Result<f32> {
+    Ok(t.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+}

@@ -159,6 +159,24 @@ impl WorldModel {
             .collect()
     }
 
+    /// The values of Qs `which` (or of those target Qs) at (z, a), decoded: only those two
+    /// networks run (targets and the planner's terminal value use two of the ensemble).
+    pub fn q_values(
+        &self,
+        z: &Tensor,
+        a: &Tensor,
+        target: bool,
+        which: [usize; 2],
+    ) -> Result<[Tensor; 2]> {
+        let za = Tensor::cat(&[z, a], D::Minus1)?;
+        let nets = if target { &self.target_qs } else { &self.qs };
+        let h = self.two_hot();
+        Ok([
+            h.decode(&nets[which[0]].forward(&za, None)?)?,
+            h.decode(&nets[which[1]].forward(&za, None)?)?,
+        ])
+    }
+
     /// π(z): the squashed mean, a squashed sample (noise from `noise`, standard normal of the
     /// action's shape) and its log-probability.
     pub fn pi(&self, z: &Tensor, noise: &Tensor) -> Result<PolicyOutput> {
@@ -205,46 +223,48 @@ impl WorldModel {
         v
     }
 
-    /// The target Qs' parameters with their names.
-    pub fn named_target_vars(&self) -> Vec<(String, &Var)> {
-        self.target_qs.iter().flat_map(Net::named_vars).collect()
-    }
-
     /// The encoder's parameters (TD-MPC2 trains them at a scaled learning rate).
     pub fn encoder_vars(&self) -> Vec<Var> {
-        self.encoder
-            .named_vars()
-            .into_iter()
-            .map(|(_, v)| v.clone())
-            .collect()
+        vars_of([&self.encoder])
+    }
+
+    /// The dynamics', reward's and Qs' parameters (trained at the full learning rate), in
+    /// [`WorldModel::named_vars`] order.
+    pub fn dynamics_reward_q_vars(&self) -> Vec<Var> {
+        vars_of([&self.dynamics, &self.reward].into_iter().chain(&self.qs))
     }
 
     /// The policy's parameters (trained by their own optimiser on the policy loss).
     pub fn policy_vars(&self) -> Vec<Var> {
-        self.policy
-            .named_vars()
-            .into_iter()
-            .map(|(_, v)| v.clone())
-            .collect()
+        vars_of([&self.policy])
     }
 
-    /// Everything the planner, actors and cache-server load: the trained parameters and the
-    /// target Qs (the planner's terminal value), in one flat layout.
+    /// Everything the planner, actors and cache-server load, with names: the trained parameters
+    /// and the target Qs (the planner's terminal value).
+    pub fn named_published_vars(&self) -> Vec<(String, &Var)> {
+        let mut v = self.named_vars();
+        v.extend(self.target_qs.iter().flat_map(Net::named_vars));
+        v
+    }
+
+    /// The flat layout of [`WorldModel::named_published_vars`].
     pub fn layout(&self) -> FlatLayout {
-        let all: Vec<(String, &Var)> = self
-            .named_vars()
-            .into_iter()
-            .chain(self.named_target_vars())
-            .collect();
+        let all = self.named_published_vars();
         FlatLayout::of(all.iter().map(|(n, v)| (n.as_str(), *v)))
     }
 
     /// The variables of [`WorldModel::layout`], in its order.
     pub fn layout_vars(&self) -> Vec<&Var> {
-        self.named_vars()
+        self.named_published_vars()
             .into_iter()
-            .chain(self.named_target_vars())
             .map(|(_, v)| v)
             .collect()
     }
+}
+
+fn vars_of<'a>(nets: impl IntoIterator<Item = &'a Net>) -> Vec<Var> {
+    nets.into_iter()
+        .flat_map(Net::named_vars)
+        .map(|(_, v)| v.clone())
+        .collect()
 }

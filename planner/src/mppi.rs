@@ -232,7 +232,7 @@ fn estimate_value(
     }
     let zeros = Tensor::zeros((n, a), cash_model::DType::F32, &Device::Cpu)?;
     let pi = model.pi(&z, &zeros)?.action;
-    let qs = model.q_logits(&z, &pi, false, None)?;
-    let q = ((two_hot.decode(&qs[pair[0]])? + two_hot.decode(&qs[pair[1]])?)? * 0.5)?;
+    let [q1, q2] = model.q_values(&z, &pi, false, pair)?;
+    let q = ((q1 + q2)? * 0.5)?;
     rows(&(total + (q * weight)?)?)
 }

@@ -108,13 +108,8 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         params.ready.clear();
         // Newest parameters first, so that this batch plans with them.
         let loaded = params.latest(|header, values| {
-            header
-                .validate(layout.hash(), layout.len(), values.len())
-                .map_err(anyhow::Error::from)
-                .and_then(|()| {
-                    flat::import(&layout, planner.model.layout_vars(), values)?;
-                    Ok(header.version)
-                })
+            flat::import_published(&layout, planner.model.layout_vars(), header, values)
+                .map(|()| header.version)
         })?;
         match loaded {
             Some(Ok(version)) => {
@@ -212,22 +207,25 @@ impl Batcher<'_> {
         let act_dim = self.model.shape.act_dim;
         let mut obs = Vec::new();
         let mut keys = Vec::new();
+        // The group's warm starts are taken out of the map for the call and put back after it.
+        let mut batch = Vec::new();
         for request in &group {
             let h = request.user_header();
             obs.extend_from_slice(request.payload());
             for e in 0..h.envs {
-                keys.push((h.actor, e, explore));
+                let key = (h.actor, e, explore);
                 let seed = self.config.run.seed ^ (u64::from(h.actor) << 32) ^ u64::from(e);
-                let w = self
+                let mut w = self
                     .warm
-                    .entry((h.actor, e, explore))
-                    .or_insert_with(|| WarmStart::new(horizon, act_dim, seed));
+                    .remove(&key)
+                    .unwrap_or_else(|| WarmStart::new(horizon, act_dim, seed));
                 if h.reset_mask & (1 << e) != 0 {
                     w.reset();
                 }
+                keys.push(key);
+                batch.push(w);
             }
         }
-        let mut batch: Vec<WarmStart> = keys.iter().map(|k| self.warm[k].clone()).collect();
         let step = PlanStep {
             horizon,
             discount: self.config.tdmpc.discount,
@@ -244,9 +242,7 @@ impl Batcher<'_> {
             &mut self.q_pair,
         )
         .context("planning a batch")?;
-        for (key, w) in keys.iter().zip(batch) {
-            self.warm.insert(*key, w);
-        }
+        self.warm.extend(keys.iter().copied().zip(batch));
         self.summary.batches += 1;
         self.summary.envs_planned += rows as u64;
         let mut row = 0;

@@ -31,8 +31,8 @@ impl Env for ActionRepeat {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
-        self.inner.reset(seed, obs);
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        self.inner.initial_state(seed)
     }
 
     fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {

@@ -15,7 +15,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::physics::Physics;
 use crate::tolerance::{Sigmoid, Tolerance};
-use crate::{check_action, write_f32, Env, EnvError, EnvSpec, StepOutcome};
+use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
 const XML: &str = include_str!("../assets/dmc_walker.xml");
 /// dm_control's `_CONTROL_TIMESTEP` / the model's timestep.
@@ -117,6 +117,19 @@ impl DmcWalker {
         })
     }
 
+    /// `orientations ++ height ++ velocity` (dm_control's `flatten_observation` order) into the
+    /// observation buffer.
+    fn read_obs(&mut self) {
+        let height = self.torso_height();
+        let p = &mut self.physics;
+        p.obs.clear();
+        for xmat in &p.data.xmat()[1..] {
+            p.obs.extend([xmat[0], xmat[2]]);
+        }
+        p.obs.push(height);
+        p.obs.extend_from_slice(p.data.qvel());
+    }
+
     fn torso_height(&self) -> f64 {
         self.physics.data.xpos()[self.torso][2]
     }
@@ -147,22 +160,21 @@ impl Env for DmcWalker {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let mut qpos = self.physics.init_qpos.clone();
         for &(address, lo, hi) in &self.random_joints {
             qpos[address] = rng.random_range(lo..hi);
         }
-        let qvel = self.physics.init_qvel.clone();
-        self.reset_to(&qpos, &qvel, obs)
-            .expect("a randomised pose within the joint ranges is finite and of the model's shape");
+        (qpos, self.physics.init_qvel.clone())
     }
 
     fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
         // dm_control's after_reset runs mj_forward with actuation disabled.
         self.physics.reset_to(&self.spec, qpos, qvel, false)?;
         self.steps = 0;
-        write_f32(obs, &self.observation_f64());
+        self.read_obs();
+        self.physics.emit(obs);
         Ok(())
     }
 
@@ -177,10 +189,9 @@ impl Env for DmcWalker {
         data.step1();
         let reward = self.reward();
         self.steps += 1;
-        let observation = self.observation_f64();
+        self.read_obs();
         self.physics
-            .check_diverged(&self.spec, self.steps, &observation, reward)?;
-        write_f32(obs, &observation);
+            .finish_step(&self.spec, self.steps, reward, obs)?;
         Ok(StepOutcome {
             reward,
             terminated: false,
@@ -188,16 +199,8 @@ impl Env for DmcWalker {
         })
     }
 
-    /// `orientations ++ height ++ velocity`, dm_control's `flatten_observation` order.
     fn observation_f64(&self) -> Vec<f64> {
-        let d = &self.physics.data;
-        let mut obs = Vec::with_capacity(self.spec.obs_dim);
-        for xmat in &d.xmat()[1..] {
-            obs.extend([xmat[0], xmat[2]]);
-        }
-        obs.push(self.torso_height());
-        obs.extend_from_slice(d.qvel());
-        obs
+        self.physics.obs.clone()
     }
 
     fn joint_state(&self) -> Vec<f64> {
@@ -214,7 +217,8 @@ impl Env for DmcWalker {
         let (steps, _) = self.physics.restore(&self.spec, state, 0)?;
         self.physics.data.step1();
         self.steps = steps;
-        write_f32(obs, &self.observation_f64());
+        self.read_obs();
+        self.physics.emit(obs);
         Ok(())
     }
 }

@@ -9,7 +9,7 @@
 //! continues exactly. Sums follow NumPy's order ([`numpy_sum`], einsum's sequential one).
 
 use crate::physics::{numpy_sum, Physics};
-use crate::{check_action, write_f32, Env, EnvError, EnvSpec, StepOutcome};
+use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
 const XML: &str = include_str!("../assets/humanoid_v5.xml");
 const FRAME_SKIP: usize = 5;
@@ -29,8 +29,6 @@ pub struct Humanoid {
     steps: u32,
     /// x, y of the centre of mass as of the last step (Gymnasium's `mass_center`).
     com: [f64; 2],
-    /// The float64 observation as of the last step.
-    obs: Vec<f64>,
     /// Scratch space for the squared terms of the costs (no allocation per step).
     squares: Vec<f64>,
 }
@@ -61,7 +59,6 @@ impl Humanoid {
             dt,
             steps: 0,
             com: [0.0; 2],
-            obs: vec![0.0; obs_dim],
             squares: Vec::with_capacity(6 * nbody),
         })
     }
@@ -80,15 +77,16 @@ impl Humanoid {
         [num[0] / total, num[1] / total]
     }
 
+    /// The 348-value observation into the observation buffer.
     fn read_obs(&mut self) {
-        let d = &self.physics.data;
-        self.obs.clear();
-        self.obs.extend_from_slice(&d.qpos()[2..]);
-        self.obs.extend_from_slice(d.qvel());
-        self.obs.extend(d.cinert()[1..].iter().flatten());
-        self.obs.extend(d.cvel()[1..].iter().flatten());
-        self.obs.extend_from_slice(&d.qfrc_actuator()[6..]);
-        self.obs.extend(d.cfrc_ext()[1..].iter().flatten());
+        let (d, obs) = (&self.physics.data, &mut self.physics.obs);
+        obs.clear();
+        obs.extend_from_slice(&d.qpos()[2..]);
+        obs.extend_from_slice(d.qvel());
+        obs.extend(d.cinert()[1..].iter().flatten());
+        obs.extend(d.cvel()[1..].iter().flatten());
+        obs.extend_from_slice(&d.qfrc_actuator()[6..]);
+        obs.extend(d.cfrc_ext()[1..].iter().flatten());
     }
 
     fn healthy(&self) -> bool {
@@ -102,10 +100,8 @@ impl Env for Humanoid {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
-        let (qpos, qvel) = self.physics.noisy_initial_state(seed, RESET_NOISE);
-        self.reset_to(&qpos, &qvel, obs)
-            .expect("the model's own noisy initial state is finite and of its shape");
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        self.physics.noisy_initial_state(seed, RESET_NOISE)
     }
 
     fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
@@ -113,7 +109,7 @@ impl Env for Humanoid {
         self.steps = 0;
         self.com = self.mass_center();
         self.read_obs();
-        write_f32(obs, &self.obs);
+        self.physics.emit(obs);
         Ok(())
     }
 
@@ -141,8 +137,7 @@ impl Env for Humanoid {
         self.steps += 1;
         self.read_obs();
         self.physics
-            .check_diverged(&self.spec, self.steps, &self.obs, reward)?;
-        write_f32(obs, &self.obs);
+            .finish_step(&self.spec, self.steps, reward, obs)?;
         Ok(StepOutcome {
             reward,
             terminated: !healthy,
@@ -151,7 +146,7 @@ impl Env for Humanoid {
     }
 
     fn observation_f64(&self) -> Vec<f64> {
-        self.obs.clone()
+        self.physics.obs.clone()
     }
 
     fn joint_state(&self) -> Vec<f64> {
@@ -160,7 +155,7 @@ impl Env for Humanoid {
 
     fn snapshot(&self) -> Vec<f64> {
         self.physics
-            .snapshot(self.steps, &[&self.com[..], &self.obs].concat())
+            .snapshot(self.steps, &[&self.com[..], &self.physics.obs].concat())
     }
 
     fn restore(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
@@ -169,8 +164,9 @@ impl Env for Humanoid {
             .restore(&self.spec, state, 2 + self.spec.obs_dim)?;
         self.steps = steps;
         self.com = [extras[0], extras[1]];
-        self.obs.copy_from_slice(&extras[2..]);
-        write_f32(obs, &self.obs);
+        self.physics.obs.clear();
+        self.physics.obs.extend_from_slice(&extras[2..]);
+        self.physics.emit(obs);
         Ok(())
     }
 }

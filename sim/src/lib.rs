@@ -142,8 +142,15 @@ pub enum EnvError {
 pub trait Env: Send {
     /// Shapes and bounds.
     fn spec(&self) -> &EnvSpec;
+    /// The randomised joint state (qpos, qvel) an episode from `seed` starts in (the references'
+    /// reset distributions, drawn from our seeded generator).
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>);
     /// Starts a new episode from `seed` and writes the first observation into `obs`.
-    fn reset(&mut self, seed: u64, obs: &mut [f32]);
+    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+        let (qpos, qvel) = self.initial_state(seed);
+        self.reset_to(&qpos, &qvel, obs)
+            .expect("an environment's own initial state is finite and of its shape");
+    }
     /// Starts a new episode from joint positions `qpos` and velocities `qvel`, the way the
     /// reference resets to its randomised initial state (used to replay its trajectories).
     fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
@@ -204,13 +211,6 @@ pub(crate) fn snapshot_step(spec: &EnvSpec, step: f64) -> Result<u32, EnvError> 
         Ok(step as u32)
     } else {
         Err(EnvError::SnapshotStep { env: spec.id, step })
-    }
-}
-
-/// Writes a float64 observation into an agent's float32 buffer.
-pub(crate) fn write_f32(obs: &mut [f32], values: &[f64]) {
-    for (o, v) in obs.iter_mut().zip(values) {
-        *o = *v as f32;
     }
 }
 

@@ -96,12 +96,11 @@ impl Env for Pendulum {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        self.theta = rng.random_range(-RESET_HIGH[0]..RESET_HIGH[0]);
-        self.theta_dot = rng.random_range(-RESET_HIGH[1]..RESET_HIGH[1]);
-        self.steps = 0;
-        self.write_obs(obs);
+        let theta = rng.random_range(-RESET_HIGH[0]..RESET_HIGH[0]);
+        let theta_dot = rng.random_range(-RESET_HIGH[1]..RESET_HIGH[1]);
+        (vec![theta], vec![theta_dot])
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {

@@ -47,6 +47,9 @@ pub(crate) struct Physics {
     /// The model's initial joint positions (`qpos0`) and zero velocities.
     pub(crate) init_qpos: Vec<f64>,
     pub(crate) init_qvel: Vec<f64>,
+    /// The environment's current float64 observation (each environment fills it; one buffer, so
+    /// a step allocates nothing).
+    pub(crate) obs: Vec<f64>,
     warnings_seen: [i32; DIVERGENCE.len()],
 }
 
@@ -60,6 +63,7 @@ impl Physics {
             init_qpos: data.qpos().to_vec(),
             init_qvel: data.qvel().to_vec(),
             data,
+            obs: Vec::new(),
             warnings_seen: [0; DIVERGENCE.len()],
         })
     }
@@ -128,7 +132,14 @@ impl Physics {
         self.warnings_seen = self.warning_counts();
         self.data.forward();
         self.data.model_opt_mut().disableflags = flags;
-        self.check_diverged(spec, 0, &[], 0.0)
+        match self.flagged() {
+            Some(what) => Err(EnvError::Diverged {
+                env: spec.id,
+                step: 0,
+                what,
+            }),
+            None => Ok(()),
+        }
     }
 
     /// Length of the physics part of a snapshot.
@@ -177,15 +188,8 @@ impl Physics {
         DIVERGENCE.map(|(w, _)| warnings[w as usize].number)
     }
 
-    /// Fails with [`EnvError::Diverged`] when MuJoCo flagged a bad state since the last call (or
-    /// reset/restore), or when the step's observation or reward is not finite.
-    pub(crate) fn check_diverged(
-        &mut self,
-        spec: &EnvSpec,
-        step: u32,
-        observation: &[f64],
-        reward: f64,
-    ) -> Result<(), EnvError> {
+    /// The quantity MuJoCo flagged as bad since the last call (or reset/restore), if any.
+    fn flagged(&mut self) -> Option<&'static str> {
         let counts = self.warning_counts();
         let flagged = DIVERGENCE
             .iter()
@@ -193,18 +197,39 @@ impl Physics {
             .find(|(_, (now, before))| *now > before)
             .map(|((_, what), _)| *what);
         self.warnings_seen = counts;
-        let what = match flagged {
-            Some(what) => what,
-            None if reward.is_finite() && observation.iter().all(|v| v.is_finite()) => {
-                return Ok(())
-            }
-            None => "observation or reward",
-        };
-        Err(EnvError::Diverged {
-            env: spec.id,
-            step,
-            what,
-        })
+        flagged
+    }
+
+    /// Ends a step whose observation is in [`Physics::obs`]: fails with [`EnvError::Diverged`]
+    /// when MuJoCo flagged a bad state or the observation or reward is not finite; otherwise
+    /// writes the observation into the agent's `out`.
+    pub(crate) fn finish_step(
+        &mut self,
+        spec: &EnvSpec,
+        step: u32,
+        reward: f64,
+        out: &mut [f32],
+    ) -> Result<(), EnvError> {
+        let bad_values = !(reward.is_finite() && self.obs.iter().all(|v| v.is_finite()));
+        let what = self
+            .flagged()
+            .or_else(|| bad_values.then_some("observation or reward"));
+        if let Some(what) = what {
+            return Err(EnvError::Diverged {
+                env: spec.id,
+                step,
+                what,
+            });
+        }
+        self.emit(out);
+        Ok(())
+    }
+
+    /// Writes [`Physics::obs`] into an agent's float32 buffer.
+    pub(crate) fn emit(&self, out: &mut [f32]) {
+        for (o, v) in out.iter_mut().zip(&self.obs) {
+            *o = *v as f32;
+        }
     }
 }
 

@@ -7,7 +7,7 @@
 //! rewards match bit for bit (tests/walker2d_conformance.rs).
 
 use crate::physics::Physics;
-use crate::{check_action, write_f32, Env, EnvError, EnvSpec, StepOutcome};
+use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
 const XML: &str = include_str!("../assets/walker2d_v5.xml");
 const FRAME_SKIP: usize = 4;
@@ -42,6 +42,15 @@ impl Walker2d {
         })
     }
 
+    /// `qpos[1:] ++ clip(qvel, ±10)` into the observation buffer.
+    fn read_obs(&mut self) {
+        let p = &mut self.physics;
+        p.obs.clear();
+        p.obs.extend_from_slice(&p.data.qpos()[1..]);
+        p.obs
+            .extend(p.data.qvel().iter().map(|v| v.clamp(-10.0, 10.0)));
+    }
+
     fn healthy(&self) -> bool {
         let q = self.physics.data.qpos();
         let (z, angle) = (q[1], q[2]);
@@ -54,16 +63,15 @@ impl Env for Walker2d {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
-        let (qpos, qvel) = self.physics.noisy_initial_state(seed, RESET_NOISE);
-        self.reset_to(&qpos, &qvel, obs)
-            .expect("the model's own noisy initial state is finite and of its shape");
+    fn initial_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        self.physics.noisy_initial_state(seed, RESET_NOISE)
     }
 
     fn reset_to(&mut self, qpos: &[f64], qvel: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
         self.physics.reset_to(&self.spec, qpos, qvel, true)?;
         self.steps = 0;
-        write_f32(obs, &self.observation_f64());
+        self.read_obs();
+        self.physics.emit(obs);
         Ok(())
     }
 
@@ -82,10 +90,9 @@ impl Env for Walker2d {
         let ctrl_cost = 1e-3f32 * action.iter().fold(0.0f32, |s, a| s + a * a);
         let reward = (x_velocity + if healthy { 1.0 } else { 0.0 }) - f64::from(ctrl_cost);
         self.steps += 1;
-        let observation = self.observation_f64();
+        self.read_obs();
         self.physics
-            .check_diverged(&self.spec, self.steps, &observation, reward)?;
-        write_f32(obs, &observation);
+            .finish_step(&self.spec, self.steps, reward, obs)?;
         Ok(StepOutcome {
             reward,
             terminated: !healthy,
@@ -93,17 +100,8 @@ impl Env for Walker2d {
         })
     }
 
-    /// `qpos[1:] ++ clip(qvel, ±10)`.
     fn observation_f64(&self) -> Vec<f64> {
-        let mut obs: Vec<f64> = self.physics.data.qpos()[1..].to_vec();
-        obs.extend(
-            self.physics
-                .data
-                .qvel()
-                .iter()
-                .map(|v| v.clamp(-10.0, 10.0)),
-        );
-        obs
+        self.physics.obs.clone()
     }
 
     fn joint_state(&self) -> Vec<f64> {
@@ -117,7 +115,8 @@ impl Env for Walker2d {
     fn restore(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
         let (steps, _) = self.physics.restore(&self.spec, state, 0)?;
         self.steps = steps;
-        write_f32(obs, &self.observation_f64());
+        self.read_obs();
+        self.physics.emit(obs);
         Ok(())
     }
 }
