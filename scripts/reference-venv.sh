@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
 # Creates the project-local Python venv (.venv) that holds the reference implementations our
-# conformance tests and benchmarks compare against. Idempotent: a venv whose stamp matches the
-# pinned requirements is left alone. Everything comes from the Python package index by name.
+# conformance tests and benchmarks compare against, from the Python package index by name:
+#   scripts/reference-venv.sh          Gymnasium, dm_control, NumPy (scripts/reference-requirements.txt)
+#   scripts/reference-venv.sh torch    and PyTorch for the TD-MPC benchmarks
+#                                      (scripts/torch-requirements.txt; about 5 GB with its CUDA wheels)
+# Idempotent: a requirements file whose stamp in the venv matches is not installed again.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 venv="$root/.venv"
-reqs="$root/scripts/reference-requirements.txt"
-stamp="$venv/.cash-requirements"
-if [[ -f $stamp ]] && cmp -s "$reqs" "$stamp"; then
-  exit 0
+files=("$root/scripts/reference-requirements.txt")
+if [[ ${1:-} == torch ]]; then
+  files+=("$root/scripts/torch-requirements.txt")
 fi
-python3 -m venv "$venv"
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$reqs"
-cp "$reqs" "$stamp"
+[[ -x $venv/bin/python ]] || python3 -m venv "$venv"
+for reqs in "${files[@]}"; do
+  stamp="$venv/.cash-$(basename "$reqs")"
+  if [[ -f $stamp ]] && cmp -s "$reqs" "$stamp"; then
+    continue
+  fi
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$reqs"
+  cp "$reqs" "$stamp"
+done

@@ -246,8 +246,14 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         }
         if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
             next_eval += config.actor.eval_every;
-            let (mean, length) =
-                evaluate(config, &policy, planner.as_ref(), &mut eval_rng).context("evaluation")?;
+            let (mean, length) = evaluate(
+                config,
+                &policy,
+                planner.as_ref(),
+                summary.env_steps,
+                &mut eval_rng,
+            )
+            .context("evaluation")?;
             metrics.send(MetricsSample {
                 layout_version: LAYOUT_VERSION,
                 kind: MetricKind::Eval as u32,
@@ -377,55 +383,70 @@ fn step_batch(
 }
 
 /// Mean return and mean length of `actor.eval_episodes` episodes with the deterministic policy, on
-/// an environment of its own (its steps are not counted as training steps).
+/// environments of its own (their steps are not counted as training steps). The episodes run side
+/// by side, so that in planner mode each step is one plan request for all of them (evaluation
+/// costs as many plans as the episodes have steps, and batching them keeps it one call per step);
+/// `env_steps` (the actor's training steps so far) sets the planner's schedules.
 fn evaluate(
     config: &RunConfig,
     policy: &ActorPolicy,
     planner: Option<&PlanClient>,
+    env_steps: u64,
     rng: &mut StdRng,
 ) -> anyhow::Result<(f64, u32)> {
-    let mut env =
-        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
-    let spec = env.spec().clone();
-    let mut obs = vec![0.0; spec.obs_dim];
-    let mut action = vec![0.0; spec.act_dim];
-    let (mut total, mut steps) = (0.0, 0u64);
-    for _ in 0..config.actor.eval_episodes {
-        env.reset(rng.random(), &mut obs);
-        let mut first = true;
-        let mut unit = vec![0.0f32; spec.act_dim];
-        loop {
-            // In planner mode the evaluation acts on the plan without exploration noise.
-            let planned = planner.map(|client| {
-                let mask = u32::from(first);
-                client.plan(&obs, mask, false, 0, &mut unit, PLAN_TIMEOUT)
-            });
-            match planned {
-                Some(Ok(_)) => policy.to_bounds(&unit, &mut action),
-                Some(Err(e)) => {
-                    tracing::warn!(error = %e, "no plan for the evaluation; acting with the policy");
-                    policy.act(&obs, 1, true, rng, &mut action)?;
-                }
-                None => policy.act(&obs, 1, true, rng, &mut action)?,
+    let n = config.actor.eval_episodes;
+    let mut envs = (0..n)
+        .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)?;
+    let spec = envs[0].spec().clone();
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+    let mut obs = vec![0.0; n * o];
+    for (e, env) in envs.iter_mut().enumerate() {
+        env.reset(rng.random(), &mut obs[e * o..(e + 1) * o]);
+    }
+    let mut actions = vec![0.0; n * a];
+    let mut unit = vec![0.0f32; n * a];
+    let (mut returns, mut lengths) = (vec![0.0f64; n], vec![0u64; n]);
+    let mut running = vec![true; n];
+    // Every environment has just been reset (n ≤ 32, checked by the config).
+    let mut mask = u32::MAX >> (32 - n);
+    while running.iter().any(|&r| r) {
+        // In planner mode the evaluation acts on the plan without exploration noise; a finished
+        // episode's environment stays in the request (frozen) so that every environment keeps its
+        // warm start, and its plan is ignored.
+        let planned = planner
+            .map(|client| client.plan(&obs, mask, false, env_steps, &mut unit, PLAN_TIMEOUT));
+        match planned {
+            Some(Ok(_)) => policy.to_bounds(&unit, &mut actions),
+            Some(Err(e)) => {
+                tracing::warn!(error = %e, "no plan for the evaluation; acting with the policy");
+                policy.act(&obs, n, true, rng, &mut actions)?;
             }
-            first = false;
-            let out = match env.step(&action, &mut obs) {
-                Ok(out) => out,
+            None => policy.act(&obs, n, true, rng, &mut actions)?,
+        }
+        mask = 0;
+        for (e, env) in envs.iter_mut().enumerate() {
+            if !running[e] {
+                continue;
+            }
+            let (action, next) = (&actions[e * a..(e + 1) * a], &mut obs[e * o..(e + 1) * o]);
+            match env.step(action, next) {
+                Ok(out) => {
+                    returns[e] += out.reward;
+                    lengths[e] += 1;
+                    running[e] = !(out.terminated || out.truncated);
+                }
                 Err(err @ cash_sim::EnvError::Diverged { .. }) => {
                     tracing::warn!(error = %err, "evaluation episode cut short");
-                    break;
+                    running[e] = false;
                 }
                 Err(err) => return Err(err.into()),
-            };
-            total += out.reward;
-            steps += 1;
-            if out.terminated || out.truncated {
-                break;
             }
         }
     }
-    let episodes = config.actor.eval_episodes as u64;
-    Ok((total / episodes as f64, (steps / episodes) as u32))
+    let mean = returns.iter().sum::<f64>() / n as f64;
+    Ok((mean, (lengths.iter().sum::<u64>() / n as u64) as u32))
 }
 
 #[cfg(test)]

@@ -12,7 +12,7 @@
 
 use cash_model::adam::{clip_grad_norm, Adam};
 use cash_model::tdmpc::WorldModel;
-use cash_model::{scalar, standard_normal, Device, Tensor, Var};
+use cash_model::{scalar, standard_normal, Device, Tensor, Var, D};
 use cash_proto::config::TdmpcConfig;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
@@ -151,33 +151,31 @@ impl Tdmpc {
         let not_done = (1.0 - &batch.terminated)?;
         let td_target = (&batch.rewards + (not_done * next_q)?.affine(c.discount, 0.0)?)?.detach();
 
-        // 2. Unroll the latent dynamics from h(s_0) and accumulate the ρ-weighted losses.
+        // 2. Unroll the latent dynamics from h(s_0) (the only sequential part), then the reward
+        //    and every Q on all H latents at once; the losses are ρ^t-weighted means over t.
+        let rho = self.rho_weights(horizon)?;
+        let weighted = |per_element: Tensor| -> cash_model::Result<Tensor> {
+            Ok((per_element.mean((1, 2))? * &rho)?.mean_all()?)
+        };
         let mut z = self.model.encode(&batch.obs.get(0)?)?;
         let mut latents = vec![z.clone()];
-        let zero = || Tensor::zeros((), cash_model::DType::F32, &Device::Cpu);
-        let (mut consistency, mut reward_loss, mut value_loss) = (zero()?, zero()?, zero()?);
+        let mut consistency = Vec::with_capacity(horizon);
         for t in 0..horizon {
-            let weight = c.rho.powi(t as i32);
-            let a = batch.actions.get(t)?;
-            let target = td_target.get(t)?;
-            let rl = h
-                .loss(&self.model.reward_logits(&z, &a)?, &batch.rewards.get(t)?)?
-                .mean_all()?;
-            reward_loss = (reward_loss + (rl * weight)?)?;
-            let mut vl = zero()?;
-            for q in self.model.q_logits(&z, &a, false, Some(rng))? {
-                vl = (vl + h.loss(&q, &target)?.mean_all()?)?;
-            }
-            value_loss = (value_loss + (vl * weight)?)?;
-            z = self.model.next(&z, &a)?;
-            let cl = (&z - next_z.get(t)?)?.sqr()?.mean_all()?;
-            consistency = (consistency + (cl * weight)?)?;
+            z = self.model.next(&z, &batch.actions.get(t)?)?;
+            consistency.push((&z - next_z.get(t)?)?.sqr()?.mean_keepdim(D::Minus1)?);
             latents.push(z.clone());
         }
-        let inv_h = 1.0 / horizon as f64;
-        let consistency = (consistency * inv_h)?;
-        let reward_loss = (reward_loss * inv_h)?;
-        let value_loss = (value_loss * (inv_h / self.model.shape.config.num_q as f64))?;
+        let zs = Tensor::stack(&latents[..horizon], 0)?;
+        let consistency = weighted(Tensor::stack(&consistency, 0)?)?;
+        let reward_loss = weighted(h.loss(
+            &self.model.reward_logits(&zs, &batch.actions)?,
+            &batch.rewards,
+        )?)?;
+        let mut value_loss = Vec::with_capacity(self.model.shape.config.num_q);
+        for q in self.model.q_logits(&zs, &batch.actions, false, Some(rng))? {
+            value_loss.push(weighted(h.loss(&q, &td_target)?)?);
+        }
+        let value_loss = Tensor::stack(&value_loss, 0)?.mean_all()?;
         let total = ((&consistency * c.consistency_coef)?
             + (&reward_loss * c.reward_coef)?
             + (&value_loss * c.value_coef)?)?;
@@ -267,7 +265,7 @@ impl Tdmpc {
         latents: &[Tensor],
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
-        let (entropy_coef, rho) = (self.config.entropy_coef, self.config.rho);
+        let entropy_coef = self.config.entropy_coef;
         let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
         let dims = zs.dims().to_vec();
         let pi = self.model.pi(
@@ -278,9 +276,15 @@ impl Tdmpc {
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
         let scale = self.scale.update(&first);
         let per_step = ((pi.log_prob * entropy_coef)? - (q / scale)?)?.mean((1, 2))?;
-        let rho: Vec<f32> = (0..dims[0]).map(|t| rho.powi(t as i32) as f32).collect();
-        let rho = Tensor::from_vec(rho, dims[0], &Device::Cpu)?;
-        Ok((per_step * rho)?.mean_all()?)
+        Ok((per_step * self.rho_weights(dims[0])?)?.mean_all()?)
+    }
+
+    /// `[ρ^0, …, ρ^{n−1}]`, the weights of the losses over a sub-trajectory.
+    fn rho_weights(&self, n: usize) -> cash_model::Result<Tensor> {
+        let rho: Vec<f32> = (0..n)
+            .map(|t| self.config.rho.powi(t as i32) as f32)
+            .collect();
+        Ok(Tensor::from_vec(rho, n, &Device::Cpu)?)
     }
 }
 

@@ -1,12 +1,13 @@
-//! TD-MPC2's building blocks over named [`Var`]s: a linear layer, a differentiable LayerNorm
-//! (candle's fused `LayerNorm` has no backward pass: gradients would silently stop there), Mish,
-//! SimNorm, and the `NormedLinear` = Linear → (dropout) → LayerNorm → activation stack.
+//! TD-MPC2's building blocks over named [`Var`]s: a linear layer, a LayerNorm with a backward
+//! pass (candle's fused `LayerNorm` has none: gradients would silently stop there), Mish, SimNorm,
+//! and the `NormedLinear` = Linear → (dropout) → LayerNorm → activation stack. LayerNorm, Mish and
+//! SimNorm run as the fused kernels of [`crate::fused`].
 
-use candle_core::{DType, Device, Tensor, Var, D};
+use candle_core::{DType, Device, Tensor, Var};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::Result;
+use crate::{fused, Result};
 
 /// What follows a [`NormedLinear`]'s LayerNorm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -23,27 +24,11 @@ impl Activation {
     /// Applies the activation to `x` (last dimension = features).
     pub fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
-            Activation::Mish => (x * softplus(x)?.tanh()?)?,
+            Activation::Mish => fused::mish(x)?,
             Activation::Elu => x.elu(1.0)?,
-            Activation::SimNorm(group) => simnorm(x, group)?,
+            Activation::SimNorm(group) => fused::simnorm(x, group)?,
         })
     }
-}
-
-/// `ln(1 + eˣ)`, written to stay finite for large |x|: `max(x, 0) + ln(1 + e^{−|x|})`.
-pub fn softplus(x: &Tensor) -> Result<Tensor> {
-    Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
-}
-
-/// Softmax within consecutive groups of `group` features. (candle_nn's fused `softmax_last_dim`
-/// has no backward pass, like its LayerNorm; the composed `softmax` has one.)
-pub fn simnorm(x: &Tensor, group: usize) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
-    let features = *dims.last().expect("a tensor with a feature dimension");
-    let mut grouped = dims[..dims.len() - 1].to_vec();
-    grouped.extend([features / group, group]);
-    let g = x.reshape(grouped)?;
-    Ok(candle_nn::ops::softmax(&g, D::Minus1)?.reshape(dims)?)
 }
 
 /// `x·Wᵀ + b`.
@@ -85,10 +70,20 @@ impl Linear {
         })
     }
 
-    /// Forward pass over any leading dimensions.
+    /// Forward pass over any leading dimensions, folded into one first: one matrix product
+    /// instead of a broadcast batch of them (whose backward pass would also have to sum the
+    /// weight's gradient back over the broadcast).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_matmul(&self.weight.as_tensor().t()?)?
-            .broadcast_add(self.bias.as_tensor())?)
+        let dims = x.dims();
+        let (fan_in, rows) = (dims[dims.len() - 1], x.elem_count() / dims[dims.len() - 1]);
+        let y = fused::linear(
+            &x.reshape((rows, fan_in))?,
+            self.weight.as_tensor(),
+            self.bias.as_tensor(),
+        )?;
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("an input with a feature dimension") = y.dims()[1];
+        Ok(y.reshape(out)?)
     }
 }
 
@@ -101,9 +96,6 @@ pub struct LayerNorm {
     pub beta: Var,
 }
 
-/// PyTorch's default LayerNorm epsilon.
-const LN_EPS: f64 = 1e-5;
-
 impl LayerNorm {
     /// Scale 1, shift 0, over `features` values.
     pub fn new(features: usize, device: &Device) -> Result<Self> {
@@ -113,15 +105,13 @@ impl LayerNorm {
         })
     }
 
-    /// `(x − mean) / sqrt(var + ε) · γ + β` over the last dimension.
+    /// `(x − mean) / sqrt(var + ε) · γ + β` over the last dimension (ε = PyTorch's 1e-5).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)?;
-        Ok(normed
-            .broadcast_mul(self.gamma.as_tensor())?
-            .broadcast_add(self.beta.as_tensor())?)
+        Ok(fused::layer_norm(
+            x,
+            self.gamma.as_tensor(),
+            self.beta.as_tensor(),
+        )?)
     }
 }
 

@@ -3,15 +3,17 @@
 //! load), Adam with inspectable state, and atomic checkpoints.
 
 pub mod adam;
+pub mod blas;
 pub mod checkpoint;
 pub mod flat;
+pub mod fused;
 pub mod layers;
 pub mod mlp;
 pub mod sac;
 pub mod tdmpc;
 pub mod twohot;
 
-pub use candle_core::{DType, Device, Tensor, Var};
+pub use candle_core::{DType, Device, Tensor, Var, D};
 
 /// Errors of this crate; candle's are wrapped with what was being done.
 #[derive(Debug, thiserror::Error)]

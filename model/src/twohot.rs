@@ -3,9 +3,9 @@
 //! over those points, un-squashed by symexp. With `bins = 1` the head is a plain scalar (TD-MPC's
 //! MSE formulation).
 
-use candle_core::{Tensor, D};
+use candle_core::Tensor;
 
-use crate::Result;
+use crate::{fused, Result};
 
 /// Bins of a two-hot regression head.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -29,58 +29,35 @@ pub fn symexp(x: &Tensor) -> Result<Tensor> {
 }
 
 impl TwoHot {
-    fn bin_size(&self) -> f64 {
-        (self.vmax - self.vmin) / (self.bins - 1) as f64
-    }
-
-    /// `[..., 1]` scalars → `[..., bins]` two-hot targets (or the scalars themselves when `bins = 1`).
-    pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
-        if self.bins == 1 {
-            return Ok(x.clone());
+    /// The bins as the fused kernels take them (`bins ≥ 2`).
+    fn fused_bins(&self) -> fused::Bins {
+        fused::Bins {
+            count: self.bins,
+            vmin: self.vmin as f32,
+            vmax: self.vmax as f32,
         }
-        let dims = x.dims().to_vec();
-        let n = x.elem_count();
-        let x = symlog(&x.reshape((n, 1))?)?.clamp(self.vmin, self.vmax)?;
-        let position = ((x - self.vmin)? / self.bin_size())?;
-        let low = position.floor()?.clamp(0.0, (self.bins - 1) as f64)?;
-        let upper_weight = (&position - &low)?;
-        let lower_weight = (1.0 - &upper_weight)?;
-        let index = Tensor::arange(0u32, self.bins as u32, position.device())?
-            .to_dtype(position.dtype())?
-            .reshape((1, self.bins))?;
-        let at_low = index.broadcast_eq(&low)?.to_dtype(position.dtype())?;
-        let at_high = index
-            .broadcast_eq(&(&low + 1.0)?)?
-            .to_dtype(position.dtype())?;
-        let out = (at_low.broadcast_mul(&lower_weight)? + at_high.broadcast_mul(&upper_weight)?)?;
-        let mut out_dims = dims[..dims.len() - 1].to_vec();
-        out_dims.push(self.bins);
-        Ok(out.reshape(out_dims)?)
     }
 
-    /// `[..., bins]` logits → `[..., 1]` scalar predictions.
+    /// `[..., bins]` logits → `[..., 1]` scalar predictions: symexp of the softmax-weighted bin
+    /// value.
     pub fn decode(&self, logits: &Tensor) -> Result<Tensor> {
         if self.bins == 1 {
             return Ok(logits.clone());
         }
-        let p = candle_nn::ops::softmax(logits, D::Minus1)?;
-        let values = Tensor::arange(0u32, self.bins as u32, logits.device())?
-            .to_dtype(logits.dtype())?
-            .affine(self.bin_size(), self.vmin)?;
-        let expected = p.broadcast_mul(&values)?.sum_keepdim(D::Minus1)?;
-        symexp(&expected)
+        symexp(&fused::two_hot_expectation(logits, self.fused_bins())?)
     }
 
     /// Per-element loss `[..., 1]` of logits against scalar targets: cross-entropy with the
-    /// two-hot target, or the squared error when `bins = 1`.
+    /// two-hot encoding of symlog(target), or the squared error when `bins = 1`.
     pub fn loss(&self, logits: &Tensor, target: &Tensor) -> Result<Tensor> {
         if self.bins == 1 {
             return Ok((logits - target)?.sqr()?);
         }
-        let log_p = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-        Ok((self.encode(target)? * log_p)?
-            .sum_keepdim(D::Minus1)?
-            .neg()?)
+        Ok(fused::two_hot_cross_entropy(
+            &logits.contiguous()?,
+            &target.contiguous()?,
+            self.fused_bins(),
+        )?)
     }
 }
 
@@ -89,26 +66,41 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// Logits `ln(two_hot(x) + 1e-12)`, the two-hot encoding written out independently of the
+    /// kernels: symlog, clamp, then the two bins around the position.
+    fn log_two_hot(h: &TwoHot, xs: &[f32]) -> Tensor {
+        let size = (h.vmax - h.vmin) / (h.bins - 1) as f64;
+        let mut out = vec![0.0f64; xs.len() * h.bins];
+        for (row, &x) in out.chunks_exact_mut(h.bins).zip(xs) {
+            let x = f64::from(x);
+            let s = (x.signum() * (1.0 + x.abs()).ln()).clamp(h.vmin, h.vmax);
+            let pos = (s - h.vmin) / size;
+            let low = pos.floor() as usize;
+            row[low] = 1.0 - (pos - low as f64);
+            if low + 1 < h.bins {
+                row[low + 1] = pos - low as f64;
+            }
+        }
+        let logits: Vec<f32> = out.iter().map(|p| (p + 1e-12).ln() as f32).collect();
+        Tensor::from_vec(logits, (xs.len(), h.bins), &Device::Cpu).unwrap()
+    }
+
     #[test]
-    fn encode_then_decode_of_sharp_logits_returns_the_value() {
+    fn logits_of_a_two_hot_encoding_decode_to_the_value() {
         let h = TwoHot {
             bins: 101,
             vmin: -10.0,
             vmax: 10.0,
         };
-        let x = Tensor::new(&[[0.0f32], [1.5], [-7.25], [300.0]], &Device::Cpu).unwrap();
-        let target = h.encode(&x).unwrap();
-        let sums: Vec<f32> = target.sum(1).unwrap().to_vec1().unwrap();
-        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5), "{sums:?}");
-        // Logits that put the two-hot mass exactly (log of the target) decode to the value.
+        let xs = [0.0f32, 1.5, -7.25, 300.0];
         let decoded: Vec<f32> = h
-            .decode(&(target + 1e-12).unwrap().log().unwrap())
+            .decode(&log_two_hot(&h, &xs))
             .unwrap()
             .flatten_all()
             .unwrap()
             .to_vec1()
             .unwrap();
-        for (d, want) in decoded.iter().zip([0.0f32, 1.5, -7.25, 300.0]) {
+        for (d, want) in decoded.iter().zip(xs) {
             assert!(
                 (d - want).abs() < 1e-3 * want.abs().max(1.0),
                 "{d} vs {want}"
@@ -124,20 +116,20 @@ mod tests {
             vmax: 2.0,
         };
         let target = Tensor::new(&[[0.7f32]], &Device::Cpu).unwrap();
-        let right = h.encode(&target).unwrap().affine(5.0, 0.0).unwrap();
-        let wrong = h
-            .encode(&Tensor::new(&[[-0.7f32]], &Device::Cpu).unwrap())
-            .unwrap()
-            .affine(5.0, 0.0)
-            .unwrap();
-        let l = |logits: &Tensor| -> f32 {
-            h.loss(logits, &target)
+        let l = |at: f32| -> f32 {
+            h.loss(&log_two_hot(&h, &[at]), &target)
                 .unwrap()
                 .flatten_all()
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap()[0]
         };
-        assert!(l(&right) < l(&wrong));
+        assert!(
+            l(0.7) < l(0.5) && l(0.5) < l(-0.7),
+            "{} {} {}",
+            l(0.7),
+            l(0.5),
+            l(-0.7)
+        );
     }
 }

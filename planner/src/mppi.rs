@@ -51,6 +51,8 @@ impl WarmStart {
 pub struct PlanStep {
     /// Horizon H of this plan.
     pub horizon: usize,
+    /// Lower bound of the sampling std for this plan.
+    pub min_std: f64,
     /// Discount γ.
     pub discount: f64,
     /// Add the final std as exploration noise to the executed action.
@@ -170,9 +172,7 @@ pub fn plan(
                         .map(|i| w[i] * (at(i) - mu).powi(2))
                         .sum();
                     mean[m] = mu;
-                    std[m] = var
-                        .sqrt()
-                        .clamp(config.min_std as f32, config.max_std as f32);
+                    std[m] = var.sqrt().clamp(step.min_std as f32, config.max_std as f32);
                 }
             }
         }
@@ -207,9 +207,45 @@ pub fn plan(
     Ok((chosen, mean))
 }
 
+/// Rows of [`estimate_value`] that go through the networks together: a layer's activations for
+/// this many rows (1 024 × 512 floats, 2 MiB) stay in cache between the ops of a layer, while a
+/// 16-environment batch at once (8 576 rows, 17 MiB per activation) made every op a trip to
+/// memory (paper preset, 16 environments: 1.55 → 1.94 env plans/s, `deploy/cash bench planner`).
+const VALUE_ROWS: usize = 1024;
+
 /// `Σ_t γ^t R(z_t, a_t) + γ^H · ½(Q_i + Q_j)(z_H, π(z_H))` for every row of `z0`, actions
-/// `[H][rows][act]`.
+/// `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows.
 fn estimate_value(
+    model: &WorldModel,
+    z0: &Tensor,
+    actions: &[f32],
+    horizon: usize,
+    discount: f64,
+    pair: [usize; 2],
+) -> cash_model::Result<Vec<f32>> {
+    let n = z0.dims()[0];
+    let a = model.shape.act_dim;
+    let mut out = Vec::with_capacity(n);
+    for start in (0..n).step_by(VALUE_ROWS) {
+        let len = VALUE_ROWS.min(n - start);
+        let chunk: Vec<f32> = (0..horizon)
+            .flat_map(|t| &actions[(t * n + start) * a..(t * n + start + len) * a])
+            .copied()
+            .collect();
+        out.extend(estimate_rows(
+            model,
+            &z0.narrow(0, start, len)?,
+            &chunk,
+            horizon,
+            discount,
+            pair,
+        )?);
+    }
+    Ok(out)
+}
+
+/// [`estimate_value`] of one chunk.
+fn estimate_rows(
     model: &WorldModel,
     z0: &Tensor,
     actions: &[f32],

@@ -226,8 +226,14 @@ impl Batcher<'_> {
                 batch.push(w);
             }
         }
+        // The schedules run on the run's env steps: the requests carry their actor's, and the
+        // actors share the run's steps evenly.
+        let actor_steps = group.iter().map(|r| r.user_header().env_steps).max();
+        let run_steps = actor_steps.unwrap_or(0) * self.config.actor.count as u64;
+        let (plan_horizon, min_std) = self.config.planner.scheduled(run_steps);
         let step = PlanStep {
-            horizon,
+            horizon: plan_horizon,
+            min_std,
             discount: self.config.tdmpc.discount,
             explore,
         };

@@ -51,6 +51,7 @@ fn config() -> PlannerConfig {
         temperature: 0.5,
         min_std: 0.05,
         max_std: 2.0,
+        ..PlannerConfig::default()
     }
 }
 
@@ -61,6 +62,7 @@ fn obs(rows: &[[f32; 4]]) -> Tensor {
 
 const STEP: PlanStep = PlanStep {
     horizon: H,
+    min_std: 0.05,
     discount: 0.99,
     explore: true,
 };

@@ -9,7 +9,7 @@ use cash_model::flat;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::Device;
 use cash_proto::services::{self, ParamsOut, PlanClient, Sizing};
-use cash_proto::{ParamsHeader, RunConfig, RunScope, LAYOUT_VERSION};
+use cash_proto::{ParamsHeader, RunConfig, RunScope};
 
 const ENVS: usize = 8;
 const OBS: usize = 3;
@@ -105,13 +105,10 @@ fn the_planner_answers_concurrent_actors_and_refuses_bad_requests() {
     flat::export(model.layout_vars(), &mut values).unwrap();
     let params = ParamsOut::open(&node, sizing, values.len()).unwrap();
     let header = ParamsHeader {
-        layout_version: LAYOUT_VERSION,
         len: values.len() as u32,
         layout_hash: layout.hash(),
         version: 7,
-        updates: 0,
-        env_steps_budget: 0,
-        actor_env_steps: [0; 32],
+        ..ParamsHeader::default()
     };
     let mut version = 0;
     for _ in 0..100 {

@@ -346,6 +346,28 @@ pub struct PlannerConfig {
     pub min_std: f64,
     /// Upper bound of the sampling standard deviation.
     pub max_std: f64,
+    /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
+    /// `horizon_start` to `horizon` and the lower std bound falls from `min_std_start` to
+    /// `min_std` (TD-MPC: 25 000, 1 → 5, 0.5 → 0.05). 0 (default, TD-MPC2): both fixed.
+    pub schedule_steps: u64,
+    /// First horizon of the schedule.
+    pub horizon_start: usize,
+    /// First lower std bound of the schedule.
+    pub min_std_start: f64,
+}
+
+impl PlannerConfig {
+    /// The horizon and lower std bound after `env_steps` env steps of the run.
+    pub fn scheduled(&self, env_steps: u64) -> (usize, f64) {
+        if self.schedule_steps == 0 {
+            return (self.horizon, self.min_std);
+        }
+        let f = (env_steps as f64 / self.schedule_steps as f64).min(1.0);
+        let (h0, h1) = (self.horizon_start as f64, self.horizon as f64);
+        let horizon = (h0 + f * (h1 - h0)).floor() as usize;
+        let min_std = (1.0 - f) * self.min_std_start + f * self.min_std;
+        (horizon.clamp(1, self.horizon), min_std)
+    }
 }
 
 impl Default for PlannerConfig {
@@ -359,6 +381,9 @@ impl Default for PlannerConfig {
             temperature: 0.5,
             min_std: 0.05,
             max_std: 2.0,
+            schedule_steps: 0,
+            horizon_start: 1,
+            min_std_start: 0.5,
         }
     }
 }
@@ -490,7 +515,11 @@ impl RunConfig {
         )?;
         check(a.envs >= 1, "actor.envs", "must be ≥ 1")?;
         check(a.publish_batch >= 1, "actor.publish_batch", "must be ≥ 1")?;
-        check(a.eval_episodes >= 1, "actor.eval_episodes", "must be ≥ 1")?;
+        check(
+            (1..=crate::messages::MAX_PLAN_ENVS).contains(&a.eval_episodes),
+            "actor.eval_episodes",
+            "must be 1 to 32 (the episodes run side by side, one plan request per step)",
+        )?;
         check(
             a.mode == ActorMode::Policy || self.learner.algorithm == Algorithm::Tdmpc,
             "actor.mode",
@@ -586,6 +615,16 @@ impl RunConfig {
             "planner.temperature",
             "must be a positive number",
         )?;
+        check(
+            (1..=p.horizon).contains(&p.horizon_start),
+            "planner.horizon_start",
+            "must be 1 to planner.horizon",
+        )?;
+        check(
+            p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
+            "planner.min_std_start",
+            "must be positive and ≤ planner.max_std",
+        )?;
         let c = &self.cache;
         check(
             (0.0..=1.0).contains(&c.tie_penalty),
@@ -676,5 +715,27 @@ mod tests {
         let text = "[actor]\ncount = 0\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("actor.count"), "{err}");
+    }
+
+    #[test]
+    fn planner_schedules_follow_tdmpc_and_default_to_fixed() {
+        let fixed = PlannerConfig::default();
+        assert_eq!(fixed.scheduled(0), (3, 0.05));
+        assert_eq!(fixed.scheduled(1_000_000), (3, 0.05));
+        let tdmpc = PlannerConfig {
+            horizon: 5,
+            schedule_steps: 25_000,
+            ..PlannerConfig::default()
+        };
+        assert_eq!(tdmpc.scheduled(0), (1, 0.5));
+        let (h, std) = tdmpc.scheduled(12_500);
+        assert_eq!(h, 3);
+        assert!((std - 0.275).abs() < 1e-12);
+        assert_eq!(tdmpc.scheduled(24_999).0, 4);
+        assert_eq!(tdmpc.scheduled(25_000), (5, 0.05));
+        assert_eq!(tdmpc.scheduled(90_000), (5, 0.05));
+        let text = "[planner]\nhorizon = 3\nhorizon_start = 4\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("planner.horizon_start"), "{err}");
     }
 }

@@ -64,6 +64,24 @@ pub fn share(total: u64, parts: usize, index: usize) -> u64 {
     total / parts + u64::from(index < total % parts)
 }
 
+/// Keeps freed memory in the process instead of returning it to the kernel.
+///
+/// Why: every tensor op allocates its output, and the planner's and learner's are megabytes
+/// (8 576 × 256 floats per layer of a 16-environment plan). glibc serves such sizes with `mmap`
+/// and unmaps them on free, or trims the heap top, so every op paid fresh page faults: a fifth of
+/// the planner's time went to the kernel (perf). Fixed thresholds make freed blocks reusable.
+pub fn retain_freed_memory() {
+    const MMAP_ABOVE: libc::c_int = 256 << 20;
+    const TRIM_ABOVE: libc::c_int = 1 << 30;
+    // SAFETY: mallopt only sets allocator parameters; it is called before the process allocates
+    // tensors and races with no other allocator call that could observe a half-set state
+    // (glibc takes its own lock).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_ABOVE);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_ABOVE);
+    }
+}
+
 /// The body of every process's `main`: starts logging to `log`, runs `body`, and reports its
 /// error (with its causes) to the log and to stderr, prefixed with the process name.
 pub fn process_main<E: std::fmt::Display>(
@@ -71,6 +89,7 @@ pub fn process_main<E: std::fmt::Display>(
     log: Option<&std::path::Path>,
     body: impl FnOnce() -> Result<(), E>,
 ) -> std::process::ExitCode {
+    retain_freed_memory();
     if let Err(e) = init_tracing(log) {
         eprintln!("{name}: {e}");
         return std::process::ExitCode::FAILURE;

@@ -1,0 +1,105 @@
+//! `deploy/cash bench learner`: TD-MPC learner updates/s on one thread, ours (candle, the
+//! learner's own `Tdmpc::update`) against `scripts/bench_tdmpc_reference.py` (PyTorch, the same
+//! computation: same shapes, losses, two-hot regression, optimisers and clipping), for both
+//! presets on dm_control walker's dimensions (obs 24, act 6), batch 256, horizon 3.
+//!
+//! The two sides alternate over `ROUNDS` rounds and the best round of each counts (this machine
+//! is shared and noisy).
+
+use std::process::Command;
+use std::time::Instant;
+
+use cash_learner::tdmpc::{SubTrajectories, Tdmpc};
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{DType, Device, Tensor};
+use cash_proto::config::TdmpcConfig;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+const ROUNDS: usize = 3;
+const SECONDS: f64 = 4.0;
+const OBS: usize = 24;
+const ACT: usize = 6;
+const BATCH: usize = 256;
+
+fn batch(rng: &mut StdRng, horizon: usize) -> SubTrajectories {
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let d = &Device::Cpu;
+    SubTrajectories {
+        obs: Tensor::from_vec(
+            draw((horizon + 1) * BATCH * OBS),
+            (horizon + 1, BATCH, OBS),
+            d,
+        )
+        .unwrap(),
+        actions: Tensor::from_vec(draw(horizon * BATCH * ACT), (horizon, BATCH, ACT), d).unwrap(),
+        rewards: Tensor::from_vec(draw(horizon * BATCH), (horizon, BATCH, 1), d).unwrap(),
+        terminated: Tensor::zeros((horizon, BATCH, 1), DType::F32, d).unwrap(),
+    }
+}
+
+/// Updates/s of our learner over `seconds` (after two warm-up updates).
+fn ours(config: &TdmpcConfig, seconds: f64) -> f64 {
+    let shape = TdmpcShape {
+        obs_dim: OBS,
+        act_dim: ACT,
+        config: config.clone(),
+    };
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut learner =
+        Tdmpc::new(WorldModel::new(&shape, 0, &Device::Cpu).unwrap(), config).unwrap();
+    let data = batch(&mut rng, config.horizon);
+    for _ in 0..2 {
+        learner.update(&data, &mut rng).unwrap();
+    }
+    let (start, mut n) = (Instant::now(), 0u32);
+    while start.elapsed().as_secs_f64() < seconds {
+        learner.update(&data, &mut rng).unwrap();
+        n += 1;
+    }
+    f64::from(n) / start.elapsed().as_secs_f64()
+}
+
+/// Updates/s of the PyTorch reference, or `None` (with the reason on stderr) when it cannot run.
+fn reference(preset: &str, seconds: f64) -> Option<f64> {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+    let out = Command::new(format!("{root}/.venv/bin/python"))
+        .arg(format!("{root}/scripts/bench_tdmpc_reference.py"))
+        .args(["update", preset, &seconds.to_string()])
+        .env("OMP_NUM_THREADS", "1")
+        .output();
+    match out {
+        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).trim().parse().ok(),
+        Ok(o) => {
+            eprintln!("reference failed: {}", String::from_utf8_lossy(&o.stderr));
+            None
+        }
+        Err(e) => {
+            eprintln!("reference did not start: {e}");
+            None
+        }
+    }
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return;
+    }
+    // As the planner and learner processes run.
+    cash_proto::process::retain_freed_memory();
+    let only_ours = std::env::var_os("CASH_BENCH_OURS_ONLY").is_some();
+    for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
+        let (mut best_ours, mut best_ref) = (0.0f64, 0.0f64);
+        for _ in 0..ROUNDS {
+            best_ours = best_ours.max(ours(&config, SECONDS));
+            if !only_ours {
+                best_ref = best_ref.max(reference(name, SECONDS).unwrap_or(f64::NAN));
+            }
+            eprintln!("{name}: ours {best_ours:.2} ref {best_ref:.2} updates/s so far");
+        }
+        println!(
+            "BENCH learner_update_{name}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=updates/s",
+            best_ours / best_ref
+        );
+    }
+}
