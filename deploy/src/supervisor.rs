@@ -321,7 +321,10 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .arg("--log")
         .arg(dir.log(&p.name))
         .args(&p.extra)
+        // candle and OpenBLAS (cash-model's products) use this many threads; OpenBLAS also
+        // starts no idle worker threads beyond it.
         .env("RAYON_NUM_THREADS", p.threads.to_string())
+        .env("OPENBLAS_NUM_THREADS", p.threads.to_string())
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::null())
         .stderr(stderr)

@@ -23,6 +23,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "sac-dmc-walker-walk",
             "sac-pendulum",
             "sac-walker2d",
+            "tdmpc-dmc-walker-walk",
             "tdmpc-pendulum"
         ]
     );

@@ -1,6 +1,7 @@
 //! The planner as a real process: actors (here threads of the test, each with its own iceoryx2
 //! node) send plan requests over `cash/plan`; the planner refuses them until parameters arrive,
-//! refuses malformed ones, plans concurrent requests and answers each with its own actions.
+//! refuses malformed ones, plans concurrent requests and answers each with its own actions, and
+//! plans with newer parameters as they are published.
 
 use std::process::{Child, Command};
 use std::time::Duration;
@@ -145,7 +146,26 @@ fn the_planner_answers_concurrent_actors_and_refuses_bad_requests() {
         t.join().unwrap();
     }
 
-    // 4. A NaN observation is refused by name; the client is still usable afterwards.
+    // 4. New parameters are loaded as they arrive: the answers name the new version.
+    let newer = ParamsHeader {
+        version: 8,
+        ..header
+    };
+    let mut reloaded = 0;
+    for _ in 0..100 {
+        params.send(newer, &values).unwrap();
+        reloaded = request(&client, 0.2, &mut actions).unwrap();
+        if reloaded == 8 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(
+        reloaded, 8,
+        "the planner kept planning with version {reloaded}"
+    );
+
+    // 5. A NaN observation is refused by name; the client is still usable afterwards.
     let mut obs = vec![0.5f32; ENVS * OBS];
     obs[4] = f32::NAN;
     let err = client

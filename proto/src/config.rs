@@ -47,7 +47,7 @@ pub enum ConfigError {
 }
 
 mod tdmpc;
-pub use tdmpc::{TdmpcConfig, TdmpcFormulation};
+pub use tdmpc::{TdmpcConfig, TdmpcFormulation, TdmpcPreset};
 
 /// A whole run: which environment, how many actors, which algorithm with which settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -454,7 +454,15 @@ impl RunConfig {
 
     /// Parses and validates config text; `file` names its origin in errors.
     pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let config: Self = toml::from_str(text).map_err(|e| {
+        // `[tdmpc] preset` decides the defaults of the rest of its section, so it is read first
+        // (text that does not parse fails below, with its position).
+        let preset = toml::from_str::<toml::Table>(text)
+            .ok()
+            .and_then(|t| t.get("tdmpc")?.get("preset")?.as_str().map(str::to_owned))
+            .and_then(|p| TdmpcPreset::deserialize(toml::Value::String(p)).ok())
+            .unwrap_or_default();
+        let parsed = tdmpc::with_preset_defaults(preset, || toml::from_str::<Self>(text));
+        let config: Self = parsed.map_err(|e| {
             let offset = e.span().map_or(0, |s| s.start);
             let (line, column) = line_column(text, offset);
             // toml names an unknown field but not an ill-typed one: quote the offending line.
@@ -737,5 +745,32 @@ mod tests {
         let text = "[planner]\nhorizon = 3\nhorizon_start = 4\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("planner.horizon_start"), "{err}");
+    }
+
+    #[test]
+    fn the_tdmpc_preset_fills_the_fields_not_written() {
+        let text = "[tdmpc]\npreset = \"paper\"\nmlp_dim = 384\n";
+        let config = RunConfig::parse(text, "paper.toml").unwrap();
+        assert_eq!(
+            config.tdmpc,
+            TdmpcConfig {
+                mlp_dim: 384,
+                ..TdmpcConfig::paper()
+            }
+        );
+        assert_eq!(
+            RunConfig::parse("", "empty.toml").unwrap().tdmpc,
+            TdmpcConfig::cpu()
+        );
+        // The resolved config reads back to the same values.
+        let again = RunConfig::parse(&config.to_toml(), "resolved.toml").unwrap();
+        assert_eq!(again, config);
+        let err = RunConfig::parse("[tdmpc]\npreset = \"gpu\"\n", "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("bad.toml:2:") && err.contains("cpu"),
+            "{err}"
+        );
     }
 }

@@ -1,8 +1,36 @@
-//! TD-MPC's settings: the world model's shapes and its training. Two presets: [`TdmpcConfig::paper`]
-//! (TD-MPC2's official 5 M-parameter model and training, shared/notes/anchors.md) and
-//! [`TdmpcConfig::cpu`] (the default, sized for a 2-core machine).
+//! TD-MPC's settings: the world model's shapes and its training. Two presets, chosen by
+//! `[tdmpc] preset`: [`TdmpcConfig::paper`] (TD-MPC2's official 5 M-parameter model and training,
+//! shared/notes/anchors.md) and [`TdmpcConfig::cpu`] (the default, sized for a 2-core machine).
+//! Fields written in the section override the preset's values.
+
+use std::cell::Cell;
 
 use serde::{Deserialize, Serialize};
+
+/// The starting point of `[tdmpc]`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TdmpcPreset {
+    /// [`TdmpcConfig::cpu`].
+    #[default]
+    Cpu,
+    /// [`TdmpcConfig::paper`].
+    Paper,
+}
+
+thread_local! {
+    /// The preset whose values fill the fields a config does not write: serde's container default
+    /// takes no argument, so the parser sets this around the one deserialisation that reads it.
+    static DEFAULTS: Cell<TdmpcPreset> = const { Cell::new(TdmpcPreset::Cpu) };
+}
+
+/// Runs `f` (a deserialisation of a run config) with `preset` as the defaults of `[tdmpc]`.
+pub(crate) fn with_preset_defaults<R>(preset: TdmpcPreset, f: impl FnOnce() -> R) -> R {
+    let before = DEFAULTS.replace(preset);
+    let out = f();
+    DEFAULTS.set(before);
+    out
+}
 
 /// Which paper's world model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -19,6 +47,8 @@ pub enum TdmpcFormulation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TdmpcConfig {
+    /// `"cpu"` (default) or `"paper"`: the values of the fields not written.
+    pub preset: TdmpcPreset,
     /// `"tdmpc2"` (default) or `"tdmpc"`.
     pub formulation: TdmpcFormulation,
     /// Latent length (a multiple of `simnorm_dim`).
@@ -74,6 +104,7 @@ impl TdmpcConfig {
     /// clip 20, τ 0.01, ρ 0.5, H 3, coefficients 20 / 0.1 / 0.1, entropy 1e-4).
     pub fn paper() -> Self {
         Self {
+            preset: TdmpcPreset::Paper,
             formulation: TdmpcFormulation::TdMpc2,
             latent_dim: 512,
             enc_dim: 256,
@@ -106,6 +137,7 @@ impl TdmpcConfig {
     /// 5 Qs kept (the ensemble is what makes the value estimate pessimistic enough), 101 bins kept.
     pub fn cpu() -> Self {
         Self {
+            preset: TdmpcPreset::Cpu,
             latent_dim: 128,
             enc_dim: 256,
             mlp_dim: 256,
@@ -181,7 +213,11 @@ impl TdmpcConfig {
 }
 
 impl Default for TdmpcConfig {
+    /// The preset being parsed ([`with_preset_defaults`]); `cpu` otherwise.
     fn default() -> Self {
-        Self::cpu()
+        match DEFAULTS.get() {
+            TdmpcPreset::Cpu => Self::cpu(),
+            TdmpcPreset::Paper => Self::paper(),
+        }
     }
 }
