@@ -4,7 +4,7 @@
 //! SimNorm run as the fused kernels of [`crate::fused`].
 
 use candle_core::{DType, Device, Tensor, Var};
-use rand::Rng;
+use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::{fused, Result};
@@ -137,9 +137,13 @@ impl Block {
         let mut h = self.linear.forward(x)?;
         if let (Some(rng), true) = (dropout, self.dropout > 0.0) {
             let keep = 1.0 - self.dropout;
+            // The mask's bits come from a fast generator seeded by the caller's, so the run stays
+            // reproducible from its seed; a ChaCha draw per element cost ~8 % of an update.
+            let mut bits = rand::rngs::SmallRng::seed_from_u64(rng.random());
+            let threshold = (f64::from(keep) * f64::from(u32::MAX)) as u32;
             let mask: Vec<f32> = (0..h.elem_count())
                 .map(|_| {
-                    if rng.random::<f32>() < keep {
+                    if bits.next_u32() < threshold {
                         1.0 / keep
                     } else {
                         0.0
