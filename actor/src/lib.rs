@@ -123,7 +123,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             &node,
             sizing,
             index as u32,
-            (spec.obs_dim, spec.act_dim, n_envs),
+            (spec.obs_dim, spec.act_dim, config.actor.plan_request_envs()),
         )?),
         ActorMode::Policy => None,
     };

@@ -1,7 +1,8 @@
 //! The TD-MPC path of a whole run, with real processes: the supervisor starts the learner
 //! (algorithm `tdmpc`), the planner and two actors in planner mode; the actors plan through
 //! `cash/plan`, the learner trains the world model from their sub-trajectories and publishes it,
-//! the planner loads it, actor 0 evaluates with the planner, and the run ends cleanly. A tiny
+//! the planner loads it, actor 0 evaluates with the planner (its evaluation episodes outnumber its
+//! environments, so the plan requests must be sized for them), and the run ends cleanly. A tiny
 //! model keeps it to seconds; whether TD-MPC learns is for the runs in docs/results.md.
 
 mod common;
@@ -27,7 +28,7 @@ envs = 2
 seed_steps = 300
 publish_batch = 8
 eval_every = 400
-eval_episodes = 1
+eval_episodes = 3
 mode = "planner"
 [learner]
 algorithm = "tdmpc"
@@ -75,6 +76,13 @@ policy_trajectories = 4
     assert!(
         std::fs::read_dir(run.join("checkpoints")).unwrap().count() > 0,
         "no checkpoint written"
+    );
+    // Evaluation plans too: its 3 episodes (more than the 2 training environments) go to the
+    // planner as one request, with no fallback to the policy network.
+    let actor_log = std::fs::read_to_string(run.join("logs/actor-0.jsonl")).unwrap();
+    assert!(
+        !actor_log.contains("no plan for the evaluation"),
+        "the evaluation did not plan: {actor_log}"
     );
     assert!(stdout.contains("0 restarts"), "{stdout}");
 }

@@ -74,7 +74,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
     let sizing = Sizing {
         actors: config.actor.count,
     };
-    let max_envs = config.actor.count * config.actor.envs;
+    let max_envs = config.actor.plan_request_envs();
     let server = PlanServer::open(&node, sizing, spec.act_dim, max_envs)?;
     let params = ParamsIn::open(&node, sizing)?;
     let waitset = WaitSetBuilder::new()

@@ -217,6 +217,15 @@ pub enum ActorMode {
     Planner,
 }
 
+impl ActorConfig {
+    /// The most environments one plan request of an actor holds: its training batch, or its
+    /// evaluation episodes, which are planned side by side. Both ends of `cash/plan` size their
+    /// buffers by it.
+    pub fn plan_request_envs(&self) -> usize {
+        self.envs.max(self.eval_episodes)
+    }
+}
+
 impl Default for ActorConfig {
     fn default() -> Self {
         Self {

@@ -73,6 +73,8 @@ pub struct PlanClient {
     waitset: WaitSet<Ipc>,
     obs_dim: usize,
     act_dim: usize,
+    /// The most environments a request may hold (its buffers are sized for them).
+    max_envs: usize,
     actor: u32,
 }
 
@@ -123,6 +125,7 @@ impl PlanClient {
             waitset,
             obs_dim,
             act_dim,
+            max_envs: envs,
             actor,
         })
     }
@@ -141,6 +144,15 @@ impl PlanClient {
         timeout: Duration,
     ) -> Result<PlanAnswer, ServiceError> {
         let envs = obs.len() / self.obs_dim;
+        if envs > self.max_envs {
+            return Err(ServiceError::Iceoryx {
+                what: "sending a plan request".into(),
+                detail: format!(
+                    "{envs} environments; this client was opened for at most {}",
+                    self.max_envs
+                ),
+            });
+        }
         let mut request = self
             .client
             .loan_slice_uninit(obs.len())
