@@ -6,8 +6,11 @@
 //! The two sides alternate over `ROUNDS` rounds and the best round of each counts (this machine
 //! is shared and noisy).
 
-use std::process::Command;
 use std::time::Instant;
+
+#[path = "common/pytorch.rs"]
+mod pytorch;
+use pytorch::pytorch_reference;
 
 use cash_learner::tdmpc::{SubTrajectories, Tdmpc};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
@@ -60,27 +63,6 @@ fn ours(config: &TdmpcConfig, seconds: f64) -> f64 {
     f64::from(n) / start.elapsed().as_secs_f64()
 }
 
-/// Updates/s of the PyTorch reference, or `None` (with the reason on stderr) when it cannot run.
-fn reference(preset: &str, seconds: f64) -> Option<f64> {
-    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
-    let out = Command::new(format!("{root}/.venv/bin/python"))
-        .arg(format!("{root}/scripts/bench_tdmpc_reference.py"))
-        .args(["update", preset, &seconds.to_string()])
-        .env("OMP_NUM_THREADS", "1")
-        .output();
-    match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).trim().parse().ok(),
-        Ok(o) => {
-            eprintln!("reference failed: {}", String::from_utf8_lossy(&o.stderr));
-            None
-        }
-        Err(e) => {
-            eprintln!("reference did not start: {e}");
-            None
-        }
-    }
-}
-
 fn main() {
     if std::env::args().any(|a| a == "--list") {
         return;
@@ -93,7 +75,7 @@ fn main() {
         for _ in 0..ROUNDS {
             best_ours = best_ours.max(ours(&config, SECONDS));
             if !only_ours {
-                best_ref = best_ref.max(reference(name, SECONDS).unwrap_or(f64::NAN));
+                best_ref = best_ref.max(pytorch_reference(&["update", name, &SECONDS.to_string()]));
             }
             eprintln!("{name}: ours {best_ours:.2} ref {best_ref:.2} updates/s so far");
         }

@@ -13,6 +13,10 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+#[path = "../../learner/benches/common/pytorch.rs"]
+mod pytorch;
+use pytorch::pytorch_reference;
+
 use cash_model::flat;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor};
@@ -83,30 +87,6 @@ fn ours(m: &WorldModel, batch: usize, seconds: f64) -> f64 {
         n += 1;
     }
     (n * batch) as f64 / start.elapsed().as_secs_f64()
-}
-
-/// Environment plans/s of the PyTorch reference, NaN (reason on stderr) when it cannot run.
-fn reference(preset: &str, batch: usize, seconds: f64) -> f64 {
-    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
-    let out = Command::new(format!("{root}/.venv/bin/python"))
-        .arg(format!("{root}/scripts/bench_tdmpc_reference.py"))
-        .args(["plan", preset, &batch.to_string(), &seconds.to_string()])
-        .env("OMP_NUM_THREADS", "1")
-        .output();
-    match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
-            .trim()
-            .parse()
-            .unwrap_or(f64::NAN),
-        Ok(o) => {
-            eprintln!("reference failed: {}", String::from_utf8_lossy(&o.stderr));
-            f64::NAN
-        }
-        Err(e) => {
-            eprintln!("reference did not start: {e}");
-            f64::NAN
-        }
-    }
 }
 
 /// One actor process of the service figure: plan requests for its 8 environments back to back
@@ -240,7 +220,12 @@ fn main() {
             for _ in 0..ROUNDS {
                 best_ours = best_ours.max(ours(&m, batch, SECONDS));
                 if !only_ours {
-                    best_ref = best_ref.max(reference(name, batch, SECONDS));
+                    best_ref = best_ref.max(pytorch_reference(&[
+                        "plan",
+                        name,
+                        &batch.to_string(),
+                        &SECONDS.to_string(),
+                    ]));
                 }
             }
             println!(

@@ -225,50 +225,26 @@ fn estimate_value(
 ) -> cash_model::Result<Vec<f32>> {
     let n = z0.dims()[0];
     let a = model.shape.act_dim;
+    let two_hot = model.two_hot();
     let mut out = Vec::with_capacity(n);
     for start in (0..n).step_by(VALUE_ROWS) {
         let len = VALUE_ROWS.min(n - start);
-        let chunk: Vec<f32> = (0..horizon)
-            .flat_map(|t| &actions[(t * n + start) * a..(t * n + start + len) * a])
-            .copied()
-            .collect();
-        out.extend(estimate_rows(
-            model,
-            &z0.narrow(0, start, len)?,
-            &chunk,
-            horizon,
-            discount,
-            pair,
-        )?);
+        let mut z = z0.narrow(0, start, len)?;
+        let mut total = Tensor::zeros((len, 1), cash_model::DType::F32, &Device::Cpu)?;
+        let mut weight = 1.0;
+        for t in 0..horizon {
+            let rows_t = &actions[(t * n + start) * a..(t * n + start + len) * a];
+            let act = tensor(rows_t.to_vec(), len, a)?;
+            let reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
+            total = (total + (reward * weight)?)?;
+            z = model.next(&z, &act)?;
+            weight *= discount;
+        }
+        let zeros = Tensor::zeros((len, a), cash_model::DType::F32, &Device::Cpu)?;
+        let pi = model.pi(&z, &zeros)?.action;
+        let [q1, q2] = model.q_values(&z, &pi, false, pair)?;
+        let q = ((q1 + q2)? * 0.5)?;
+        out.extend(rows(&(total + (q * weight)?)?)?);
     }
     Ok(out)
-}
-
-/// [`estimate_value`] of one chunk.
-fn estimate_rows(
-    model: &WorldModel,
-    z0: &Tensor,
-    actions: &[f32],
-    horizon: usize,
-    discount: f64,
-    pair: [usize; 2],
-) -> cash_model::Result<Vec<f32>> {
-    let n = z0.dims()[0];
-    let a = model.shape.act_dim;
-    let two_hot = model.two_hot();
-    let mut z = z0.clone();
-    let mut total = Tensor::zeros((n, 1), cash_model::DType::F32, &Device::Cpu)?;
-    let mut weight = 1.0;
-    for t in 0..horizon {
-        let act = tensor(actions[t * n * a..(t + 1) * n * a].to_vec(), n, a)?;
-        let reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
-        total = (total + (reward * weight)?)?;
-        z = model.next(&z, &act)?;
-        weight *= discount;
-    }
-    let zeros = Tensor::zeros((n, a), cash_model::DType::F32, &Device::Cpu)?;
-    let pi = model.pi(&z, &zeros)?.action;
-    let [q1, q2] = model.q_values(&z, &pi, false, pair)?;
-    let q = ((q1 + q2)? * 0.5)?;
-    rows(&(total + (q * weight)?)?)
 }
