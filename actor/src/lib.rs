@@ -60,6 +60,9 @@ struct Batch {
     lengths: Vec<u32>,
     /// Environments reset since the last plan (their planner warm starts are dropped).
     just_reset: Vec<bool>,
+    /// Env steps per agent step (`env.action_repeat`): what one step of the batch adds to the
+    /// step count of each environment.
+    repeat: u64,
 }
 
 impl Batch {
@@ -96,6 +99,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         returns: vec![0.0; n_envs],
         lengths: vec![0; n_envs],
         just_reset: vec![true; n_envs],
+        repeat: u64::from(config.env.action_repeat),
     };
     let spec = batch.envs[0].spec().clone();
     let layout = TransitionLayout {
@@ -240,7 +244,6 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             &mut |sample| metrics.send(sample),
             &mut rng,
         );
-        summary.env_steps += n_envs as u64;
         if records.len() >= config.actor.publish_batch * layout.stride() {
             flush(&mut records, summary.env_steps)?;
         }
@@ -312,7 +315,7 @@ fn wait_until_received(
 }
 
 /// Steps every environment once with `batch.actions`, records the transitions and finished
-/// episodes, and resets environments whose episode ended or whose simulation diverged (that
+/// episodes, counts the env steps, and resets environments whose episode ended or whose simulation diverged (that
 /// step is not recorded).
 #[allow(clippy::too_many_arguments)]
 fn step_batch(
@@ -369,7 +372,7 @@ fn step_batch(
                 kind: MetricKind::Episode as u32,
                 source: index as u32,
                 episode_length: batch.lengths[e],
-                env_steps: summary.env_steps + e as u64 + 1,
+                env_steps: summary.env_steps + (e as u64 + 1) * batch.repeat,
                 updates: 0,
                 episode_return: batch.returns[e] as f32,
                 values: Default::default(),
@@ -380,6 +383,9 @@ fn step_batch(
             batch.just_reset[e] = true;
         }
     }
+    // Every environment of the batch took one agent step, diverged ones included: their physics
+    // ran too.
+    summary.env_steps += batch.envs.len() as u64 * batch.repeat;
 }
 
 /// Mean return and mean length of `actor.eval_episodes` episodes with the deterministic policy, on
@@ -460,7 +466,7 @@ mod tests {
         let (o, a) = (spec.obs_dim, spec.act_dim);
         let mut batch = Batch {
             envs: (0..2)
-                .map(|_| cash_sim::make(EnvId::Walker2dV5, 1).unwrap())
+                .map(|_| cash_sim::make(EnvId::Walker2dV5, 2).unwrap())
                 .collect(),
             obs: vec![0.0; 2 * o],
             next_obs: vec![0.0; 2 * o],
@@ -468,6 +474,7 @@ mod tests {
             returns: vec![0.0; 2],
             lengths: vec![0; 2],
             just_reset: vec![true; 2],
+            repeat: 2,
         };
         for (e, env) in batch.envs.iter_mut().enumerate() {
             env.reset(e as u64, &mut batch.obs[e * o..(e + 1) * o]);
@@ -505,6 +512,10 @@ mod tests {
         step(&mut batch, &mut records, &mut summary);
         assert_eq!((summary.bad_steps, records.len()), (1, 3 * layout.stride()));
         assert_eq!(batch.lengths, vec![2, 1]);
+        assert_eq!(
+            summary.env_steps, 8,
+            "2 envs × 2 agent steps × action repeat 2"
+        );
         assert!(episodes.is_empty());
     }
 }

@@ -6,6 +6,7 @@
 //! budget, and the learner never sleeps without having granted every step it can train on.
 
 mod algorithm;
+mod pace;
 pub mod replay;
 pub mod sac;
 pub mod sequences;
@@ -27,6 +28,7 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use algorithm::Algorithm;
+use pace::Pace;
 use sac::UpdateStats;
 use sequences::Step;
 
@@ -83,6 +85,7 @@ struct Learner<'a> {
     act_low: Vec<f32>,
     act_high: Vec<f32>,
     counters: Counters,
+    pace: Pace,
     rng: StdRng,
     refused: u64,
     lost: u64,
@@ -126,6 +129,7 @@ pub fn run(
             layout_hash,
             ..Default::default()
         },
+        pace: Pace::new(config),
         rng: StdRng::seed_from_u64(config.run.seed),
         refused: 0,
         lost: 0,
@@ -225,29 +229,20 @@ impl Learner<'_> {
         self.counters.actor_env_steps.iter().sum()
     }
 
-    /// Whether one more update keeps the update-to-data ratio after the seed phase.
     fn can_train(&self) -> bool {
-        let l = &self.config.learner;
-        let received = self.received();
-        let seed = self.config.actor.seed_steps;
-        self.algorithm.replay_len() >= l.batch_size
-            && received >= seed
-            && (self.counters.updates as f64) < l.updates_per_env_step * (received - seed) as f64
+        self.pace.may_update(
+            self.counters.updates,
+            self.received(),
+            self.algorithm.replay_len(),
+        )
     }
 
-    /// Env steps the actors together may take before the next publication: enough for
-    /// `publish_every` more updates, and enough to fill the replay to one batch.
     fn budget(&self) -> u64 {
-        let l = &self.config.learner;
-        let seed = self.config.actor.seed_steps;
-        let per_publication = (l.publish_every as f64 / l.updates_per_env_step).ceil() as u64;
-        let for_updates = seed
-            + ((self.counters.updates + l.publish_every) as f64 / l.updates_per_env_step).ceil()
-                as u64;
-        let for_replay = self.received()
-            + (l.batch_size.saturating_sub(self.algorithm.replay_len()) as u64)
-            + per_publication;
-        for_updates.max(for_replay).max(seed)
+        self.pace.budget(
+            self.counters.updates,
+            self.received(),
+            self.algorithm.replay_len(),
+        )
     }
 
     /// Takes one validated transitions sample into the replay, refusing non-finite records.
@@ -289,10 +284,12 @@ impl Learner<'_> {
         }
         let actor = header.actor as usize;
         let slot = &mut self.counters.actor_env_steps[actor];
-        // Each record is one env step, so a jump in the actor's counter larger than the records
-        // carried means transitions that never arrived (sent to a learner that died, or steps
-        // the actor refused). Counted and logged, never silent.
-        let advanced = header.actor_env_steps.saturating_sub(*slot);
+        // Each record is one agent step, `action_repeat` env steps, so a jump in the actor's
+        // counter larger than the records carried means transitions that never arrived (sent to
+        // a learner that died, or steps the actor refused). Counted and logged, never silent.
+        let advanced = self
+            .pace
+            .transitions_in(header.actor_env_steps.saturating_sub(*slot));
         let missing = advanced.saturating_sub(u64::from(header.count));
         if *slot > 0 && missing > 0 {
             self.lost += missing;

@@ -171,8 +171,10 @@ pub struct EnvSection {
     /// `"dmc-walker-walk"` or `"dmc-walker-run"`.
     pub id: EnvId,
     /// Each agent step repeats its action this many environment steps and sums their rewards
-    /// (TD-MPC uses 2 on dm_control's walker: 500 agent steps per 1000-step episode).
-    /// `run.total_env_steps` counts agent steps.
+    /// (TD-MPC uses 2 on dm_control's walker: 500 agent steps per 1000-step episode). Every
+    /// step count of the config and the metrics (`run.total_env_steps`, `actor.seed_steps`,
+    /// `actor.eval_every`, `planner.schedule_steps`, the `env_steps` column) counts env steps,
+    /// agent steps × `action_repeat`, as TD-MPC and TD-MPC2 report them.
     pub action_repeat: u32,
 }
 
@@ -259,9 +261,10 @@ pub struct LearnerConfig {
     pub algorithm: Algorithm,
     /// Transitions per gradient update.
     pub batch_size: usize,
-    /// Gradient updates per env step after the seed phase (the update-to-data ratio). The learner
-    /// enforces it by granting actors an env-step budget with each parameter publication.
-    pub updates_per_env_step: f64,
+    /// Gradient updates per transition after the seed phase (the update-to-data ratio; one
+    /// transition is one agent step, `env.action_repeat` env steps, as TD-MPC counts it). The
+    /// learner enforces it by granting actors an env-step budget with each parameter publication.
+    pub updates_per_transition: f64,
     /// Transitions the replay keeps (oldest dropped first).
     pub replay_capacity: usize,
     /// Publish the policy parameters every this many updates.
@@ -281,7 +284,7 @@ impl Default for LearnerConfig {
         Self {
             algorithm: Algorithm::Sac,
             batch_size: 256,
-            updates_per_env_step: 1.0,
+            updates_per_transition: 1.0,
             replay_capacity: 1_000_000,
             publish_every: 50,
             checkpoint_every: 2000,
@@ -357,7 +360,8 @@ pub struct PlannerConfig {
     pub max_std: f64,
     /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
     /// `horizon_start` to `horizon` and the lower std bound falls from `min_std_start` to
-    /// `min_std` (TD-MPC: 25 000, 1 → 5, 0.5 → 0.05). 0 (default, TD-MPC2): both fixed.
+    /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
+    /// 2 that is 50 000 here). 0 (default, TD-MPC2): both fixed.
     pub schedule_steps: u64,
     /// First horizon of the schedule.
     pub horizon_start: usize,
@@ -550,8 +554,8 @@ impl RunConfig {
         let l = &self.learner;
         check(l.batch_size >= 1, "learner.batch_size", "must be ≥ 1")?;
         check(
-            l.updates_per_env_step.is_finite() && l.updates_per_env_step > 0.0,
-            "learner.updates_per_env_step",
+            l.updates_per_transition.is_finite() && l.updates_per_transition > 0.0,
+            "learner.updates_per_transition",
             "must be a positive number",
         )?;
         check(
