@@ -1,6 +1,6 @@
-//! The policy cache service of CASH (Kendall-tau ranking of stored policies).
-//!
-//! Only its settings exist so far, in the run config's `[cache]` section; the service itself
-//! comes with the CASH issue. Nothing here pretends to rank.
+//! The policy cache service of CASH: stored policies ranked by Kendall tau distance against a
+//! state's rollout estimates.
+
+pub mod kendall;
 
 pub use cash_proto::config::CacheConfig;
