@@ -1,6 +1,10 @@
 //! The policy cache service of CASH: stored policies ranked by Kendall tau distance against a
 //! state's rollout estimates.
 
+pub mod cache;
 pub mod kendall;
+pub mod policy;
+pub mod query;
+pub mod store;
 
 pub use cash_proto::config::CacheConfig;

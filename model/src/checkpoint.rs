@@ -71,18 +71,21 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], counters: &serde_json::Va
     ]);
     let bytes = safetensors::tensor::serialize(views, Some(metadata))
         .map_err(|e| err(path, e.to_string()))?;
+    write_atomically(path, &bytes).map_err(|e| err(path, format!("write failed: {e}")))
+}
+
+/// Replaces `path` by `bytes` so that a crash at any point leaves either the old file or the new
+/// one, never a mix: a temporary file beside it, fsync, rename, fsync of the directory.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        if let Some(dir) = path.parent() {
-            std::fs::File::open(dir)?.sync_all()?;
-        }
-        Ok(())
-    };
-    write().map_err(|e| err(path, format!("write failed: {e}")))
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent() {
+        std::fs::File::open(dir)?.sync_all()?;
+    }
+    Ok(())
 }
 
 impl Checkpoint {

@@ -23,6 +23,12 @@ impl FlatLayout {
         }
     }
 
+    /// The layout of named tensors of the given shapes, in the order given (for parameter sets
+    /// that are not candle variables, such as a Q table).
+    pub fn of_shapes(entries: Vec<(String, Vec<usize>)>) -> Self {
+        Self { entries }
+    }
+
     /// Total number of floats.
     pub fn len(&self) -> usize {
         self.entries

@@ -1,0 +1,262 @@
+//! A cached policy's networks: what the cache needs from each of them is its action values
+//! Q_c(s, a_k) for a query's candidates (to rank it) and its action at a state (for the actor that
+//! chose it).
+//!
+//! Two kinds: TD-MPC's world model (Q over the encoded state, the mean of the decoded ensemble)
+//! and a tabular Q (the study's gridworlds; states and actions are indices).
+
+use std::collections::HashMap;
+
+use cash_model::flat::{self, FlatLayout};
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{Device, Tensor, D};
+use cash_proto::config::TdmpcConfig;
+use cash_proto::ParamsHeader;
+use serde::{Deserialize, Serialize};
+
+/// A stored policy's network and shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum NetworkKind {
+    /// TD-MPC's world model, as the learner publishes it.
+    Tdmpc {
+        /// Observation length.
+        obs_dim: usize,
+        /// Action length.
+        act_dim: usize,
+        /// The `[tdmpc]` section it was trained with (its widths and formulation).
+        config: TdmpcConfig,
+    },
+    /// A table of action values, tensor `q` of shape `[states, actions]`.
+    Tabular {
+        /// Number of states.
+        states: usize,
+        /// Number of actions.
+        actions: usize,
+    },
+}
+
+impl NetworkKind {
+    /// Length of a state in a query.
+    pub fn state_dim(&self) -> usize {
+        match self {
+            Self::Tdmpc { obs_dim, .. } => *obs_dim,
+            Self::Tabular { .. } => 1,
+        }
+    }
+
+    /// Length of an action in a query.
+    pub fn action_dim(&self) -> usize {
+        match self {
+            Self::Tdmpc { act_dim, .. } => *act_dim,
+            Self::Tabular { .. } => 1,
+        }
+    }
+}
+
+/// A loaded cached policy.
+#[derive(Debug)]
+pub enum CachedPolicy {
+    /// TD-MPC's world model.
+    Tdmpc(Box<WorldModel>),
+    /// Action values, row-major `[states, actions]`.
+    Tabular {
+        /// Number of actions (the row length).
+        actions: usize,
+        /// The table.
+        q: Vec<f32>,
+    },
+}
+
+impl CachedPolicy {
+    /// An untrained network of `kind` (the online policy before its first parameters).
+    pub fn untrained(kind: &NetworkKind) -> Result<Self, String> {
+        Ok(match kind {
+            NetworkKind::Tdmpc {
+                obs_dim,
+                act_dim,
+                config,
+            } => {
+                let shape = TdmpcShape {
+                    obs_dim: *obs_dim,
+                    act_dim: *act_dim,
+                    config: config.clone(),
+                };
+                let model = WorldModel::new(&shape, 0, &Device::Cpu).map_err(|e| e.to_string())?;
+                Self::Tdmpc(Box::new(model))
+            }
+            NetworkKind::Tabular { states, actions } => Self::Tabular {
+                actions: *actions,
+                q: vec![0.0; states * actions],
+            },
+        })
+    }
+
+    /// Builds the network of `kind` from named tensors (the network's own names; others are
+    /// ignored), refusing a layout hash that is not the network's, a missing or misshapen tensor,
+    /// or a non-finite value.
+    pub fn build(
+        kind: &NetworkKind,
+        layout_hash: u64,
+        tensors: &HashMap<String, Tensor>,
+    ) -> Result<Self, String> {
+        let mut policy = Self::untrained(kind)?;
+        if policy.layout().hash() != layout_hash {
+            return Err(format!(
+                "layout hash {layout_hash:#x} is not the network's {:#x}",
+                policy.layout().hash()
+            ));
+        }
+        let get = |name: &str, dims: &[usize]| -> Result<Vec<f32>, String> {
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| format!("tensor {name} missing"))?;
+            if t.dims() != dims {
+                return Err(format!(
+                    "tensor {name} has shape {:?}, expected {dims:?}",
+                    t.dims()
+                ));
+            }
+            let values = t
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(|e| format!("tensor {name}: {e}"))?;
+            match values.iter().position(|x| !x.is_finite()) {
+                Some(i) => Err(format!(
+                    "tensor {name}: value {} at {i} is not finite",
+                    values[i]
+                )),
+                None => Ok(values),
+            }
+        };
+        let mut flat = Vec::new();
+        match &mut policy {
+            Self::Tdmpc(model) => {
+                for (name, var) in model.named_published_vars() {
+                    flat.extend(get(&name, var.dims())?);
+                }
+            }
+            Self::Tabular { actions, q } => {
+                let states = q.len() / *actions;
+                flat = get("q", &[states, *actions])?;
+            }
+        }
+        policy.import(&flat).map_err(|e| e.to_string())?;
+        Ok(policy)
+    }
+
+    /// The flat layout (the learner's for TD-MPC).
+    pub fn layout(&self) -> FlatLayout {
+        match self {
+            Self::Tdmpc(model) => model.layout(),
+            Self::Tabular { actions, q } => {
+                FlatLayout::of_shapes(vec![("q".into(), vec![q.len() / actions, *actions])])
+            }
+        }
+    }
+
+    /// Takes a parameter set the learner published (the online policy), refusing a mismatched
+    /// or non-finite one with the network unchanged.
+    pub fn load_published(&mut self, header: &ParamsHeader, params: &[f32]) -> Result<(), String> {
+        header
+            .validate(self.layout().hash(), self.layout().len(), params.len())
+            .map_err(|e| e.to_string())?;
+        self.import(params).map_err(|e| e.to_string())
+    }
+
+    fn import(&mut self, params: &[f32]) -> cash_model::Result<()> {
+        match self {
+            Self::Tdmpc(model) => flat::import(&model.layout(), model.layout_vars(), params),
+            Self::Tabular { q, .. } => {
+                if params.len() != q.len() || params.iter().any(|x| !x.is_finite()) {
+                    return Err(cash_model::ModelError::Layout(format!(
+                        "a table of {} finite values expected",
+                        q.len()
+                    )));
+                }
+                q.copy_from_slice(params);
+                Ok(())
+            }
+        }
+    }
+
+    /// The network's tensors by name (what the store writes).
+    pub fn named_tensors(&self) -> Vec<(String, Tensor)> {
+        match self {
+            Self::Tdmpc(model) => model
+                .named_published_vars()
+                .into_iter()
+                .map(|(n, v)| (n, v.as_tensor().clone()))
+                .collect(),
+            Self::Tabular { actions, q } => {
+                let t = Tensor::from_slice(q, (q.len() / actions, *actions), &Device::Cpu)
+                    .expect("a table's shape fits its length");
+                vec![("q".into(), t)]
+            }
+        }
+    }
+
+    /// Q_c(state, a_k) for each of the `k` candidates (`candidates` row-major `[k, action_dim]`),
+    /// appended to `out`. Shapes and ranges are the query's to validate.
+    pub fn q_values(
+        &self,
+        state: &[f32],
+        candidates: &[f32],
+        k: usize,
+        out: &mut Vec<f64>,
+    ) -> cash_model::Result<()> {
+        match self {
+            Self::Tdmpc(model) => {
+                let obs = Tensor::from_slice(state, (1, state.len()), &Device::Cpu)?;
+                let z = model.encode(&obs)?;
+                let z = z.broadcast_as((k, z.dim(1)?))?.contiguous()?;
+                let a = Tensor::from_slice(candidates, (k, candidates.len() / k), &Device::Cpu)?;
+                let two_hot = model.two_hot();
+                let mut sum: Option<Tensor> = None;
+                let logits = model.q_logits(&z, &a, false, None)?;
+                let n = logits.len();
+                for l in logits {
+                    let q = two_hot.decode(&l)?;
+                    sum = Some(match sum {
+                        Some(s) => (s + q)?,
+                        None => q,
+                    });
+                }
+                let mean = (sum.expect("the ensemble has Qs") / n as f64)?;
+                out.extend(
+                    mean.squeeze(D::Minus1)?
+                        .to_vec1::<f32>()?
+                        .into_iter()
+                        .map(f64::from),
+                );
+            }
+            Self::Tabular { actions, q } => {
+                let row = state[0] as usize * actions;
+                out.extend(candidates.iter().map(|&a| f64::from(q[row + a as usize])));
+            }
+        }
+        Ok(())
+    }
+
+    /// The policy's action at `state` into `out` (deterministic: π's mean in [-1, 1] for TD-MPC,
+    /// the greedy action index for a table).
+    pub fn act(&self, state: &[f32], out: &mut [f32]) -> cash_model::Result<()> {
+        match self {
+            Self::Tdmpc(model) => {
+                let obs = Tensor::from_slice(state, (1, state.len()), &Device::Cpu)?;
+                let z = model.encode(&obs)?;
+                let noise = Tensor::zeros((1, out.len()), cash_model::DType::F32, &Device::Cpu)?;
+                let mean = model.pi(&z, &noise)?.mean.flatten_all()?.to_vec1::<f32>()?;
+                out.copy_from_slice(&mean);
+            }
+            Self::Tabular { actions, q } => {
+                let row = &q[state[0] as usize * actions..][..*actions];
+                let best = (0..*actions)
+                    .max_by(|&i, &j| row[i].total_cmp(&row[j]))
+                    .unwrap_or(0);
+                out[0] = best as f32;
+            }
+        }
+        Ok(())
+    }
+}

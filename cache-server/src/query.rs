@@ -1,0 +1,229 @@
+//! The cache query: at a state, K candidate actions and their rollout estimates Q̂(s, a_k) → every
+//! cached policy (the online one included) ranked by the Kendall tau distance between its
+//! Q_c(s, ·) and Q̂ over the candidates.
+//!
+//! Ranking: ascending distance; on equal distances the online policy comes first (a cache that
+//! adds nothing never displaces it), then the lower ε, then the lower id. ε_c is the mean
+//! |Q̂ − Q_c| over the candidates (DESIGN.md's error of the corrected Lemma 3); the gap is the
+//! runner-up's distance minus the chosen one's.
+
+use serde::{Deserialize, Serialize};
+
+use crate::kendall::{self, MergeScratch};
+use crate::policy::{CachedPolicy, NetworkKind};
+
+/// Id of the online policy in every answer.
+pub const ONLINE_ID: u64 = 0;
+
+/// A query, as the HTTP API and the CLI take it (the iceoryx2 service carries the same fields
+/// in a fixed-size message).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Query {
+    /// The state (an observation; for a tabular policy, one value: the state index).
+    pub state: Vec<f32>,
+    /// The K candidate actions, each of the action length (tabular: one action index).
+    pub candidates: Vec<Vec<f32>>,
+    /// Q̂(s, a_k) for each candidate, from the rollouts.
+    pub estimates: Vec<f64>,
+}
+
+/// One policy's place in the ranking.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ranked {
+    /// Its store id (0: the online policy).
+    pub id: u64,
+    /// Its name.
+    pub name: String,
+    /// Kendall tau distance to the estimates (discordant pairs, ties weighted).
+    pub distance: f64,
+    /// Mean |Q̂ − Q_c| over the candidates.
+    pub epsilon: f64,
+}
+
+/// The answer to a query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Answer {
+    /// Every policy, closest first.
+    pub ranking: Vec<Ranked>,
+    /// The closest policy's id.
+    pub chosen: u64,
+    /// Runner-up's distance minus the chosen one's (0 when only one policy ranks).
+    pub gap: f64,
+}
+
+/// What is wrong with a query; every message names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QueryError {
+    /// A field has the wrong shape, value or size.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The offending field.
+        field: &'static str,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// A network failed to evaluate (a bug or corrupt parameters; logged by the server).
+    #[error("policy {id}: evaluation failed: {message}")]
+    Evaluation {
+        /// The policy.
+        id: u64,
+        /// The error.
+        message: String,
+    },
+}
+
+fn invalid(field: &'static str, message: impl Into<String>) -> QueryError {
+    QueryError::Invalid {
+        field,
+        message: message.into(),
+    }
+}
+
+/// A query checked against the policies' shapes: state, flat candidates `[k, action_dim]`.
+#[derive(Debug)]
+pub struct Checked<'a> {
+    state: &'a [f32],
+    candidates: Vec<f32>,
+    k: usize,
+    estimates: &'a [f64],
+}
+
+impl Query {
+    /// Checks the query against the network kind every ranked policy shares and the limit on
+    /// candidates: lengths, finiteness, and for tables, indices in range.
+    pub fn check(
+        &self,
+        kind: &NetworkKind,
+        max_candidates: usize,
+    ) -> Result<Checked<'_>, QueryError> {
+        let k = self.candidates.len();
+        if k < 2 {
+            return Err(invalid(
+                "candidates",
+                format!("{k} given; ranking needs at least 2"),
+            ));
+        }
+        if k > max_candidates {
+            return Err(invalid(
+                "candidates",
+                format!("{k} given; at most {max_candidates} (cache.max_candidates)"),
+            ));
+        }
+        if self.estimates.len() != k {
+            return Err(invalid(
+                "estimates",
+                format!("{} given for {k} candidates", self.estimates.len()),
+            ));
+        }
+        finite("estimates", "", self.estimates.iter().copied())?;
+        let (state_dim, action_dim) = (kind.state_dim(), kind.action_dim());
+        if self.state.len() != state_dim {
+            return Err(invalid(
+                "state",
+                format!("{} values, the policies take {state_dim}", self.state.len()),
+            ));
+        }
+        finite("state", "", self.state.iter().map(|&x| f64::from(x)))?;
+        let mut candidates = Vec::with_capacity(k * action_dim);
+        for (i, c) in self.candidates.iter().enumerate() {
+            if c.len() != action_dim {
+                return Err(invalid(
+                    "candidates",
+                    format!(
+                        "candidate {i} has {} values, actions have {action_dim}",
+                        c.len()
+                    ),
+                ));
+            }
+            let at = format!("candidate {i}: ");
+            finite("candidates", &at, c.iter().map(|&x| f64::from(x)))?;
+            candidates.extend_from_slice(c);
+        }
+        if let NetworkKind::Tabular { states, actions } = kind {
+            index_in("state", self.state[0], *states)?;
+            for &a in &candidates {
+                index_in("candidates", a, *actions)?;
+            }
+        }
+        Ok(Checked {
+            state: &self.state,
+            candidates,
+            k,
+            estimates: &self.estimates,
+        })
+    }
+}
+
+fn finite(
+    field: &'static str,
+    prefix: &str,
+    values: impl Iterator<Item = f64>,
+) -> Result<(), QueryError> {
+    for (i, x) in values.enumerate() {
+        if !x.is_finite() {
+            return Err(invalid(
+                field,
+                format!("{prefix}value {x} at {i} is not finite"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn index_in(field: &'static str, x: f32, n: usize) -> Result<(), QueryError> {
+    if x.fract() != 0.0 || x < 0.0 || x >= n as f32 {
+        return Err(invalid(field, format!("{x} is not an index below {n}")));
+    }
+    Ok(())
+}
+
+/// Ranks `policies` (id, name, network; the online one with [`ONLINE_ID`]) for a checked query.
+pub fn rank<'p>(
+    policies: impl IntoIterator<Item = (u64, &'p str, &'p CachedPolicy)>,
+    query: &Checked<'_>,
+    tie_penalty: f64,
+    scratch: &mut MergeScratch,
+) -> Result<Answer, QueryError> {
+    let mut ranking = Vec::new();
+    let mut values = Vec::with_capacity(query.k);
+    for (id, name, policy) in policies {
+        values.clear();
+        policy
+            .q_values(query.state, &query.candidates, query.k, &mut values)
+            .map_err(|e| QueryError::Evaluation {
+                id,
+                message: e.to_string(),
+            })?;
+        let pairs = kendall::pairs(&values, query.estimates, scratch);
+        let epsilon = values
+            .iter()
+            .zip(query.estimates)
+            .map(|(q, e)| (q - e).abs())
+            .sum::<f64>()
+            / query.k as f64;
+        ranking.push(Ranked {
+            id,
+            name: name.to_owned(),
+            distance: pairs.distance(tie_penalty),
+            epsilon,
+        });
+    }
+    ranking.sort_by(|a, b| {
+        a.distance
+            .total_cmp(&b.distance)
+            .then((b.id == ONLINE_ID).cmp(&(a.id == ONLINE_ID)))
+            .then(a.epsilon.total_cmp(&b.epsilon))
+            .then(a.id.cmp(&b.id))
+    });
+    let chosen = ranking.first().map_or(ONLINE_ID, |r| r.id);
+    let gap = match ranking.as_slice() {
+        [first, second, ..] => second.distance - first.distance,
+        _ => 0.0,
+    };
+    Ok(Answer {
+        ranking,
+        chosen,
+        gap,
+    })
+}

@@ -1,0 +1,271 @@
+//! The policy store: one directory holding `index.json` (every entry's metadata) and one
+//! safetensors file per policy (`policy-<id>.safetensors`, written by the checkpoint module, so
+//! with its checksum).
+//!
+//! Every write is atomic (temporary file, fsync, rename): a process killed mid-insert leaves the
+//! store as it was before, at worst with a parameter file that no index entry names, which
+//! [`Store::open`] reports and ignores. On opening, an entry whose file is missing, damaged or of
+//! the wrong shape is reported and skipped, never served.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use cash_model::checkpoint;
+use cash_model::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::policy::{CachedPolicy, NetworkKind};
+
+/// Metadata of one stored policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Entry {
+    /// Unique within the store; 0 is reserved for the online policy of a query.
+    pub id: u64,
+    /// Human-readable name (need not be unique).
+    pub name: String,
+    /// The task it was trained on, e.g. `dmc-walker-walk`.
+    pub task: String,
+    /// When it was inserted, seconds since the Unix epoch.
+    pub created_unix_s: u64,
+    /// Where it came from (a run id or a file), free text.
+    pub source: String,
+    /// Its network and shapes.
+    pub kind: NetworkKind,
+    /// Hash of its flat parameter layout (the learner's, so a mismatch is caught on insert).
+    pub layout_hash: u64,
+}
+
+/// The index file's content.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Index {
+    format: String,
+    entries: Vec<Entry>,
+}
+
+const INDEX_FORMAT: &str = "cash-rl-policy-cache-1";
+
+/// What went wrong with the store, naming the file or entry.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The directory or index cannot be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file or directory.
+        path: String,
+        /// What failed.
+        message: String,
+    },
+    /// An entry was skipped when the store was opened.
+    #[error("entry {id} ({name}) skipped: {message}")]
+    Skipped {
+        /// Its id.
+        id: u64,
+        /// Its name.
+        name: String,
+        /// Why.
+        message: String,
+    },
+    /// A parameter file that no entry names (an insert interrupted before its index write).
+    #[error("{path}: not in the index (an interrupted insert?); ignored")]
+    Orphan {
+        /// The file.
+        path: String,
+    },
+    /// No entry has this id.
+    #[error("no stored policy has id {0}")]
+    UnknownId(u64),
+    /// The parameters do not fit the entry.
+    #[error("policy {name}: {message}")]
+    Invalid {
+        /// The entry's name.
+        name: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// The store, open: its entries and their networks, loaded and verified.
+#[derive(Debug)]
+pub struct Store {
+    dir: PathBuf,
+    entries: Vec<(Entry, CachedPolicy)>,
+}
+
+impl Store {
+    /// Opens (creating it if needed) the store in `dir`. Entries that cannot be served are
+    /// skipped and returned as errors beside the store.
+    pub fn open(dir: &Path) -> Result<(Self, Vec<StoreError>), StoreError> {
+        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        let index_path = dir.join("index.json");
+        let index = match std::fs::read(&index_path) {
+            Ok(bytes) => {
+                let index: Index = serde_json::from_slice(&bytes).map_err(|e| StoreError::Io {
+                    path: index_path.display().to_string(),
+                    message: format!("corrupt index: {e}"),
+                })?;
+                if index.format != INDEX_FORMAT {
+                    return Err(StoreError::Io {
+                        path: index_path.display().to_string(),
+                        message: format!("format {:?}, expected {INDEX_FORMAT:?}", index.format),
+                    });
+                }
+                index
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
+            Err(e) => return Err(io(&index_path, e)),
+        };
+        let mut skipped = Vec::new();
+        let mut entries = Vec::new();
+        for entry in index.entries {
+            match load_entry(dir, &entry) {
+                Ok(policy) => entries.push((entry, policy)),
+                Err(message) => skipped.push(StoreError::Skipped {
+                    id: entry.id,
+                    name: entry.name.clone(),
+                    message,
+                }),
+            }
+        }
+        let named: Vec<PathBuf> = entries
+            .iter()
+            .map(|(e, _)| file_of(dir, e.id))
+            .chain(skipped.iter().filter_map(|s| match s {
+                StoreError::Skipped { id, .. } => Some(file_of(dir, *id)),
+                _ => None,
+            }))
+            .collect();
+        for file in std::fs::read_dir(dir).map_err(|e| io(dir, e))?.flatten() {
+            let path = file.path();
+            let is_policy = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("policy-") && n.ends_with(".safetensors"));
+            if is_policy && !named.contains(&path) {
+                skipped.push(StoreError::Orphan {
+                    path: path.display().to_string(),
+                });
+            }
+        }
+        let store = Self {
+            dir: dir.to_owned(),
+            entries,
+        };
+        Ok((store, skipped))
+    }
+
+    /// The entries served, in id order.
+    pub fn entries(&self) -> impl Iterator<Item = &Entry> {
+        self.entries.iter().map(|(e, _)| e)
+    }
+
+    /// The entries with their networks.
+    pub fn policies(&self) -> &[(Entry, CachedPolicy)] {
+        &self.entries
+    }
+
+    /// The entry and network of `id`.
+    pub fn get(&self, id: u64) -> Result<&(Entry, CachedPolicy), StoreError> {
+        self.entries
+            .iter()
+            .find(|(e, _)| e.id == id)
+            .ok_or(StoreError::UnknownId(id))
+    }
+
+    /// Stores a policy: `entry` (its `id` is assigned here) with `tensors` (by name, the
+    /// network's own names). Refused, with the store unchanged, when the tensors do not build
+    /// the entry's network or are not finite. Returns the id.
+    pub fn insert(
+        &mut self,
+        mut entry: Entry,
+        tensors: HashMap<String, Tensor>,
+    ) -> Result<u64, StoreError> {
+        let invalid = |message: String| StoreError::Invalid {
+            name: entry.name.clone(),
+            message,
+        };
+        let policy =
+            CachedPolicy::build(&entry.kind, entry.layout_hash, &tensors).map_err(invalid)?;
+        entry.id = self.next_id();
+        let path = file_of(&self.dir, entry.id);
+        let mut named: Vec<(String, Tensor)> = tensors.into_iter().collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        checkpoint::save(&path, &named, &serde_json::json!({ "id": entry.id })).map_err(|e| {
+            StoreError::Io {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            }
+        })?;
+        self.entries.push((entry.clone(), policy));
+        if let Err(e) = self.write_index() {
+            self.entries.pop();
+            let _ = std::fs::remove_file(&path);
+            return Err(e);
+        }
+        Ok(entry.id)
+    }
+
+    /// Removes `id`: from the index first (atomically), then its file.
+    pub fn remove(&mut self, id: u64) -> Result<Entry, StoreError> {
+        let at = self
+            .entries
+            .iter()
+            .position(|(e, _)| e.id == id)
+            .ok_or(StoreError::UnknownId(id))?;
+        let removed = self.entries.remove(at);
+        if let Err(e) = self.write_index() {
+            self.entries.insert(at, removed);
+            return Err(e);
+        }
+        let path = file_of(&self.dir, id);
+        std::fs::remove_file(&path).map_err(|e| io(&path, e))?;
+        Ok(removed.0)
+    }
+
+    fn next_id(&self) -> u64 {
+        self.entries.iter().map(|(e, _)| e.id).max().unwrap_or(0) + 1
+    }
+
+    fn write_index(&self) -> Result<(), StoreError> {
+        let index = Index {
+            format: INDEX_FORMAT.into(),
+            entries: self.entries.iter().map(|(e, _)| e.clone()).collect(),
+        };
+        let path = self.dir.join("index.json");
+        let mut bytes = serde_json::to_vec_pretty(&index).expect("the index serialises");
+        bytes.push(b'\n');
+        checkpoint::write_atomically(&path, &bytes).map_err(|e| io(&path, e))
+    }
+}
+
+fn file_of(dir: &Path, id: u64) -> PathBuf {
+    dir.join(format!("policy-{id:010}.safetensors"))
+}
+
+fn io(path: &Path, e: std::io::Error) -> StoreError {
+    StoreError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Loads and verifies one entry's file.
+fn load_entry(dir: &Path, entry: &Entry) -> Result<CachedPolicy, String> {
+    let path = file_of(dir, entry.id);
+    let loaded = checkpoint::load(&path).map_err(|e| e.to_string())?;
+    if loaded.counters["id"] != entry.id {
+        return Err(format!(
+            "{} belongs to entry {}, not {}",
+            path.display(),
+            loaded.counters["id"],
+            entry.id
+        ));
+    }
+    let tensors = loaded
+        .tensors
+        .into_iter()
+        .map(|(n, t)| Ok((n, t.to_device(&Device::Cpu).map_err(|e| e.to_string())?)))
+        .collect::<Result<HashMap<_, _>, String>>()?;
+    CachedPolicy::build(&entry.kind, entry.layout_hash, &tensors)
+}
