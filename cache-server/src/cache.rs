@@ -1,9 +1,11 @@
 //! The cache as the services see it: the store, the online policy, and the query over both.
 
+use std::time::SystemTime;
+
 use crate::kendall::MergeScratch;
 use crate::policy::{CachedPolicy, NetworkKind};
 use crate::query::{self, Answer, Query, QueryError, ONLINE_ID};
-use crate::store::Store;
+use crate::store::{Store, StoreError};
 use crate::CacheConfig;
 
 /// The store and the online policy of one run.
@@ -15,8 +17,12 @@ pub struct Cache {
     pub online: CachedPolicy,
     /// The network kind of the online policy; stored policies of other shapes are not ranked.
     pub kind: NetworkKind,
+    /// Version of the online parameters (0: none yet).
+    pub params_version: u64,
     config: CacheConfig,
     scratch: MergeScratch,
+    /// When the store's index last changed as this cache loaded it.
+    index_changed: Option<SystemTime>,
 }
 
 impl Cache {
@@ -24,12 +30,28 @@ impl Cache {
     /// arrive).
     pub fn new(store: Store, kind: NetworkKind, config: CacheConfig) -> Result<Self, String> {
         Ok(Self {
+            index_changed: store.index_changed(),
             store,
             online: CachedPolicy::untrained(&kind)?,
             kind,
+            params_version: 0,
             config,
             scratch: MergeScratch::default(),
         })
+    }
+
+    /// Reopens the store if its index changed on disk since it was loaded (another process,
+    /// such as `cash-cache insert`, wrote it). Returns what reopening skipped; on an error the
+    /// store in use is kept.
+    pub fn refresh(&mut self) -> Result<Vec<StoreError>, StoreError> {
+        let now = self.store.index_changed();
+        if now == self.index_changed {
+            return Ok(Vec::new());
+        }
+        let (store, skipped) = Store::open(self.store.dir())?;
+        self.store = store;
+        self.index_changed = now;
+        Ok(skipped)
     }
 
     /// Whether a stored policy is ranked in this cache's queries: same network type and the

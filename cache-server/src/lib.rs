@@ -2,9 +2,11 @@
 //! state's rollout estimates.
 
 pub mod cache;
+pub mod http;
 pub mod kendall;
 pub mod policy;
 pub mod query;
+pub mod service;
 pub mod store;
 
 pub use cash_proto::config::CacheConfig;

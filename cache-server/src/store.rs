@@ -155,6 +155,18 @@ impl Store {
         Ok((store, skipped))
     }
 
+    /// The store's directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// When the index file was last modified (`None`: no index yet).
+    pub fn index_changed(&self) -> Option<std::time::SystemTime> {
+        std::fs::metadata(self.dir.join("index.json"))
+            .and_then(|m| m.modified())
+            .ok()
+    }
+
     /// The entries served, in id order.
     pub fn entries(&self) -> impl Iterator<Item = &Entry> {
         self.entries.iter().map(|(e, _)| e)

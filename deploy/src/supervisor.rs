@@ -138,6 +138,14 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     if planner {
         procs.push(Proc::new("planner".into(), "cash-planner", vec![], 1));
     }
+    if config.cache.serve {
+        procs.push(Proc::new(
+            "cache-server".into(),
+            "cash-cache-server",
+            vec![],
+            1,
+        ));
+    }
     for i in 0..config.actor.count {
         procs.push(Proc::new(
             format!("actor-{i}"),

@@ -2,7 +2,8 @@
 //! (algorithm `tdmpc`), the planner and two actors in planner mode; the actors plan through
 //! `cash/plan`, the learner trains the world model from their sub-trajectories and publishes it,
 //! the planner loads it, actor 0 evaluates with the planner (its evaluation episodes outnumber its
-//! environments, so the plan requests must be sized for them), and the run ends cleanly. A tiny
+//! environments, so the plan requests must be sized for them), the cache-server serves beside
+//! them, and the run ends cleanly. A tiny
 //! model keeps it to seconds; whether TD-MPC learns is for the runs in docs/results.md.
 
 mod common;
@@ -47,6 +48,9 @@ iterations = 2
 horizon = 3
 elites = 8
 policy_trajectories = 4
+[cache]
+serve = true
+http_addr = "127.0.0.1:0"
 "#,
             tmp.path().join("runs").display()
         ),
@@ -84,5 +88,10 @@ policy_trajectories = 4
         !actor_log.contains("no plan for the evaluation"),
         "the evaluation did not plan: {actor_log}"
     );
+    // The cache-server ran beside them (its store empty: it ranked no query here) and stopped
+    // with the run.
+    let cache_log = std::fs::read_to_string(run.join("logs/cache-server.jsonl")).unwrap();
+    assert!(cache_log.contains("cache-server ready"), "{cache_log}");
+    assert!(run.join("cache").is_dir(), "the run's policy store");
     assert!(stdout.contains("0 restarts"), "{stdout}");
 }

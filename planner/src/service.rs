@@ -81,7 +81,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         .create::<Ipc>()
         .map_err(|e| anyhow::anyhow!("creating the planner's wait set: {e:?}"))?;
     let _plan_guard = waitset
-        .attach_notification(server.ready.port())
+        .attach_notification(server.ready().port())
         .map_err(|e| anyhow::anyhow!("attaching the plan listener: {e:?}"))?;
     let _params_guard = waitset
         .attach_notification(params.ready.port())
@@ -104,7 +104,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         "planner ready"
     );
     while services::sleep_until_woken(&waitset, IDLE_WAKE)? {
-        server.ready.clear();
+        server.ready().clear();
         params.ready.clear();
         // Newest parameters first, so that this batch plans with them.
         let loaded = params.latest(|header, values| {

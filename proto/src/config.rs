@@ -67,7 +67,7 @@ pub struct RunConfig {
     pub tdmpc: TdmpcConfig,
     /// The planner service (served from the TD-MPC issue on; not started yet).
     pub planner: PlannerConfig,
-    /// The policy cache service (served from the CASH issue on; not started yet).
+    /// The policy cache service.
     pub cache: CacheConfig,
     /// The process supervisor.
     pub supervisor: SupervisorConfig,
@@ -401,14 +401,23 @@ impl Default for PlannerConfig {
     }
 }
 
-/// Settings of the policy cache service (types only until the CASH issue serves it).
+/// Settings of the policy cache service (`cash-cache-server`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CacheConfig {
-    /// Directory of the policy store, relative to the run directory.
+    /// Whether the supervisor starts the cache-server with the run.
+    pub serve: bool,
+    /// Directory of the policy store, relative to the run directory (or absolute, to share one
+    /// store between runs).
     pub dir: PathBuf,
-    /// Address of the HTTP JSON API.
+    /// Address of the HTTP JSON API (`host:port`; port 0 picks a free one, which the server
+    /// logs).
     pub http_addr: String,
+    /// Serve HTTP on an address that is not loopback (off: such an address is refused, since
+    /// the API has no authentication).
+    pub http_allow_remote: bool,
+    /// Largest HTTP request body in bytes (larger ones are refused with 413).
+    pub http_max_body: usize,
     /// Penalty of a pair tied in exactly one ranking (Kendall tau with ties).
     pub tie_penalty: f64,
     /// Most candidate actions a query may hold.
@@ -418,8 +427,11 @@ pub struct CacheConfig {
 impl Default for CacheConfig {
     fn default() -> Self {
         Self {
+            serve: false,
             dir: "cache".into(),
             http_addr: "127.0.0.1:7878".into(),
+            http_allow_remote: false,
+            http_max_body: 1 << 20,
             tie_penalty: 0.5,
             max_candidates: 256,
         }
@@ -652,7 +664,33 @@ impl RunConfig {
             "cache.tie_penalty",
             "must lie in [0, 1]",
         )?;
-        check(c.max_candidates >= 2, "cache.max_candidates", "must be ≥ 2")?;
+        check(
+            !c.serve || self.learner.algorithm == Algorithm::Tdmpc,
+            "cache.serve",
+            "needs learner.algorithm = \"tdmpc\" (the cache ranks policies by their Q, which \
+             SAC does not publish)",
+        )?;
+        check(
+            (2..=4096).contains(&c.max_candidates),
+            "cache.max_candidates",
+            "must be 2 to 4096",
+        )?;
+        check(
+            (1024..=1 << 30).contains(&c.http_max_body),
+            "cache.http_max_body",
+            "must be 1 KiB to 1 GiB",
+        )?;
+        let addr = c.http_addr.parse::<std::net::SocketAddr>();
+        check(
+            addr.is_ok(),
+            "cache.http_addr",
+            "must be an address host:port, e.g. 127.0.0.1:7878",
+        )?;
+        check(
+            c.http_allow_remote || addr.is_ok_and(|a| a.ip().is_loopback()),
+            "cache.http_addr",
+            "is not a loopback address; set cache.http_allow_remote = true to serve beyond this machine",
+        )?;
         let v = &self.supervisor;
         check(
             v.restart_backoff_ms <= v.restart_backoff_max_ms,
@@ -736,6 +774,25 @@ mod tests {
         let text = "[actor]\ncount = 0\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("actor.count"), "{err}");
+    }
+
+    #[test]
+    fn the_cache_serves_loopback_only_unless_told_and_only_tdmpc() {
+        let err = |text: &str| RunConfig::parse(text, "c.toml").unwrap_err().to_string();
+        let e = err("[cache]\nhttp_addr = \"0.0.0.0:7878\"\n");
+        assert!(
+            e.contains("cache.http_addr") && e.contains("http_allow_remote"),
+            "{e}"
+        );
+        let open = "[cache]\nhttp_addr = \"0.0.0.0:7878\"\nhttp_allow_remote = true\n";
+        assert!(RunConfig::parse(open, "c.toml").is_ok());
+        let e = err("[cache]\nhttp_addr = \"localhost\"\n");
+        assert!(e.contains("must be an address host:port"), "{e}");
+        let e = err("[cache]\nserve = true\n");
+        assert!(e.contains("cache.serve") && e.contains("tdmpc"), "{e}");
+        let tdmpc = "[learner]\nalgorithm = \"tdmpc\"\n[cache]\nserve = true\n";
+        assert!(RunConfig::parse(tdmpc, "c.toml").is_ok());
+        assert!(err("[cache]\nmax_candidates = 1\n").contains("cache.max_candidates"));
     }
 
     #[test]

@@ -57,6 +57,27 @@ fn expect(
     }
 }
 
+/// The checks every request header shares: the writer's layout version, and an actor index in
+/// range.
+fn expect_request(
+    service: &'static str,
+    layout_version: u32,
+    actor: u32,
+) -> Result<(), ProtocolError> {
+    expect(
+        service,
+        "layout_version",
+        LAYOUT_VERSION.into(),
+        layout_version.into(),
+    )?;
+    expect(
+        service,
+        "actor (< MAX_ACTORS)",
+        1,
+        u64::from((actor as usize) < MAX_ACTORS),
+    )
+}
+
 /// Returns the first non-finite value of `values` as an error.
 pub fn check_finite(service: &'static str, values: &[f32]) -> Result<(), ProtocolError> {
     match values.iter().position(|v| !v.is_finite()) {
@@ -358,24 +379,13 @@ impl PlanRequestHeader {
     /// Checks the header against the planner's observation length and the slice it came with.
     pub fn validate(&self, obs_dim: usize, slice_len: usize) -> Result<(), ProtocolError> {
         const S: &str = "plan request";
-        expect(
-            S,
-            "layout_version",
-            LAYOUT_VERSION.into(),
-            self.layout_version.into(),
-        )?;
+        expect_request(S, self.layout_version, self.actor)?;
         expect(S, "obs_dim", obs_dim as u64, self.obs_dim.into())?;
         expect(
             S,
             "envs (1 to MAX_PLAN_ENVS)",
             1,
             u64::from((1..=MAX_PLAN_ENVS).contains(&(self.envs as usize))),
-        )?;
-        expect(
-            S,
-            "actor (< MAX_ACTORS)",
-            1,
-            u64::from((self.actor as usize) < MAX_ACTORS),
         )?;
         expect(
             S,
@@ -424,19 +434,8 @@ impl PlanRefusal {
     }
 }
 
-/// Header of a cache query (the cache-server's service; served from the CASH issue on).
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-pub struct CacheQueryHeader {
-    /// [`LAYOUT_VERSION`] of the writer.
-    pub layout_version: u32,
-    /// Observation length; the slice starts with the state.
-    pub obs_dim: u32,
-    /// Action length.
-    pub act_dim: u32,
-    /// Candidate actions K; the slice then holds `K × act_dim` actions and `K` estimates Q̂.
-    pub candidates: u32,
-}
+mod cache;
+pub use cache::{CacheAnswerHeader, CacheQueryHeader, CacheRanked, CacheRefusal};
 
 #[cfg(test)]
 mod tests {

@@ -82,6 +82,25 @@ pub fn retain_freed_memory() {
     }
 }
 
+/// `main` of a process binary that takes only the common [`ProcessArgs`]: parses them (with
+/// `about` as the help text), then runs `body` under [`process_main`].
+pub fn run_binary<E: std::fmt::Display>(
+    name: &'static str,
+    about: &'static str,
+    body: impl FnOnce(&ProcessArgs) -> Result<(), E>,
+) -> std::process::ExitCode {
+    use clap::{Args, FromArgMatches};
+    // The about text goes on after the arguments: `augment_args` sets ProcessArgs' own.
+    let command = ProcessArgs::augment_args(clap::Command::new(name))
+        .about(about)
+        .version(env!("CARGO_PKG_VERSION"));
+    let args = match ProcessArgs::from_arg_matches(&command.get_matches()) {
+        Ok(args) => args,
+        Err(e) => e.exit(),
+    };
+    process_main(name, args.log.as_deref(), || body(&args))
+}
+
 /// The body of every process's `main`: starts logging to `log`, runs `body`, and reports its
 /// error (with its causes) to the log and to stderr, prefixed with the process name.
 pub fn process_main<E: std::fmt::Display>(

@@ -23,7 +23,10 @@ use crate::messages::{
 };
 use crate::scope::RunScope;
 
+mod cache;
 mod plan;
+mod rpc;
+pub use cache::{CacheAnswer, CacheClient, CacheRequest, CacheServer, CACHE};
 pub use plan::{PlanAnswer, PlanClient, PlanRequest, PlanServer, PLAN};
 
 /// The iceoryx2 service flavour of every process (inter-process, single-threaded ports).

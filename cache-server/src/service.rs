@@ -1,0 +1,204 @@
+//! The `cash-cache-server` process: the run's policy store, the online policy (from the params
+//! service), queries from the actors over iceoryx2 (`cash/cache`) and from other tools over HTTP
+//! (see [`crate::http`]). One thread sleeps on the iceoryx2 events; the HTTP server runs on its
+//! own thread; both share the cache behind a mutex (a query holds it for the few milliseconds
+//! of its network evaluations).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use cash_proto::config::Algorithm;
+use cash_proto::messages::{CacheRanked, CacheRefusal};
+use cash_proto::process::ProcessArgs;
+use cash_proto::services::{self, CacheRequest, CacheServer, Ipc, ParamsIn, Sizing};
+use cash_proto::{RunConfig, RunScope};
+use iceoryx2::prelude::*;
+
+use crate::cache::Cache;
+use crate::policy::NetworkKind;
+use crate::query::{Query, QueryError};
+use crate::store::Store;
+
+/// Longest sleep between checks for a stop signal.
+const IDLE_WAKE: Duration = Duration::from_millis(500);
+
+/// The cache shared by the iceoryx2 loop and the HTTP server.
+pub type SharedCache = Arc<Mutex<Cache>>;
+
+/// The network kind of a run's online policy.
+pub fn online_kind(config: &RunConfig) -> anyhow::Result<NetworkKind> {
+    let spec = cash_sim::make(config.env.id, config.env.action_repeat)
+        .map_err(anyhow::Error::msg)?
+        .spec()
+        .clone();
+    match config.learner.algorithm {
+        Algorithm::Tdmpc => Ok(NetworkKind::Tdmpc {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            config: config.tdmpc.clone(),
+        }),
+        Algorithm::Sac => anyhow::bail!(
+            "learner.algorithm = \"sac\": the cache ranks policies by their Q over the state, and \
+             SAC's published parameters hold its policy alone; use \"tdmpc\""
+        ),
+    }
+}
+
+/// The store directory of a run: `cache.dir`, relative to the run directory unless absolute.
+pub fn store_dir(config: &RunConfig, run_dir: &Path) -> PathBuf {
+    run_dir.join(&config.cache.dir)
+}
+
+/// Entry point of the `cash-cache-server` binary.
+pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
+    let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
+    let dir = store_dir(&config, &args.run_dir);
+    let (store, skipped) = Store::open(&dir)?;
+    for s in &skipped {
+        tracing::warn!(store = %dir.display(), "{s}");
+    }
+    let cache = Cache::new(store, online_kind(&config)?, config.cache.clone())
+        .map_err(anyhow::Error::msg)?;
+    tracing::info!(
+        store = %dir.display(),
+        policies = cache.store.entries().count(),
+        skipped = skipped.len(),
+        "policy store open"
+    );
+    let shared: SharedCache = Arc::new(Mutex::new(cache));
+    let http = crate::http::spawn(shared.clone(), &config.cache)?;
+    tracing::info!(addr = %http.addr, "HTTP API listening");
+    serve_ipc(&config, &scope, &shared)
+}
+
+/// Answers the actors' queries and takes new online parameters until a stop signal.
+pub fn serve_ipc(config: &RunConfig, scope: &RunScope, shared: &SharedCache) -> anyhow::Result<()> {
+    let node = services::node(scope, "cache-server")?;
+    let sizing = Sizing {
+        actors: config.actor.count,
+    };
+    let server = CacheServer::open(&node, sizing)?;
+    let params = ParamsIn::open(&node, sizing)?;
+    let waitset = WaitSetBuilder::new()
+        .create::<Ipc>()
+        .map_err(|e| anyhow::anyhow!("creating the cache-server's wait set: {e:?}"))?;
+    let _query_guard = waitset
+        .attach_notification(server.ready().port())
+        .map_err(|e| anyhow::anyhow!("attaching the cache query listener: {e:?}"))?;
+    let _params_guard = waitset
+        .attach_notification(params.ready.port())
+        .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
+    let (state_dim, act_dim) = {
+        let cache = lock(shared);
+        (cache.kind.state_dim(), cache.kind.action_dim())
+    };
+    tracing::info!(state_dim, act_dim, "cache-server ready");
+    while services::sleep_until_woken(&waitset, IDLE_WAKE)? {
+        server.ready().clear();
+        params.ready.clear();
+        {
+            let mut cache = lock(shared);
+            let cache = &mut *cache;
+            match params.latest(|h, p| cache.online.load_published(h, p).map(|()| h.version))? {
+                Some(Ok(version)) => cache.params_version = version,
+                Some(Err(e)) => {
+                    tracing::error!(error = %e, "parameters refused; ranking with the previous ones")
+                }
+                None => {}
+            }
+        }
+        let requests = server.receive_all()?;
+        if requests.is_empty() {
+            continue;
+        }
+        let mut cache = lock(shared);
+        refresh(&mut cache);
+        for request in requests {
+            answer(&server, &mut cache, config, request)?;
+        }
+        drop(cache);
+        server.notify_answered();
+    }
+    Ok(())
+}
+
+/// The cache, even if a thread panicked while holding it (the cache is never left half
+/// updated: every mutation replaces whole values).
+pub fn lock(shared: &SharedCache) -> std::sync::MutexGuard<'_, Cache> {
+    shared
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Reopens the store if another process changed it, logging what it skipped.
+pub fn refresh(cache: &mut Cache) {
+    match cache.refresh() {
+        Ok(skipped) => {
+            for s in skipped {
+                tracing::warn!("{s}");
+            }
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "store not reloaded; serving the policies loaded before")
+        }
+    }
+}
+
+fn answer(
+    server: &CacheServer,
+    cache: &mut Cache,
+    config: &RunConfig,
+    request: CacheRequest,
+) -> anyhow::Result<()> {
+    let header = *request.user_header();
+    let payload = request.payload();
+    let (state_dim, act_dim) = (cache.kind.state_dim(), cache.kind.action_dim());
+    if let Err(e) = header.validate(
+        state_dim,
+        act_dim,
+        config.cache.max_candidates,
+        payload.len(),
+    ) {
+        tracing::warn!(error = %e, actor = header.actor, "cache query refused");
+        return Ok(server.answer(request, Err(CacheRefusal::BadHeader))?);
+    }
+    let k = header.candidates as usize;
+    let (state, rest) = payload.split_at(state_dim);
+    let (candidates, estimates) = rest.split_at(k * act_dim);
+    let query = Query {
+        state: state.iter().map(|&x| x as f32).collect(),
+        candidates: candidates
+            .chunks(act_dim)
+            .map(|c| c.iter().map(|&x| x as f32).collect())
+            .collect(),
+        estimates: estimates.to_vec(),
+    };
+    match cache.query(&query) {
+        Ok(a) => {
+            let ranking: Vec<CacheRanked> = a
+                .ranking
+                .iter()
+                .map(|r| CacheRanked {
+                    id: r.id,
+                    distance: r.distance,
+                    epsilon: r.epsilon,
+                })
+                .collect();
+            let version = cache.params_version;
+            Ok(server.answer(request, Ok((a.chosen, a.gap, version, &ranking)))?)
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, actor = header.actor, "cache query refused");
+            let refusal = match &e {
+                QueryError::Invalid { field: "state", .. } => CacheRefusal::InvalidState,
+                QueryError::Invalid {
+                    field: "estimates", ..
+                } => CacheRefusal::InvalidEstimates,
+                QueryError::Invalid { .. } => CacheRefusal::InvalidCandidates,
+                QueryError::Evaluation { .. } => CacheRefusal::Evaluation,
+            };
+            Ok(server.answer(request, Err(refusal))?)
+        }
+    }
+}
