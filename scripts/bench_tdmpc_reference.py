@@ -3,6 +3,7 @@
 Usage:
   bench_tdmpc_reference.py update <cpu|paper> <seconds>          -> updates/s
   bench_tdmpc_reference.py plan <cpu|paper> <batch> <seconds>    -> env plans/s
+  bench_tdmpc_reference.py query <policies> <K> <seconds>        -> p50 p99 (µs) queries/s
 
 It is the same computation as our Rust code, not TD-MPC2's repository: the same shapes (the
 `cpu` and `paper` presets of proto/src/config/tdmpc.rs on dm_control walker's dimensions, obs 24,
@@ -10,7 +11,12 @@ act 6), the same world model (LayerNorm + Mish blocks, SimNorm latents, two-hot 
 101 bins, 5 Qs with dropout, target Qs), the same losses and ρ weighting, Adam and global-norm
 clipping as learner/src/tdmpc.rs, and the same MPPI as planner/src/mppi.rs (policy-guided
 samples, elites, temperature-weighted moments, std bounds). One thread (torch.set_num_threads(1)),
-eager mode. Prints one number.
+eager mode. Prints one number (`query`: three).
+
+`query` is the cache-server's query (cache-server/src/query.rs) done in one Python process: each
+of <policies> `cpu`-preset world models encodes the state and scores K candidate actions by the
+mean of its 5 decoded Qs, SciPy's kendalltau turns each into the Kendall distance (tie-free:
+(1 - tau) K (K - 1) / 4) against the estimates, and the policies are sorted by it.
 """
 import sys
 import time
@@ -286,11 +292,49 @@ def bench_plan(preset, batch, seconds):
     return n * batch / (time.perf_counter() - start)
 
 
+def bench_query(policies, k, seconds):
+    from scipy.stats import kendalltau
+
+    models = []
+    for _ in range(policies):
+        m = WorldModel(PRESETS["cpu"])
+        for p_ in m.parameters():
+            p_.data.normal_(0, 0.02)
+        models.append(m)
+    state = torch.rand(1, OBS) * 2 - 1
+    candidates = torch.rand(k, ACT) * 2 - 1
+    estimates = torch.rand(k).double().numpy()
+
+    @torch.no_grad()
+    def query():
+        ranking = []
+        for i, m in enumerate(models):
+            za = torch.cat([m.encoder(state).expand(k, -1), candidates], -1)
+            q = torch.stack([decode(net(za)) for net in m.qs]).mean(0).squeeze(-1)
+            tau = kendalltau(q.double().numpy(), estimates).statistic
+            ranking.append(((1 - tau) * k * (k - 1) / 4, i))
+        ranking.sort()
+        return ranking
+
+    for _ in range(2):
+        query()
+    times, start = [], time.perf_counter()
+    while time.perf_counter() - start < seconds or len(times) < 5:
+        t = time.perf_counter()
+        query()
+        times.append(time.perf_counter() - t)
+    times.sort()
+    p50, p99 = times[len(times) // 2], times[min(len(times) - 1, int(len(times) * 0.99))]
+    return p50 * 1e6, p99 * 1e6, len(times) / (time.perf_counter() - start)
+
+
 if __name__ == "__main__":
     what = sys.argv[1]
     if what == "update":
         print(f"{bench_update(sys.argv[2], float(sys.argv[3])):.4f}")
     elif what == "plan":
         print(f"{bench_plan(sys.argv[2], int(sys.argv[3]), float(sys.argv[4])):.4f}")
+    elif what == "query":
+        print(" ".join(f"{v:.4f}" for v in bench_query(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))))
     else:
-        sys.exit(f"unknown benchmark {what!r}: name update or plan")
+        sys.exit(f"unknown benchmark {what!r}: name update, plan or query")

@@ -1,10 +1,16 @@
-//! Runs `scripts/bench_tdmpc_reference.py` (the PyTorch side of `bench learner` and `bench
-//! planner`, which includes this file) on one thread and reads the one number it prints.
+//! Runs `scripts/bench_tdmpc_reference.py` (the PyTorch side of `bench learner`, `bench planner`
+//! and `bench cache`, which include this file) on one thread and reads the numbers it prints.
 
 use std::process::Command;
 
 /// The reference's figure for `args`, or NaN (with the reason on stderr) when it cannot run.
+#[allow(dead_code)] // not every bench that includes this file reads a single figure
 pub(crate) fn pytorch_reference(args: &[&str]) -> f64 {
+    pytorch_reference_values(args, 1)[0]
+}
+
+/// The reference's `n` figures for `args` (NaN each when it cannot run).
+pub(crate) fn pytorch_reference_values(args: &[&str], n: usize) -> Vec<f64> {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     let out = Command::new(format!("{root}/.venv/bin/python"))
         .arg(format!("{root}/scripts/bench_tdmpc_reference.py"))
@@ -12,17 +18,26 @@ pub(crate) fn pytorch_reference(args: &[&str]) -> f64 {
         .env("OMP_NUM_THREADS", "1")
         .output();
     match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
-            .trim()
-            .parse()
-            .unwrap_or(f64::NAN),
+        Ok(o) if o.status.success() => {
+            let text = String::from_utf8_lossy(&o.stdout);
+            let values: Vec<f64> = text
+                .split_whitespace()
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect();
+            if values.len() == n {
+                values
+            } else {
+                eprintln!("reference printed {text:?}, expected {n} numbers");
+                vec![f64::NAN; n]
+            }
+        }
         Ok(o) => {
             eprintln!("reference failed: {}", String::from_utf8_lossy(&o.stderr));
-            f64::NAN
+            vec![f64::NAN; n]
         }
         Err(e) => {
             eprintln!("reference did not start: {e}");
-            f64::NAN
+            vec![f64::NAN; n]
         }
     }
 }
