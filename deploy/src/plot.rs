@@ -189,3 +189,70 @@ pub fn draw(
     std::fs::rename(&tmp, path)?;
     Ok(())
 }
+
+/// A horizontal bar chart of means with 95 % whiskers, one bar per `(label, (mean, half-width))`,
+/// into `path` (the study's plots).
+pub fn bars(path: &Path, title: &str, rows: &[(String, (f64, f64))]) -> anyhow::Result<()> {
+    let labels = fonts_available();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let height = 80 + 44 * rows.len() as u32;
+        let root = BitMapBackend::new(&tmp, (1000, height)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let top = rows
+            .iter()
+            .map(|(_, (m, h))| m + if h.is_finite() { *h } else { 0.0 })
+            .fold(1.0, f64::max);
+        let mut builder = ChartBuilder::on(&root);
+        builder
+            .margin(12)
+            .x_label_area_size(if labels { 36 } else { 0 })
+            .y_label_area_size(if labels { 280 } else { 0 });
+        if labels {
+            builder.caption(title, ("sans-serif", 20));
+        }
+        let n = rows.len() as f64;
+        let mut chart = builder.build_cartesian_2d(0.0..top * 1.05, 0.0..n)?;
+        let names: Vec<&str> = rows.iter().map(|(l, _)| l.as_str()).collect();
+        let name_of = |y: &f64| {
+            let i = (n - y - 0.5).round();
+            if (y.fract() - 0.5).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
+                names[i as usize].to_owned()
+            } else {
+                String::new()
+            }
+        };
+        let mut mesh = chart.configure_mesh();
+        mesh.disable_y_mesh().y_labels(2 * rows.len() + 1);
+        if labels {
+            mesh.x_label_formatter(&|x| compact(*x))
+                .y_label_formatter(&name_of);
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw()?;
+        for (i, (_, (mean, half))) in rows.iter().enumerate() {
+            let y = n - i as f64 - 1.0;
+            chart.draw_series(std::iter::once(Rectangle::new(
+                [(0.0, y + 0.2), (*mean, y + 0.8)],
+                RGBColor(110, 140, 200).filled(),
+            )))?;
+            if half.is_finite() {
+                let (lo, hi) = ((mean - half).max(0.0), mean + half);
+                chart.draw_series(std::iter::once(PathElement::new(
+                    vec![(lo, y + 0.5), (hi, y + 0.5)],
+                    BLACK.stroke_width(2),
+                )))?;
+                for x in [lo, hi] {
+                    chart.draw_series(std::iter::once(PathElement::new(
+                        vec![(x, y + 0.35), (x, y + 0.65)],
+                        BLACK.stroke_width(2),
+                    )))?;
+                }
+            }
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
