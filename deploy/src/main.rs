@@ -19,7 +19,7 @@ enum Command {
     /// Start a run and supervise it to the end (Ctrl-C stops it cleanly).
     Run {
         /// Run config (TOML).
-        #[arg(long, default_value = "deploy/configs/sac-pendulum.toml")]
+        #[arg(long, default_value = "deploy/configs/tdmpc-dmc-walker-walk.toml")]
         config: PathBuf,
         /// Run id; reusing one resumes that run's learner from its checkpoints.
         #[arg(long)]

@@ -24,7 +24,8 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "sac-pendulum",
             "sac-walker2d",
             "tdmpc-dmc-walker-walk",
-            "tdmpc-pendulum"
+            "tdmpc-pendulum",
+            "tdmpc-walker2d"
         ]
     );
 }
