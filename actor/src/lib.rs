@@ -315,8 +315,8 @@ fn wait_until_received(
 }
 
 /// Steps every environment once with `batch.actions`, records the transitions and finished
-/// episodes, counts the env steps, and resets environments whose episode ended or whose simulation diverged (that
-/// step is not recorded).
+/// episodes, counts the env steps, and resets environments whose episode ended or whose
+/// simulation diverged (that step is not recorded).
 #[allow(clippy::too_many_arguments)]
 fn step_batch(
     batch: &mut Batch,

@@ -4,7 +4,7 @@ use std::time::SystemTime;
 
 use crate::kendall::MergeScratch;
 use crate::policy::{CachedPolicy, NetworkKind};
-use crate::query::{self, Answer, Query, QueryError, ONLINE_ID};
+use crate::query::{self, Answer, Checked, Query, QueryError, ONLINE_ID};
 use crate::store::{Store, StoreError};
 use crate::CacheConfig;
 
@@ -54,16 +54,15 @@ impl Cache {
         Ok(skipped)
     }
 
-    /// Whether a stored policy is ranked in this cache's queries: same network type and the
-    /// same state and action lengths as the online policy.
-    pub fn comparable(&self, kind: &NetworkKind) -> bool {
-        comparable(&self.kind, kind)
-    }
-
     /// Answers a query: validated, then the online policy and every comparable stored policy
     /// ranked.
     pub fn query(&mut self, q: &Query) -> Result<Answer, QueryError> {
         let checked = q.check(&self.kind, self.config.max_candidates)?;
+        self.rank(&checked)
+    }
+
+    /// Ranks the online policy and every comparable stored policy for a checked query.
+    pub fn rank(&mut self, checked: &Checked<'_>) -> Result<Answer, QueryError> {
         let stored = self
             .store
             .policies()
@@ -71,10 +70,12 @@ impl Cache {
             .filter(|(e, _)| comparable(&self.kind, &e.kind))
             .map(|(e, p)| (e.id, e.name.as_str(), p));
         let all = std::iter::once((ONLINE_ID, "online", &self.online)).chain(stored);
-        query::rank(all, &checked, self.config.tie_penalty, &mut self.scratch)
+        query::rank(all, checked, self.config.tie_penalty, &mut self.scratch)
     }
 }
 
+/// Whether a stored policy is ranked in this cache's queries: same network type and the same
+/// state and action lengths as the online policy.
 fn comparable(online: &NetworkKind, stored: &NetworkKind) -> bool {
     std::mem::discriminant(online) == std::mem::discriminant(stored)
         && online.state_dim() == stored.state_dim()

@@ -20,7 +20,7 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use crate::query::{Query, QueryError};
-use crate::service::{lock, refresh, SharedCache};
+use crate::service::{lock_current, SharedCache};
 use crate::CacheConfig;
 
 /// The running HTTP server.
@@ -75,8 +75,7 @@ fn error(status: StatusCode, message: impl Into<String>) -> Response {
 }
 
 async fn health(State(shared): State<SharedCache>) -> Response {
-    let mut cache = lock(&shared);
-    refresh(&mut cache);
+    let cache = lock_current(&shared);
     Json(json!({
         "policies": cache.store.entries().count(),
         "params_version": cache.params_version,
@@ -85,8 +84,7 @@ async fn health(State(shared): State<SharedCache>) -> Response {
 }
 
 async fn list(State(shared): State<SharedCache>) -> Response {
-    let mut cache = lock(&shared);
-    refresh(&mut cache);
+    let cache = lock_current(&shared);
     let entries: Vec<_> = cache.store.entries().cloned().collect();
     Json(entries).into_response()
 }
@@ -98,8 +96,7 @@ async fn show(State(shared): State<SharedCache>, Path(id): Path<String>) -> Resp
             format!("policy id {id:?} is not a number"),
         );
     };
-    let mut cache = lock(&shared);
-    refresh(&mut cache);
+    let cache = lock_current(&shared);
     match cache.store.get(id) {
         Ok((entry, _)) => Json(entry.clone()).into_response(),
         Err(e) => error(StatusCode::NOT_FOUND, e.to_string()),
@@ -120,8 +117,7 @@ async fn query(State(shared): State<SharedCache>, body: Result<Bytes, BytesRejec
     };
     // Evaluating the networks is CPU work: off the reactor thread.
     let answered = tokio::task::spawn_blocking(move || {
-        let mut cache = lock(&shared);
-        refresh(&mut cache);
+        let mut cache = lock_current(&shared);
         cache.query(&query)
     })
     .await;

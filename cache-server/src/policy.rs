@@ -101,10 +101,11 @@ impl CachedPolicy {
         tensors: &HashMap<String, Tensor>,
     ) -> Result<Self, String> {
         let mut policy = Self::untrained(kind)?;
-        if policy.layout().hash() != layout_hash {
+        let layout = policy.layout();
+        if layout.hash() != layout_hash {
             return Err(format!(
                 "layout hash {layout_hash:#x} is not the network's {:#x}",
-                policy.layout().hash()
+                layout.hash()
             ));
         }
         let get = |name: &str, dims: &[usize]| -> Result<Vec<f32>, String> {
@@ -141,7 +142,7 @@ impl CachedPolicy {
                 flat = get("q", &[states, *actions])?;
             }
         }
-        policy.import(&flat).map_err(|e| e.to_string())?;
+        policy.import(&layout, &flat).map_err(|e| e.to_string())?;
         Ok(policy)
     }
 
@@ -158,15 +159,17 @@ impl CachedPolicy {
     /// Takes a parameter set the learner published (the online policy), refusing a mismatched
     /// or non-finite one with the network unchanged.
     pub fn load_published(&mut self, header: &ParamsHeader, params: &[f32]) -> Result<(), String> {
+        let layout = self.layout();
         header
-            .validate(self.layout().hash(), self.layout().len(), params.len())
+            .validate(layout.hash(), layout.len(), params.len())
             .map_err(|e| e.to_string())?;
-        self.import(params).map_err(|e| e.to_string())
+        self.import(&layout, params).map_err(|e| e.to_string())
     }
 
-    fn import(&mut self, params: &[f32]) -> cash_model::Result<()> {
+    /// Sets the parameters from `params` in `layout` (this network's, [`CachedPolicy::layout`]).
+    fn import(&mut self, layout: &FlatLayout, params: &[f32]) -> cash_model::Result<()> {
         match self {
-            Self::Tdmpc(model) => flat::import(&model.layout(), model.layout_vars(), params),
+            Self::Tdmpc(model) => flat::import(layout, model.layout_vars(), params),
             Self::Tabular { q, .. } => {
                 if params.len() != q.len() || params.iter().any(|x| !x.is_finite()) {
                     return Err(cash_model::ModelError::Layout(format!(

@@ -97,7 +97,42 @@ impl Query {
         kind: &NetworkKind,
         max_candidates: usize,
     ) -> Result<Checked<'_>, QueryError> {
-        let k = self.candidates.len();
+        let action_dim = kind.action_dim();
+        let mut candidates = Vec::with_capacity(self.candidates.len() * action_dim);
+        for (i, c) in self.candidates.iter().enumerate() {
+            if c.len() != action_dim {
+                return Err(invalid(
+                    "candidates",
+                    format!(
+                        "candidate {i} has {} values, actions have {action_dim}",
+                        c.len()
+                    ),
+                ));
+            }
+            candidates.extend_from_slice(c);
+        }
+        Checked::new(
+            kind,
+            max_candidates,
+            &self.state,
+            candidates,
+            &self.estimates,
+        )
+    }
+}
+
+impl<'a> Checked<'a> {
+    /// Checks a query given flat — `candidates` row-major `[K, action_dim]`, as the iceoryx2
+    /// service carries it — against the network kind and the limit on candidates.
+    pub fn new(
+        kind: &NetworkKind,
+        max_candidates: usize,
+        state: &'a [f32],
+        candidates: Vec<f32>,
+        estimates: &'a [f64],
+    ) -> Result<Self, QueryError> {
+        let (state_dim, action_dim) = (kind.state_dim(), kind.action_dim());
+        let k = candidates.len() / action_dim;
         if k < 2 {
             return Err(invalid(
                 "candidates",
@@ -110,47 +145,35 @@ impl Query {
                 format!("{k} given; at most {max_candidates} (cache.max_candidates)"),
             ));
         }
-        if self.estimates.len() != k {
+        if estimates.len() != k {
             return Err(invalid(
                 "estimates",
-                format!("{} given for {k} candidates", self.estimates.len()),
+                format!("{} given for {k} candidates", estimates.len()),
             ));
         }
-        finite("estimates", "", self.estimates.iter().copied())?;
-        let (state_dim, action_dim) = (kind.state_dim(), kind.action_dim());
-        if self.state.len() != state_dim {
+        finite("estimates", "", estimates.iter().copied())?;
+        if state.len() != state_dim {
             return Err(invalid(
                 "state",
-                format!("{} values, the policies take {state_dim}", self.state.len()),
+                format!("{} values, the policies take {state_dim}", state.len()),
             ));
         }
-        finite("state", "", self.state.iter().map(|&x| f64::from(x)))?;
-        let mut candidates = Vec::with_capacity(k * action_dim);
-        for (i, c) in self.candidates.iter().enumerate() {
-            if c.len() != action_dim {
-                return Err(invalid(
-                    "candidates",
-                    format!(
-                        "candidate {i} has {} values, actions have {action_dim}",
-                        c.len()
-                    ),
-                ));
-            }
+        finite("state", "", state.iter().map(|&x| f64::from(x)))?;
+        for (i, c) in candidates.chunks_exact(action_dim).enumerate() {
             let at = format!("candidate {i}: ");
             finite("candidates", &at, c.iter().map(|&x| f64::from(x)))?;
-            candidates.extend_from_slice(c);
         }
         if let NetworkKind::Tabular { states, actions } = kind {
-            index_in("state", self.state[0], *states)?;
+            index_in("state", state[0], *states)?;
             for &a in &candidates {
                 index_in("candidates", a, *actions)?;
             }
         }
-        Ok(Checked {
-            state: &self.state,
+        Ok(Self {
+            state,
             candidates,
             k,
-            estimates: &self.estimates,
+            estimates,
         })
     }
 }

@@ -17,7 +17,7 @@ use iceoryx2::prelude::*;
 
 use crate::cache::Cache;
 use crate::policy::NetworkKind;
-use crate::query::{Query, QueryError};
+use crate::query::{Checked, QueryError};
 use crate::store::Store;
 
 /// Longest sleep between checks for a stop signal.
@@ -112,8 +112,7 @@ pub fn serve_ipc(config: &RunConfig, scope: &RunScope, shared: &SharedCache) -> 
         if requests.is_empty() {
             continue;
         }
-        let mut cache = lock(shared);
-        refresh(&mut cache);
+        let mut cache = lock_current(shared);
         for request in requests {
             answer(&server, &mut cache, config, request)?;
         }
@@ -131,8 +130,10 @@ pub fn lock(shared: &SharedCache) -> std::sync::MutexGuard<'_, Cache> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// Reopens the store if another process changed it, logging what it skipped.
-pub fn refresh(cache: &mut Cache) {
+/// The cache with its store current: locked, then the store reopened if another process
+/// changed it (what reopening skipped is logged; on an error the loaded policies are kept).
+pub fn lock_current(shared: &SharedCache) -> std::sync::MutexGuard<'_, Cache> {
+    let mut cache = lock(shared);
     match cache.refresh() {
         Ok(skipped) => {
             for s in skipped {
@@ -143,6 +144,7 @@ pub fn refresh(cache: &mut Cache) {
             tracing::error!(error = %e, "store not reloaded; serving the policies loaded before")
         }
     }
+    cache
 }
 
 fn answer(
@@ -166,15 +168,17 @@ fn answer(
     let k = header.candidates as usize;
     let (state, rest) = payload.split_at(state_dim);
     let (candidates, estimates) = rest.split_at(k * act_dim);
-    let query = Query {
-        state: state.iter().map(|&x| x as f32).collect(),
-        candidates: candidates
-            .chunks(act_dim)
-            .map(|c| c.iter().map(|&x| x as f32).collect())
-            .collect(),
-        estimates: estimates.to_vec(),
-    };
-    match cache.query(&query) {
+    let state: Vec<f32> = state.iter().map(|&x| x as f32).collect();
+    let candidates = candidates.iter().map(|&x| x as f32).collect();
+    let checked = Checked::new(
+        &cache.kind,
+        config.cache.max_candidates,
+        &state,
+        candidates,
+        estimates,
+    );
+    let answered = checked.and_then(|checked| cache.rank(&checked));
+    match answered {
         Ok(a) => {
             let ranking: Vec<CacheRanked> = a
                 .ranking

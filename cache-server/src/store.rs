@@ -116,6 +116,9 @@ impl Store {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
             Err(e) => return Err(io(&index_path, e)),
         };
+        // Every file the index names, served or skipped; any other policy file is an orphan.
+        let named: std::collections::HashSet<PathBuf> =
+            index.entries.iter().map(|e| file_of(dir, e.id)).collect();
         let mut skipped = Vec::new();
         let mut entries = Vec::new();
         for entry in index.entries {
@@ -128,14 +131,6 @@ impl Store {
                 }),
             }
         }
-        let named: Vec<PathBuf> = entries
-            .iter()
-            .map(|(e, _)| file_of(dir, e.id))
-            .chain(skipped.iter().filter_map(|s| match s {
-                StoreError::Skipped { id, .. } => Some(file_of(dir, *id)),
-                _ => None,
-            }))
-            .collect();
         for file in std::fs::read_dir(dir).map_err(|e| io(dir, e))?.flatten() {
             let path = file.path();
             let is_policy = path

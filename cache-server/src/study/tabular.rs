@@ -15,7 +15,7 @@ use super::gridworld::{Grid, Task, ACTIONS};
 use crate::horizons::{rollout_horizon, trust_horizon};
 use crate::kendall::MergeScratch;
 use crate::policy::{CachedPolicy, NetworkKind};
-use crate::query::{rank, Answer, Query, ONLINE_ID};
+use crate::query::{rank, Answer, Checked, ONLINE_ID};
 
 /// How long each candidate is rolled out.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -191,17 +191,13 @@ impl Behaviour<'_> {
             *estimate = total + if ended { 0.0 } else { discount * value(q0, x) };
         }
         let online = as_policy(q0);
-        let query = Query {
-            state: vec![s as f32],
-            candidates: (0..ACTIONS).map(|a| vec![a as f32]).collect(),
-            estimates: estimates.to_vec(),
-        };
         let kind = NetworkKind::Tabular {
             states: grid.states(),
             actions: ACTIONS,
         };
-        let checked = query
-            .check(&kind, ACTIONS)
+        let state = [s as f32];
+        let candidates = (0..ACTIONS).map(|a| a as f32).collect();
+        let checked = Checked::new(&kind, ACTIONS, &state, candidates, &estimates)
             .expect("the study's queries are valid");
         let policies = std::iter::once((ONLINE_ID, "online", &online)).chain(
             self.cached
@@ -272,17 +268,9 @@ pub fn learn(
     let mut rng = SmallRng::seed_from_u64(seed);
     let n_states = grid.states();
     let mut q0 = vec![0.0f64; n_states * ACTIONS];
-    let optimal = -(task.distance(grid.start) as f64);
-    let optimal = {
-        // The task's own reward along a shortest path (scaled and shaped tasks differ from −d).
-        let q_star = task.optimal_q(grid, s_.gamma);
-        let r = greedy_return(grid, task, &q_star, s_.episode_cap, s_.gamma);
-        if r.is_finite() {
-            r
-        } else {
-            optimal
-        }
-    };
+    // The task's own return along a shortest path (scaled and shaped tasks differ from −d).
+    let q_star = task.optimal_q(grid, s_.gamma);
+    let optimal = greedy_return(grid, task, &q_star, s_.episode_cap, s_.gamma);
     let r_max = (0..n_states)
         .flat_map(|s| (0..ACTIONS).map(move |a| (s, a)))
         .filter(|&(s, _)| !grid.is_wall(s))

@@ -23,6 +23,10 @@ struct Cli {
     out: PathBuf,
 }
 
+/// The conditions the horizon sweeps vary.
+const HELPFUL: &str = "CASH, helpful: reward ×10";
+const ADVERSARIAL: &str = "CASH, adversarial";
+
 /// Mean and half-width of the 95 % confidence interval (Student's t).
 fn mean_ci(values: &[f64]) -> (f64, f64) {
     let n = values.len() as f64;
@@ -36,6 +40,7 @@ fn mean_ci(values: &[f64]) -> (f64, f64) {
 }
 
 /// One condition's outcomes over the seeds.
+#[derive(Clone)]
 struct Row {
     name: String,
     outcomes: Vec<Outcome>,
@@ -111,6 +116,17 @@ fn run(name: &str, seeds: u64, f: impl Fn(u64) -> Outcome + Sync, max_steps: u64
     }
 }
 
+/// A bar chart of one measure of `rows`.
+fn plot(
+    path: PathBuf,
+    title: &str,
+    rows: &[Row],
+    measure: fn(&Row) -> (f64, f64),
+) -> anyhow::Result<()> {
+    let bars: Vec<_> = rows.iter().map(|r| (r.name.clone(), measure(r))).collect();
+    cash_deploy::plot::bars(&path, title, &bars)
+}
+
 fn fmt_ci((m, h): (f64, f64)) -> String {
     format!("{m:.0} ± {h:.0}")
 }
@@ -149,11 +165,11 @@ fn main() -> anyhow::Result<()> {
     };
     let caches: Vec<(&str, Vec<CachedTable>)> = vec![
         ("CASH, empty cache", vec![]),
-        ("CASH, helpful: reward ×10", vec![scaled.clone()]),
+        (HELPFUL, vec![scaled.clone()]),
         ("CASH, helpful: shaped reward", vec![shaped.clone()]),
         ("CASH, related", vec![related.clone()]),
         ("CASH, unrelated", vec![unrelated.clone()]),
-        ("CASH, adversarial", vec![adversarial.clone()]),
+        (ADVERSARIAL, vec![adversarial.clone()]),
         (
             "CASH, all five",
             vec![
@@ -228,71 +244,69 @@ fn main() -> anyhow::Result<()> {
             },
         )?;
     }
-    cash_deploy::plot::bars(
-        &cli.out.join("conditions-agent.png"),
+    plot(
+        cli.out.join("conditions-agent.png"),
         "real steps until the agent acts optimally (no exploration)",
-        &rows
-            .iter()
-            .map(|r| (r.name.clone(), r.agent()))
-            .collect::<Vec<_>>(),
+        &rows,
+        Row::agent,
     )?;
-    cash_deploy::plot::bars(
-        &cli.out.join("conditions-online.png"),
+    plot(
+        cli.out.join("conditions-online.png"),
         "real steps until the greedy online table is optimal",
-        &rows
-            .iter()
-            .map(|r| (r.name.clone(), r.online()))
-            .collect::<Vec<_>>(),
+        &rows,
+        Row::online,
     )?;
 
-    // The horizon sweeps, on the helpful (×10) and the adversarial cache.
-    for (cache_name, cache) in [
-        ("helpful (reward ×10)", vec![scaled.clone()]),
-        ("adversarial", vec![adversarial.clone()]),
+    // The horizon sweeps, on the helpful (×10) and the adversarial cache. Their formula rows
+    // (Lemma 1's n*, Lemma 3's m) are the default settings: the main table's rows, renamed.
+    for (cache_name, slug, condition) in [
+        ("helpful (reward ×10)", "helpful", HELPFUL),
+        ("adversarial", "adversarial", ADVERSARIAL),
     ] {
-        let lemma1 = Rollout::Lemma1 { cost: 0.05 };
-        let mut sweep = Vec::new();
-        for rollout in [1, 2, 4, 8, 16, 32, 64]
-            .map(Rollout::Fixed)
-            .into_iter()
-            .chain([lemma1])
-        {
-            let s_ = Settings {
-                rollout,
-                ..settings
-            };
-            let label = match rollout {
-                Rollout::Fixed(n) => format!("n = {n}"),
-                Rollout::Lemma1 { .. } => "n* (Lemma 1)".into(),
-            };
-            sweep.push(run(
-                &label,
+        let (_, cache) = caches
+            .iter()
+            .find(|(name, _)| *name == condition)
+            .expect("a condition");
+        let formula = rows.iter().find(|r| r.name == condition).expect("its row");
+        let renamed = |name: &str| Row {
+            name: name.into(),
+            ..formula.clone()
+        };
+        let run_with = |name: String, s_: Settings| {
+            run(
+                &name,
                 cli.seeds,
-                |s| learn(&grid, &task, Some(&cache), &s_, s),
+                |s| learn(&grid, &task, Some(cache), &s_, s),
                 max,
-            ));
-        }
-        let mut trust = Vec::new();
-        for t in [1, 2, 4, 8, 16, 32]
-            .map(Trust::Fixed)
+            )
+        };
+        let mut sweep: Vec<Row> = [1, 2, 4, 8, 16, 32, 64]
             .into_iter()
-            .chain([Trust::Lemma3 { max: 32 }])
-        {
-            let s_ = Settings {
-                trust: t,
-                ..settings
-            };
-            let label = match t {
-                Trust::Fixed(m) => format!("m = {m}"),
-                Trust::Lemma3 { .. } => "m (Lemma 3, corrected)".into(),
-            };
-            trust.push(run(
-                &label,
-                cli.seeds,
-                |s| learn(&grid, &task, Some(&cache), &s_, s),
-                max,
-            ));
-        }
+            .map(|n| {
+                let rollout = Rollout::Fixed(n);
+                run_with(
+                    format!("n = {n}"),
+                    Settings {
+                        rollout,
+                        ..settings
+                    },
+                )
+            })
+            .collect();
+        sweep.push(renamed("n* (Lemma 1)"));
+        let mut trust: Vec<Row> = [1, 2, 4, 8, 16, 32]
+            .into_iter()
+            .map(|m| {
+                run_with(
+                    format!("m = {m}"),
+                    Settings {
+                        trust: Trust::Fixed(m),
+                        ..settings
+                    },
+                )
+            })
+            .collect();
+        trust.push(renamed("m (Lemma 3, corrected)"));
         writeln!(md, "\n## Horizons, {cache_name} cache\n")?;
         writeln!(md, "| rollout horizon (m of Lemma 3) | n | agent: real steps to optimal | online table: real steps to optimal | simulated steps | agent's real + 0.05 × simulated |")?;
         writeln!(md, "|---|---|---|---|---|---|")?;
@@ -323,26 +337,17 @@ fn main() -> anyhow::Result<()> {
                 100.0 * r.cached_share()
             )?;
         }
-        let slug = if cache_name.starts_with("helpful") {
-            "helpful"
-        } else {
-            "adversarial"
-        };
-        cash_deploy::plot::bars(
-            &cli.out.join(format!("rollout-horizon-{slug}.png")),
+        plot(
+            cli.out.join(format!("rollout-horizon-{slug}.png")),
             &format!("agent: real steps to optimal by rollout horizon, {cache_name} cache"),
-            &sweep
-                .iter()
-                .map(|r| (r.name.clone(), r.agent()))
-                .collect::<Vec<_>>(),
+            &sweep,
+            Row::agent,
         )?;
-        cash_deploy::plot::bars(
-            &cli.out.join(format!("trust-horizon-{slug}.png")),
+        plot(
+            cli.out.join(format!("trust-horizon-{slug}.png")),
             &format!("agent: real steps to optimal by trust horizon, {cache_name} cache"),
-            &trust
-                .iter()
-                .map(|r| (r.name.clone(), r.agent()))
-                .collect::<Vec<_>>(),
+            &trust,
+            Row::agent,
         )?;
     }
     std::fs::write(cli.out.join("tables.md"), &md)?;

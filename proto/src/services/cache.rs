@@ -46,7 +46,6 @@ pub struct CacheClient {
     act_dim: usize,
     max_candidates: usize,
     actor: u32,
-    request: std::cell::RefCell<Vec<f64>>,
 }
 
 impl CacheClient {
@@ -64,7 +63,6 @@ impl CacheClient {
             act_dim,
             max_candidates,
             actor,
-            request: std::cell::RefCell::new(Vec::with_capacity(len)),
         })
     }
 
@@ -92,10 +90,13 @@ impl CacheClient {
                 self.act_dim
             )));
         }
-        let mut request = self.request.borrow_mut();
-        request.clear();
-        request.extend(state.iter().chain(candidates).map(|&x| f64::from(x)));
-        request.extend_from_slice(estimates);
+        // The slice: the state, the candidates, then the estimates.
+        let (s, c) = (state.len(), state.len() + candidates.len());
+        let element = |i: usize| match i {
+            i if i < s => f64::from(state[i]),
+            i if i < c => f64::from(candidates[i - s]),
+            i => estimates[i - c],
+        };
         let header = CacheQueryHeader {
             layout_version: crate::LAYOUT_VERSION,
             state_dim: self.state_dim as u32,
@@ -103,19 +104,21 @@ impl CacheClient {
             candidates: k as u32,
             actor: self.actor,
         };
-        self.rpc.call(header, &request, timeout, |header, ranking| {
-            if let Some(refusal) = CacheRefusal::from_status(header.status) {
-                return Err(self
-                    .rpc
-                    .error(format!("the cache-server refused it: {refusal:?}")));
-            }
-            Ok(CacheAnswer {
-                chosen: header.chosen,
-                gap: header.gap,
-                params_version: header.params_version,
-                ranking: ranking.to_vec(),
+        let len = c + estimates.len();
+        self.rpc
+            .call(header, (len, element), timeout, |header, ranking| {
+                if let Some(refusal) = CacheRefusal::from_status(header.status) {
+                    return Err(self
+                        .rpc
+                        .error(format!("the cache-server refused it: {refusal:?}")));
+                }
+                Ok(CacheAnswer {
+                    chosen: header.chosen,
+                    gap: header.gap,
+                    params_version: header.params_version,
+                    ranking: ranking.to_vec(),
+                })
             })
-        })
     }
 }
 

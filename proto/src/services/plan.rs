@@ -96,26 +96,31 @@ impl PlanClient {
             explore: u32::from(explore),
             env_steps,
         };
-        self.rpc.call(header, obs, timeout, |header, payload| {
-            if let Some(refusal) = PlanRefusal::from_status(header.status) {
-                return Err(self
-                    .rpc
-                    .error(format!("the planner refused it: {refusal:?}")));
-            }
-            let want = envs * self.act_dim;
-            if header.act_dim as usize != self.act_dim || payload.len() != want {
-                return Err(self.rpc.error(format!(
-                    "{} values of act_dim {} in the answer, expected {want} of act_dim {}",
-                    payload.len(),
-                    header.act_dim,
-                    self.act_dim
-                )));
-            }
-            actions[..want].copy_from_slice(payload);
-            Ok(PlanAnswer {
-                params_version: header.params_version,
-            })
-        })
+        self.rpc.call(
+            header,
+            (obs.len(), |i| obs[i]),
+            timeout,
+            |header, payload| {
+                if let Some(refusal) = PlanRefusal::from_status(header.status) {
+                    return Err(self
+                        .rpc
+                        .error(format!("the planner refused it: {refusal:?}")));
+                }
+                let want = envs * self.act_dim;
+                if header.act_dim as usize != self.act_dim || payload.len() != want {
+                    return Err(self.rpc.error(format!(
+                        "{} values of act_dim {} in the answer, expected {want} of act_dim {}",
+                        payload.len(),
+                        header.act_dim,
+                        self.act_dim
+                    )));
+                }
+                actions[..want].copy_from_slice(payload);
+                Ok(PlanAnswer {
+                    params_version: header.params_version,
+                })
+            },
+        )
     }
 }
 

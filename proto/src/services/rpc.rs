@@ -128,24 +128,25 @@ impl<Q: Wire, QH: Wire, R: Wire, RH: Wire> RpcClient<Q, QH, R, RH> {
         }
     }
 
-    /// Sends `payload` with `header` and waits up to `timeout` for the answer, which `read`
-    /// turns into the result. Fails when no server is connected, none answers in time, or a stop
-    /// signal arrives.
+    /// Sends a request of `len` elements, element i being `element(i)` (written straight into
+    /// the loaned shared memory), with `header`, and waits up to `timeout` for the answer, which
+    /// `read` turns into the result. Fails when no server is connected, none answers in time, or
+    /// a stop signal arrives.
     pub(crate) fn call<T>(
         &self,
         header: QH,
-        payload: &[Q],
+        (len, element): (usize, impl FnMut(usize) -> Q),
         timeout: Duration,
         read: impl FnOnce(&RH, &[R]) -> Result<T, ServiceError>,
     ) -> Result<T, ServiceError> {
         let what = self.spec.what;
         let mut request = self
             .client
-            .loan_slice_uninit(payload.len())
+            .loan_slice_uninit(len)
             .map_err(ctx(format!("loaning a {what}")))?;
         *request.user_header_mut() = header;
         let pending = request
-            .write_from_slice(payload)
+            .write_from_fn(element)
             .send()
             .map_err(ctx(format!("sending a {what}")))?;
         self.wake_server.notify();
