@@ -1,19 +1,25 @@
 //! The rollout actor: steps a batch of environments, acts randomly during the seed phase and then
 //! with the latest policy it received, publishes transitions in batches and episode statistics.
 //!
+//! In mode `cash` each environment follows the policy the cache chose for it ([`cash`]).
+//!
 //! The actor never runs ahead of the learner's budget: each parameter publication carries the
 //! number of env steps the actors may have taken by then (the update-to-data ratio), and an actor
 //! that reaches its share flushes what it holds and sleeps on the params event until the next one.
 
+mod cash;
 mod policy;
 
+use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
 use cash_proto::config::ActorMode;
 use cash_proto::messages::MAX_ACTORS;
 use cash_proto::process::{share, ProcessArgs};
-use cash_proto::services::{self, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut};
+use cash_proto::services::{
+    self, CacheClient, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut,
+};
 use cash_proto::{
     MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
 };
@@ -22,6 +28,8 @@ use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use cash::Cash;
+pub use cash::{CashTotals, DECISION_LOG_HEADER};
 use policy::ActorPolicy;
 
 /// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor
@@ -41,12 +49,14 @@ pub struct ActorSummary {
     pub episodes: u64,
     /// Steps refused or episodes ended because of non-finite actions or observations.
     pub bad_steps: u64,
+    /// Mode `cash`: what the decisions did.
+    pub cash: Option<CashTotals>,
 }
 
 /// Entry point of the `cash-actor` binary.
 pub fn run_process(args: &ProcessArgs, index: usize) -> anyhow::Result<()> {
     let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
-    let summary = run(&config, &scope, index)?;
+    let summary = run(&config, &scope, &args.run_dir, index)?;
     tracing::info!(?summary, "actor finished");
     Ok(())
 }
@@ -75,9 +85,14 @@ impl Batch {
     }
 }
 
-/// Runs actor `index` of a run until its share of `run.total_env_steps` is done or it is told
-/// to stop (SIGTERM/SIGINT).
-pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result<ActorSummary> {
+/// Runs actor `index` of a run (directory `run_dir`) until its share of `run.total_env_steps`
+/// is done or it is told to stop (SIGTERM/SIGINT).
+pub fn run(
+    config: &RunConfig,
+    scope: &RunScope,
+    run_dir: &Path,
+    index: usize,
+) -> anyhow::Result<ActorSummary> {
     anyhow::ensure!(
         index < config.actor.count.min(MAX_ACTORS),
         "actor index {index} is not below actor.count = {}",
@@ -122,14 +137,31 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
         .attach_notification(params.ready.port())
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
     let mut policy = ActorPolicy::new(config, &spec)?;
-    let planner = match config.actor.mode {
-        ActorMode::Planner => Some(PlanClient::open(
+    let planner = if config.plans() {
+        Some(PlanClient::open(
             &node,
             sizing,
             index as u32,
             (spec.obs_dim, spec.act_dim, config.actor.plan_request_envs()),
-        )?),
-        ActorMode::Policy => None,
+        )?)
+    } else {
+        None
+    };
+    let mut cash = match config.actor.mode {
+        ActorMode::Cash => {
+            let log = run_dir.join(format!("cash-decisions-{index}.csv"));
+            let client = CacheClient::open(
+                &node,
+                sizing,
+                index as u32,
+                (spec.obs_dim, spec.act_dim, config.cash.candidates),
+            )?;
+            Some((
+                Cash::new(config, &spec, n_envs, run_dir, Some(&log))?,
+                client,
+            ))
+        }
+        ActorMode::Policy | ActorMode::Planner => None,
     };
     let mut unit = vec![0.0f32; n_envs * spec.act_dim];
 
@@ -212,27 +244,24 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
                 let d = i % spec.act_dim;
                 *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
             }
-        } else if let Some(client) = &planner {
-            let mask = batch.reset_mask();
-            match client.plan(
-                &batch.obs,
-                mask,
-                true,
-                summary.env_steps,
-                &mut unit,
-                PLAN_TIMEOUT,
-            ) {
-                Ok(_) => {
-                    policy.to_bounds(&unit, &mut batch.actions);
-                    batch.just_reset.fill(false);
-                }
-                Err(e) => {
-                    tracing::warn!(error = %e, "no plan; acting with the policy network");
-                    policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
-                }
-            }
+        } else if let Some((cash, client)) = &mut cash {
+            let timeout = Duration::from_millis(config.cash.query_timeout_ms);
+            let mut query = |state: &[f32], candidates: &[f32], estimates: &[f64]| {
+                Ok(client.query(state, candidates, estimates, timeout)?)
+            };
+            let ctx = (&policy, planner.as_ref(), summary.env_steps);
+            cash_actions(
+                cash, &mut batch, &spec, ctx, &mut query, &mut rng, &mut unit,
+            )?;
         } else {
-            policy.act(&batch.obs, n_envs, false, &mut rng, &mut batch.actions)?;
+            online_actions(
+                &mut batch,
+                &policy,
+                planner.as_ref(),
+                summary.env_steps,
+                &mut rng,
+                &mut unit,
+            )?;
         }
         step_batch(
             &mut batch,
@@ -244,6 +273,14 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             &mut |sample| metrics.send(sample),
             &mut rng,
         );
+        if let Some((cash, _)) = &mut cash {
+            for e in 0..n_envs {
+                cash.stepped(e);
+                if batch.lengths[e] == 0 {
+                    cash.episode_started(e);
+                }
+            }
+        }
         if records.len() >= config.actor.publish_batch * layout.stride() {
             flush(&mut records, summary.env_steps)?;
         }
@@ -270,13 +307,83 @@ pub fn run(config: &RunConfig, scope: &RunScope, index: usize) -> anyhow::Result
             tracing::info!(
                 env_steps = summary.env_steps,
                 eval_return = mean,
+                cash = ?cash.as_ref().map(|(c, _)| &c.totals),
                 "evaluation"
             );
         }
     }
+    summary.cash = cash.map(|(c, _)| c.totals);
     flush(&mut records, summary.env_steps)?;
     wait_until_received(&waitset, &params, &mut policy, index, summary.env_steps);
     Ok(summary)
+}
+
+/// The online policy's actions for the whole batch: planned (the environments in
+/// `batch.just_reset` drop their warm starts), or from π when there is no planner or no plan.
+fn online_actions(
+    batch: &mut Batch,
+    policy: &ActorPolicy,
+    planner: Option<&PlanClient>,
+    env_steps: u64,
+    rng: &mut StdRng,
+    unit: &mut [f32],
+) -> anyhow::Result<()> {
+    let n_envs = batch.envs.len();
+    if let Some(client) = planner {
+        let mask = batch.reset_mask();
+        match client.plan(&batch.obs, mask, true, env_steps, unit, PLAN_TIMEOUT) {
+            Ok(_) => {
+                policy.to_bounds(unit, &mut batch.actions);
+                batch.just_reset.fill(false);
+                return Ok(());
+            }
+            Err(e) => tracing::warn!(error = %e, "no plan; acting with the policy network"),
+        }
+    }
+    policy.act(&batch.obs, n_envs, false, rng, &mut batch.actions)
+}
+
+/// Mode `cash`: each environment whose steps are up decides which policy it follows, then the
+/// online policy acts for those that follow it and each cached policy for its own. `ctx` is the
+/// online policy, the planner and the actor's env steps.
+fn cash_actions(
+    cash: &mut Cash,
+    batch: &mut Batch,
+    spec: &cash_sim::EnvSpec,
+    (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
+    query: &mut cash::Query<'_>,
+    rng: &mut StdRng,
+    unit: &mut [f32],
+) -> anyhow::Result<()> {
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+    let n_envs = batch.envs.len();
+    for e in 0..n_envs {
+        let before = cash.following(e);
+        let obs = &batch.obs[e * o..(e + 1) * o];
+        cash.decide_if_due(
+            e,
+            batch.envs[e].as_ref(),
+            obs,
+            env_steps,
+            policy,
+            rng,
+            query,
+        )?;
+        if before != cash.following(e) {
+            // The planner's warm start of this environment is from before the cached policy
+            // acted.
+            batch.just_reset[e] = true;
+        }
+    }
+    if (0..n_envs).any(|e| cash.following(e) == cash_cache_server::query::ONLINE_ID) {
+        online_actions(batch, policy, planner, env_steps, rng, unit)?;
+    }
+    for e in 0..n_envs {
+        if let Some(u) = cash.cached_action(e, &batch.obs[e * o..(e + 1) * o])? {
+            policy.to_bounds(&u, &mut batch.actions[e * a..(e + 1) * a]);
+        }
+    }
+    Ok(())
 }
 
 /// Most time a finishing actor waits for the learner to confirm its last transitions.

@@ -87,6 +87,19 @@ impl ActorPolicy {
         rng: &mut StdRng,
         out: &mut [f32],
     ) -> anyhow::Result<()> {
+        let unit = self.act_unit(obs, n, deterministic, rng)?;
+        self.to_bounds(&unit, out);
+        Ok(())
+    }
+
+    /// Actions for a `[n, obs_dim]` batch in the networks' units ([-1, 1]), row-major.
+    pub(crate) fn act_unit(
+        &self,
+        obs: &[f32],
+        n: usize,
+        deterministic: bool,
+        rng: &mut StdRng,
+    ) -> anyhow::Result<Vec<f32>> {
         let act_dim = self.low.len();
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
         let unit = match &self.net {
@@ -101,8 +114,40 @@ impl ActorPolicy {
                 }
             }
         };
-        self.to_bounds(&unit.flatten_all()?.to_vec1::<f32>()?, out);
-        Ok(())
+        Ok(unit.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The online value V(s) = Q(s, π(s)) of each observation of a `[n, obs_dim]` batch: the
+    /// ensemble's mean Q at π's mean action (TD-MPC; SAC's published parameters hold no Q).
+    pub(crate) fn values(&self, obs: &[f32], n: usize) -> anyhow::Result<Vec<f64>> {
+        let Net::Tdmpc(m) = &self.net else {
+            anyhow::bail!("values need TD-MPC's world model; SAC publishes its policy alone");
+        };
+        let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
+        let z = m.encode(&obs)?;
+        let zeros = Tensor::zeros((n, self.low.len()), cash_model::DType::F32, &Device::Cpu)?;
+        let q = m.q_mean(&z, &m.pi(&z, &zeros)?.mean)?;
+        Ok(q.flatten_all()?
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    }
+
+    /// Sets every parameter to a small random value (tests: a network whose heads are not the
+    /// zero-initialised ones of TD-MPC2).
+    #[cfg(test)]
+    pub(crate) fn randomise(&mut self, seed: u64) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = StdRng::seed_from_u64(seed);
+        let params: Vec<f32> = (0..self.layout.len())
+            .map(|_| rng.random_range(-0.3..0.3))
+            .collect();
+        let vars = match &self.net {
+            Net::Sac(p) => p.vars().into_iter().collect::<Vec<_>>(),
+            Net::Tdmpc(m) => m.layout_vars(),
+        };
+        flat::import(&self.layout, vars, &params).unwrap();
     }
 
     /// Maps actions in [-1, 1] (the networks' and the planner's) to the environment's bounds.

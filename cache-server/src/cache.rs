@@ -1,7 +1,5 @@
 //! The cache as the services see it: the store, the online policy, and the query over both.
 
-use std::time::SystemTime;
-
 use crate::kendall::MergeScratch;
 use crate::policy::{CachedPolicy, NetworkKind};
 use crate::query::{self, Answer, Checked, Query, QueryError, ONLINE_ID};
@@ -21,8 +19,6 @@ pub struct Cache {
     pub params_version: u64,
     config: CacheConfig,
     scratch: MergeScratch,
-    /// When the store's index last changed as this cache loaded it.
-    index_changed: Option<SystemTime>,
 }
 
 impl Cache {
@@ -30,7 +26,6 @@ impl Cache {
     /// arrive).
     pub fn new(store: Store, kind: NetworkKind, config: CacheConfig) -> Result<Self, String> {
         Ok(Self {
-            index_changed: store.index_changed(),
             store,
             online: CachedPolicy::untrained(&kind)?,
             kind,
@@ -40,18 +35,9 @@ impl Cache {
         })
     }
 
-    /// Reopens the store if its index changed on disk since it was loaded (another process,
-    /// such as `cash-cache insert`, wrote it). Returns what reopening skipped; on an error the
-    /// store in use is kept.
+    /// Reopens the store if another process changed it ([`Store::reopen_if_changed`]).
     pub fn refresh(&mut self) -> Result<Vec<StoreError>, StoreError> {
-        let now = self.store.index_changed();
-        if now == self.index_changed {
-            return Ok(Vec::new());
-        }
-        let (store, skipped) = Store::open(self.store.dir())?;
-        self.store = store;
-        self.index_changed = now;
-        Ok(skipped)
+        self.store.reopen_if_changed()
     }
 
     /// Answers a query: validated, then the online policy and every comparable stored policy
@@ -67,17 +53,9 @@ impl Cache {
             .store
             .policies()
             .iter()
-            .filter(|(e, _)| comparable(&self.kind, &e.kind))
+            .filter(|(e, _)| self.kind.comparable(&e.kind))
             .map(|(e, p)| (e.id, e.name.as_str(), p));
         let all = std::iter::once((ONLINE_ID, "online", &self.online)).chain(stored);
         query::rank(all, checked, self.config.tie_penalty, &mut self.scratch)
     }
-}
-
-/// Whether a stored policy is ranked in this cache's queries: same network type and the same
-/// state and action lengths as the online policy.
-fn comparable(online: &NetworkKind, stored: &NetworkKind) -> bool {
-    std::mem::discriminant(online) == std::mem::discriminant(stored)
-        && online.state_dim() == stored.state_dim()
-        && online.action_dim() == stored.action_dim()
 }

@@ -52,6 +52,15 @@ impl NetworkKind {
             Self::Tabular { .. } => 1,
         }
     }
+
+    /// Whether a stored policy of kind `other` can stand beside an online policy of this kind
+    /// (ranked in its queries, acting in its environment): the same network type and the same
+    /// state and action lengths.
+    pub fn comparable(&self, other: &NetworkKind) -> bool {
+        std::mem::discriminant(self) == std::mem::discriminant(other)
+            && self.state_dim() == other.state_dim()
+            && self.action_dim() == other.action_dim()
+    }
 }
 
 /// A loaded cached policy.
@@ -214,18 +223,7 @@ impl CachedPolicy {
                 let z = model.encode(&obs)?;
                 let z = z.broadcast_as((k, z.dim(1)?))?.contiguous()?;
                 let a = Tensor::from_slice(candidates, (k, candidates.len() / k), &Device::Cpu)?;
-                let two_hot = model.two_hot();
-                let mut sum: Option<Tensor> = None;
-                let logits = model.q_logits(&z, &a, false, None)?;
-                let n = logits.len();
-                for l in logits {
-                    let q = two_hot.decode(&l)?;
-                    sum = Some(match sum {
-                        Some(s) => (s + q)?,
-                        None => q,
-                    });
-                }
-                let mean = (sum.expect("the ensemble has Qs") / n as f64)?;
+                let mean = model.q_mean(&z, &a)?;
                 out.extend(
                     mean.squeeze(D::Minus1)?
                         .to_vec1::<f32>()?

@@ -86,11 +86,20 @@ pub enum StoreError {
     },
 }
 
+/// When the index file in `dir` was last modified (`None`: no index yet).
+fn index_modified(dir: &Path) -> Option<std::time::SystemTime> {
+    std::fs::metadata(dir.join("index.json"))
+        .and_then(|m| m.modified())
+        .ok()
+}
+
 /// The store, open: its entries and their networks, loaded and verified.
 #[derive(Debug)]
 pub struct Store {
     dir: PathBuf,
     entries: Vec<(Entry, CachedPolicy)>,
+    /// When the index last changed as this store read it.
+    index_changed: Option<std::time::SystemTime>,
 }
 
 impl Store {
@@ -98,6 +107,8 @@ impl Store {
     /// skipped and returned as errors beside the store.
     pub fn open(dir: &Path) -> Result<(Self, Vec<StoreError>), StoreError> {
         std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        // Taken before the read: a write during it shows as a change at the next check.
+        let index_changed = index_modified(dir);
         let index_path = dir.join("index.json");
         let index = match std::fs::read(&index_path) {
             Ok(bytes) => {
@@ -146,6 +157,7 @@ impl Store {
         let store = Self {
             dir: dir.to_owned(),
             entries,
+            index_changed,
         };
         Ok((store, skipped))
     }
@@ -155,11 +167,16 @@ impl Store {
         &self.dir
     }
 
-    /// When the index file was last modified (`None`: no index yet).
-    pub fn index_changed(&self) -> Option<std::time::SystemTime> {
-        std::fs::metadata(self.dir.join("index.json"))
-            .and_then(|m| m.modified())
-            .ok()
+    /// Reopens the store if its index changed on disk since it was read (another process, such
+    /// as `cash-cache insert`, wrote it). Returns what reopening skipped; on an error the store
+    /// in use is kept.
+    pub fn reopen_if_changed(&mut self) -> Result<Vec<StoreError>, StoreError> {
+        if index_modified(&self.dir) == self.index_changed {
+            return Ok(Vec::new());
+        }
+        let (store, skipped) = Store::open(&self.dir)?;
+        *self = store;
+        Ok(skipped)
     }
 
     /// The entries served, in id order.
@@ -170,6 +187,56 @@ impl Store {
     /// The entries with their networks.
     pub fn policies(&self) -> &[(Entry, CachedPolicy)] {
         &self.entries
+    }
+
+    /// Stores the policy of a TD-MPC run (directory `run`): `checkpoint`, or its newest valid
+    /// learner checkpoint, with the network shapes of the run's config.toml, as `name` with
+    /// `task` (default: the run's env id). Returns the id and the checkpoints skipped as
+    /// damaged on the way to the newest valid one.
+    pub fn insert_from_run(
+        &mut self,
+        run: &Path,
+        checkpoint: Option<&Path>,
+        name: &str,
+        task: Option<&str>,
+    ) -> anyhow::Result<(u64, Vec<String>)> {
+        use anyhow::Context;
+        let config_path = run.join("config.toml");
+        let config = cash_proto::RunConfig::load(&config_path)?;
+        let kind = crate::service::online_kind(&config)
+            .with_context(|| config_path.display().to_string())?;
+        let (loaded, skipped) = match checkpoint {
+            Some(f) => (cash_model::checkpoint::load(f)?, Vec::new()),
+            None => {
+                let dir = run.join("checkpoints");
+                let (found, skipped) = cash_model::checkpoint::latest_valid(&dir, "learner");
+                let found = found
+                    .map(|(_, c)| c)
+                    .with_context(|| format!("{}: no valid learner checkpoint", dir.display()))?;
+                (found, skipped.iter().map(ToString::to_string).collect())
+            }
+        };
+        let layout_hash = CachedPolicy::untrained(&kind)
+            .map_err(anyhow::Error::msg)?
+            .layout()
+            .hash();
+        let env_id = serde_json::to_value(config.env.id)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default();
+        let entry = Entry {
+            id: 0,
+            name: name.to_owned(),
+            task: task.map_or(env_id, str::to_owned),
+            created_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+            source: checkpoint.unwrap_or(run).display().to_string(),
+            kind,
+            layout_hash,
+        };
+        let id = self.insert(entry, loaded.tensors.into_iter().collect())?;
+        Ok((id, skipped))
     }
 
     /// The entry and network of `id`.

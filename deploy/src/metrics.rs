@@ -178,20 +178,10 @@ pub struct CsvWriter {
 impl CsvWriter {
     /// Opens (or continues) `path`, writing the header to a new file.
     pub fn open(path: &Path) -> anyhow::Result<Self> {
-        let new = !path.exists();
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|e| anyhow::anyhow!("{}: cannot open: {e}", path.display()))?;
-        let mut w = Self {
-            file: std::io::BufWriter::new(file),
+        Ok(Self {
+            file: cash_proto::process::append_csv(path, CSV_HEADER).map_err(anyhow::Error::msg)?,
             started: Instant::now(),
-        };
-        if new {
-            writeln!(w.file, "{CSV_HEADER}")?;
-        }
-        Ok(w)
+        })
     }
 
     /// Appends one accepted record; `env_steps` is the run's total at that moment.

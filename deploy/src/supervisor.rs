@@ -113,29 +113,13 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         .unwrap_or_else(|| RunDir::new_id(&config.run.name));
     let scope = RunScope::new(&id).map_err(anyhow::Error::msg)?;
     let dir = RunDir::create(&runs_dir, &id, &config)?;
-    let planner = config.actor.mode == cash_proto::config::ActorMode::Planner;
-    let binaries: &[&str] = if planner {
-        &["cash-actor", "cash-learner", "cash-planner"]
-    } else {
-        &["cash-actor", "cash-learner"]
-    };
-    for name in binaries {
-        let path = opts.bin_dir.join(name);
-        anyhow::ensure!(
-            path.is_file(),
-            "{}: binary not found (build with `cargo build --release`)",
-            path.display()
-        );
-    }
-    tracing::info!(run_id = %id, dir = %dir.root.display(), "run starting");
-
     let mut procs = vec![Proc::new(
         "learner".into(),
         "cash-learner",
         vec![],
         config.learner.threads,
     )];
-    if planner {
+    if config.plans() {
         procs.push(Proc::new("planner".into(), "cash-planner", vec![], 1));
     }
     if config.cache.serve {
@@ -154,6 +138,15 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
             1,
         ));
     }
+    for p in &procs {
+        let path = opts.bin_dir.join(p.binary);
+        anyhow::ensure!(
+            path.is_file(),
+            "{}: binary not found (build with `cargo build --release`)",
+            path.display()
+        );
+    }
+    tracing::info!(run_id = %id, dir = %dir.root.display(), "run starting");
 
     let (metrics_tx, mut metrics_rx) = mpsc::unbounded_channel();
     let stop_metrics = Arc::new(AtomicBool::new(false));

@@ -20,9 +20,13 @@ fn every_shipped_config_loads_and_its_environment_builds() {
     assert_eq!(
         names,
         [
+            "cash-dmc-walker-run",
+            "cash-pendulum",
             "sac-dmc-walker-walk",
             "sac-pendulum",
             "sac-walker2d",
+            "tdmpc-dmc-walker-run",
+            "tdmpc-dmc-walker-stand",
             "tdmpc-dmc-walker-walk",
             "tdmpc-pendulum",
             "tdmpc-walker2d"

@@ -177,6 +177,19 @@ impl WorldModel {
         ])
     }
 
+    /// The mean of every Q's decoded value at (z, a), `[n, 1]`: the ensemble's estimate of the
+    /// action value (what the cache ranks by and CASH bootstraps with).
+    pub fn q_mean(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let h = self.two_hot();
+        let logits = self.q_logits(z, a, false, None)?;
+        let n = logits.len() as f64;
+        let mut sum = h.decode(&logits[0])?;
+        for l in &logits[1..] {
+            sum = (sum + h.decode(l)?)?;
+        }
+        Ok((sum / n)?)
+    }
+
     /// π(z): the squashed mean, a squashed sample (noise from `noise`, standard normal of the
     /// action's shape) and its log-probability.
     pub fn pi(&self, z: &Tensor, noise: &Tensor) -> Result<PolicyOutput> {

@@ -46,7 +46,9 @@ pub enum ConfigError {
     },
 }
 
+mod cash;
 mod tdmpc;
+pub use cash::{CashConfig, OnlineActs};
 pub use tdmpc::{TdmpcConfig, TdmpcFormulation, TdmpcPreset};
 
 /// A whole run: which environment, how many actors, which algorithm with which settings.
@@ -69,6 +71,8 @@ pub struct RunConfig {
     pub planner: PlannerConfig,
     /// The policy cache service.
     pub cache: CacheConfig,
+    /// CASH's control loop (actor mode `cash`).
+    pub cash: CashConfig,
     /// The process supervisor.
     pub supervisor: SupervisorConfig,
 }
@@ -204,7 +208,8 @@ pub struct ActorConfig {
     /// Episodes per evaluation.
     pub eval_episodes: usize,
     /// How the actor chooses actions after the seed phase: `"policy"` (the learner's policy
-    /// network alone) or `"planner"` (ask the planner process; learner algorithm `tdmpc`).
+    /// network alone), `"planner"` (ask the planner process; learner algorithm `tdmpc`) or
+    /// `"cash"` (CASH over the policy cache, settings in `[cash]`; `tdmpc` and `cache.serve`).
     pub mode: ActorMode,
 }
 
@@ -217,6 +222,21 @@ pub enum ActorMode {
     /// MPPI plans from the planner service (TD-MPC).
     #[serde(rename = "planner")]
     Planner,
+    /// CASH: every m steps the cache chooses which policy acts, the online one or a cached one.
+    #[serde(rename = "cash")]
+    Cash,
+}
+
+impl RunConfig {
+    /// Whether the run needs the planner process: an actor plans, or CASH's online policy acts
+    /// through it.
+    pub fn plans(&self) -> bool {
+        match self.actor.mode {
+            ActorMode::Planner => true,
+            ActorMode::Cash => self.cash.online == OnlineActs::Planner,
+            ActorMode::Policy => false,
+        }
+    }
 }
 
 impl ActorConfig {
@@ -556,12 +576,17 @@ impl RunConfig {
         check(
             a.mode == ActorMode::Policy || self.learner.algorithm == Algorithm::Tdmpc,
             "actor.mode",
-            "\"planner\" needs learner.algorithm = \"tdmpc\"",
+            "\"planner\" and \"cash\" need learner.algorithm = \"tdmpc\"",
+        )?;
+        check(
+            a.mode != ActorMode::Cash || self.cache.serve,
+            "actor.mode",
+            "\"cash\" needs cache.serve = true (the cache-server ranks the policies)",
         )?;
         check(
             a.mode == ActorMode::Policy || a.envs <= crate::messages::MAX_PLAN_ENVS,
             "actor.envs",
-            "must be at most 32 in planner mode (one plan request per actor batch)",
+            "must be at most 32 in planner and cash modes (one plan request per actor batch)",
         )?;
         let l = &self.learner;
         check(l.batch_size >= 1, "learner.batch_size", "must be ≥ 1")?;
@@ -691,6 +716,7 @@ impl RunConfig {
             "cache.http_addr",
             "is not a loopback address; set cache.http_allow_remote = true to serve beyond this machine",
         )?;
+        self.cash.validate(c.max_candidates)?;
         let v = &self.supervisor;
         check(
             v.restart_backoff_ms <= v.restart_backoff_max_ms,
@@ -793,6 +819,31 @@ mod tests {
         let tdmpc = "[learner]\nalgorithm = \"tdmpc\"\n[cache]\nserve = true\n";
         assert!(RunConfig::parse(tdmpc, "c.toml").is_ok());
         assert!(err("[cache]\nmax_candidates = 1\n").contains("cache.max_candidates"));
+    }
+
+    #[test]
+    fn cash_mode_needs_the_cache_and_sane_horizons() {
+        let err = |text: &str| RunConfig::parse(text, "c.toml").unwrap_err().to_string();
+        let base = "[learner]\nalgorithm = \"tdmpc\"\n[actor]\nmode = \"cash\"\n";
+        let e = err(base);
+        assert!(e.contains("actor.mode") && e.contains("cache.serve"), "{e}");
+        let serving = format!("{base}[cache]\nserve = true\nmax_candidates = 16\n");
+        let config = RunConfig::parse(&serving, "c.toml").unwrap();
+        assert!(
+            config.plans(),
+            "the online policy acts through the planner by default"
+        );
+        let policy = format!("{serving}[cash]\nonline = \"policy\"\n");
+        assert!(!RunConfig::parse(&policy, "c.toml").unwrap().plans());
+        let e = err(&format!("{serving}[cash]\ncandidates = 17\n"));
+        assert!(e.contains("cash.candidates") && e.contains("16"), "{e}");
+        let e = err(&format!("{serving}[cash]\nrollout_steps = 300\n"));
+        assert!(e.contains("cash.rollout_max"), "{e}");
+        let e = err(&format!("{serving}[cash]\nsample_std = -1.0\n"));
+        assert!(
+            e.starts_with("c.toml:9:") && e.contains("cash.sample_std"),
+            "{e}"
+        );
     }
 
     #[test]

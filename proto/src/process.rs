@@ -57,6 +57,23 @@ pub fn init_tracing(log: Option<&Path>) -> Result<(), String> {
     Ok(())
 }
 
+/// Opens the CSV file `path` to append rows (a restarted process continues it), writing
+/// `header` first when the file is new. The error names the file.
+pub fn append_csv(path: &Path, header: &str) -> Result<std::io::BufWriter<std::fs::File>, String> {
+    use std::io::Write;
+    let new = !path.exists();
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| format!("{}: cannot open: {e}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    if new {
+        writeln!(w, "{header}").map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(w)
+}
+
 /// Splits `total` into `parts` shares that differ by at most one; share `index` of them.
 pub fn share(total: u64, parts: usize, index: usize) -> u64 {
     let parts = parts as u64;

@@ -1,16 +1,11 @@
 //! `cash-cache`: the policy store from the command line (list, show, insert from a run's
 //! checkpoint, remove), and queries to a running cache-server over its HTTP API.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
-use cash_cache_server::policy::CachedPolicy;
-use cash_cache_server::service::online_kind;
-use cash_cache_server::store::{Entry, Store};
-use cash_model::checkpoint;
-use cash_proto::RunConfig;
+use cash_cache_server::store::Store;
 use clap::{Parser, Subcommand};
 
 /// Manage a CASH policy store, or query a running cache-server.
@@ -120,43 +115,16 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Insert {
             dir,
             run,
-            checkpoint: file,
+            checkpoint,
             name,
             task,
         } => {
-            let config_path = run.join("config.toml");
-            let config = RunConfig::load(&config_path)?;
-            let kind = online_kind(&config).with_context(|| config_path.display().to_string())?;
-            let loaded = match &file {
-                Some(f) => checkpoint::load(f)?,
-                None => {
-                    let ckpt_dir = run.join("checkpoints");
-                    let (found, skipped) = checkpoint::latest_valid(&ckpt_dir, "learner");
-                    for s in skipped {
-                        eprintln!("cash-cache: warning: skipped {s}");
-                    }
-                    found.map(|(_, c)| c).with_context(|| {
-                        format!("{}: no valid learner checkpoint", ckpt_dir.display())
-                    })?
-                }
-            };
-            let layout_hash = CachedPolicy::untrained(&kind)
-                .map_err(anyhow::Error::msg)?
-                .layout()
-                .hash();
-            let entry = Entry {
-                id: 0,
-                name,
-                task: task.unwrap_or_else(|| config_id(&config)),
-                created_unix_s: std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs()),
-                source: file.as_deref().unwrap_or(&run).display().to_string(),
-                kind,
-                layout_hash,
-            };
-            let tensors: HashMap<_, _> = loaded.tensors.into_iter().collect();
-            let id = open(&dir)?.insert(entry, tensors)?;
+            let mut store = open(&dir)?;
+            let (id, skipped) =
+                store.insert_from_run(&run, checkpoint.as_deref(), &name, task.as_deref())?;
+            for s in skipped {
+                eprintln!("cash-cache: warning: skipped {s}");
+            }
             println!("{id}");
         }
         Command::Remove { dir, id } => {
@@ -188,12 +156,4 @@ fn run(command: Command) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// The env id as the config writes it.
-fn config_id(config: &RunConfig) -> String {
-    serde_json::to_value(config.env.id)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default()
 }

@@ -1,0 +1,585 @@
+//! CASH in the actor (actor mode `cash`; the algorithm and both horizons are in shared/DESIGN.md,
+//! the paper in shared/papers/cash-policy-cache.txt).
+//!
+//! Each environment of the batch follows one policy at a time: the online one (the learner's,
+//! acting through the planner or π) or a cached one from the policy store. When its m steps are
+//! up (or a new episode starts) it decides again:
+//! 1. candidates: the online policy's action, each comparable cached policy's action, the rest
+//!    sampled around the online action;
+//! 2. estimates: from a snapshot of the environment, each candidate is rolled out on a scratch
+//!    copy of the simulator for n steps, first the candidate, then π's mean, and bootstrapped
+//!    with the online value V₀ = Q(s_n, π(s_n)): Q̂(s, a_k);
+//! 3. the cache-server ranks every policy's Q_c(s, ·) against Q̂ by Kendall tau distance and
+//!    names the closest; that policy acts for the next m steps (fixed, or the sound form of
+//!    Lemma 3 from the answer's ε of the chosen policy and the runner-up).
+//!
+//! The actor reads the store itself (read-only) because the chosen policy acts on every real
+//! step: an answer per step from the cache-server would add a round trip to each one.
+
+use std::io::Write;
+use std::path::Path;
+
+use cash_cache_server::horizons::{rollout_horizon, trust_horizon};
+use cash_cache_server::policy::NetworkKind;
+use cash_cache_server::query::ONLINE_ID;
+use cash_cache_server::store::Store;
+use cash_proto::config::CashConfig;
+use cash_proto::services::CacheAnswer;
+use cash_proto::RunConfig;
+use cash_sim::{Env, EnvSpec};
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, Normal};
+
+use crate::policy::ActorPolicy;
+
+/// Asks the cache which policy ranks the candidates as their estimates do: `(state,
+/// candidates, estimates)` → the answer (the cache-server over iceoryx2, or a cache in tests).
+pub(crate) type Query<'a> = dyn FnMut(&[f32], &[f32], &[f64]) -> anyhow::Result<CacheAnswer> + 'a;
+
+/// Which policy an environment follows and for how much longer.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct Following {
+    /// Store id of the policy acting (0: the online one).
+    pub(crate) policy: u64,
+    /// Agent steps left before the next decision (0: decide now).
+    pub(crate) steps_left: usize,
+    /// The observation at the last decision of this episode and the agent steps since (for
+    /// L_Q·d).
+    last_decision: Option<(Vec<f32>, usize)>,
+}
+
+/// One decision, as the decision log records it.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Decision {
+    /// The chosen policy (0: online).
+    pub(crate) chosen: u64,
+    /// The candidates in the networks' units, `[K, act_dim]`.
+    pub(crate) candidates: Vec<f32>,
+    /// Q̂ of each candidate.
+    pub(crate) estimates: Vec<f64>,
+    /// The cache's answer (`None`: no answer, the online policy acts).
+    pub(crate) answer: Option<CacheAnswer>,
+    /// m: agent steps the chosen policy acts.
+    pub(crate) trust_steps: usize,
+    /// Env steps simulated for the rollouts.
+    pub(crate) sim_env_steps: u64,
+}
+
+/// Totals over an actor's decisions.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CashTotals {
+    /// Decisions taken.
+    pub decisions: u64,
+    /// Decisions the cache-server did not answer (the online policy acted).
+    pub unanswered: u64,
+    /// Env steps simulated by the rollouts.
+    pub sim_env_steps: u64,
+    /// Real env steps taken by cached policies (the rest were the online policy's).
+    pub cached_env_steps: u64,
+}
+
+/// The CASH controller of one actor.
+pub(crate) struct Cash {
+    config: CashConfig,
+    discount: f64,
+    /// n: the rollout length in agent steps.
+    rollout_steps: usize,
+    repeat: u64,
+    spec: EnvSpec,
+    store: Store,
+    online_kind: NetworkKind,
+    /// Scratch simulators the candidates are rolled out on, one per candidate.
+    scratch: Vec<Box<dyn Env>>,
+    following: Vec<Following>,
+    /// Largest change of the online value per agent step seen between decisions (L_Q·d).
+    value_change: f64,
+    pub(crate) totals: CashTotals,
+    log: Option<DecisionLog>,
+}
+
+impl Cash {
+    /// The controller of an actor with `n_envs` environments of `spec`, reading the store of
+    /// `run_dir` and logging decisions to `log` (none in tests).
+    pub(crate) fn new(
+        config: &RunConfig,
+        spec: &EnvSpec,
+        n_envs: usize,
+        run_dir: &Path,
+        log: Option<&Path>,
+    ) -> anyhow::Result<Self> {
+        let c = config.cash.clone();
+        let discount = config.tdmpc.discount;
+        let repeat = u64::from(config.env.action_repeat);
+        let rollout_steps = if c.rollout_steps > 0 {
+            c.rollout_steps
+        } else {
+            // An agent step's reward is bounded by the env step's times the repeat.
+            let r_max = c.reward_max * repeat as f64;
+            rollout_horizon(c.rollout_cost, r_max, discount.min(1.0 - 1e-9)).min(c.rollout_max)
+        };
+        let dir = cash_cache_server::service::store_dir(config, run_dir);
+        let (store, skipped) = Store::open(&dir)?;
+        for s in &skipped {
+            tracing::warn!(store = %dir.display(), "{s}");
+        }
+        let online_kind = cash_cache_server::service::online_kind(config)?;
+        let scratch = (0..c.candidates)
+            .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
+            .collect::<Result<_, _>>()
+            .map_err(anyhow::Error::msg)?;
+        tracing::info!(
+            rollout_steps,
+            candidates = c.candidates,
+            cached = store.entries().count(),
+            "CASH controller ready"
+        );
+        Ok(Self {
+            config: c,
+            discount,
+            rollout_steps,
+            repeat,
+            spec: spec.clone(),
+            store,
+            online_kind,
+            scratch,
+            following: vec![Following::default(); n_envs],
+            value_change: 0.0,
+            totals: CashTotals::default(),
+            log: log.map(DecisionLog::open).transpose()?,
+        })
+    }
+
+    /// n, the rollout length in agent steps.
+    #[cfg(test)]
+    pub(crate) fn rollout_steps(&self) -> usize {
+        self.rollout_steps
+    }
+
+    /// Which policy environment `e` follows now (0: the online one).
+    pub(crate) fn following(&self, e: usize) -> u64 {
+        self.following[e].policy
+    }
+
+    /// Environment `e` starts a new episode: it decides at its next step.
+    pub(crate) fn episode_started(&mut self, e: usize) {
+        self.following[e] = Following::default();
+    }
+
+    /// Environment `e` took one agent step with the policy it follows.
+    pub(crate) fn stepped(&mut self, e: usize) {
+        let f = &mut self.following[e];
+        f.steps_left = f.steps_left.saturating_sub(1);
+        if let Some((_, steps)) = &mut f.last_decision {
+            *steps += 1;
+        }
+        if f.policy != ONLINE_ID {
+            self.totals.cached_env_steps += self.repeat;
+        }
+    }
+
+    /// Decides which policy environment `e` (`env`, observing `obs`, after `env_steps` of the
+    /// actor) follows when its steps are up; `query` asks the cache. Returns the decision, if
+    /// one was taken. A failed query leaves the online policy in charge.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn decide_if_due(
+        &mut self,
+        e: usize,
+        env: &dyn Env,
+        obs: &[f32],
+        env_steps: u64,
+        policy: &ActorPolicy,
+        rng: &mut StdRng,
+        query: &mut Query<'_>,
+    ) -> anyhow::Result<Option<Decision>> {
+        if self.following[e].steps_left > 0 {
+            return Ok(None);
+        }
+        if let Err(err) = self.store.reopen_if_changed() {
+            tracing::warn!(error = %err, "policy store not reread; keeping the one loaded");
+        }
+        let candidates = self.candidates(obs, policy, rng)?;
+        let (estimates, sim_env_steps) =
+            self.estimate(&env.snapshot(), &candidates, policy, rng)?;
+        self.totals.decisions += 1;
+        self.totals.sim_env_steps += sim_env_steps;
+
+        // L_Q·d: the online value's change per agent step since this episode's last decision,
+        // both ends under the current parameters (so that learning is not counted as motion).
+        if let Some((before, steps)) = self.following[e].last_decision.take() {
+            if steps > 0 {
+                let both = [before.as_slice(), obs].concat();
+                let v = policy.values(&both, 2)?;
+                self.value_change = self.value_change.max((v[1] - v[0]).abs() / steps as f64);
+            }
+        }
+        let answer = match query(obs, &candidates, &estimates) {
+            Ok(a) if a.chosen == ONLINE_ID || self.store.get(a.chosen).is_ok() => Some(a),
+            Ok(a) => {
+                tracing::warn!(
+                    chosen = a.chosen,
+                    "the cache chose a policy this actor's store does not hold; online acts"
+                );
+                None
+            }
+            Err(err) => {
+                tracing::warn!(error = %err, "no answer from the cache; online acts");
+                None
+            }
+        };
+        self.totals.unanswered += u64::from(answer.is_none());
+        let chosen = answer.as_ref().map_or(ONLINE_ID, |a| a.chosen);
+        let trust_steps = match (&answer, self.config.trust_steps) {
+            (Some(a), 0) => {
+                let eps = |i: usize| a.ranking.get(i).map(|r| r.epsilon);
+                let best = eps(0).unwrap_or(0.0);
+                trust_horizon(best, eps(1), self.value_change, self.config.trust_max)
+            }
+            (None, 0) => self.config.trust_max,
+            (_, fixed) => fixed,
+        };
+        self.following[e] = Following {
+            policy: chosen,
+            steps_left: trust_steps,
+            last_decision: Some((obs.to_vec(), 0)),
+        };
+        let decision = Decision {
+            chosen,
+            candidates,
+            estimates,
+            answer,
+            trust_steps,
+            sim_env_steps,
+        };
+        if let Some(log) = &mut self.log {
+            log.write(env_steps, e, &decision, self.value_change)?;
+        }
+        Ok(Some(decision))
+    }
+
+    /// The action of the cached policy environment `e` follows at `obs`, in the networks'
+    /// units; `None` when it follows the online policy.
+    pub(crate) fn cached_action(&self, e: usize, obs: &[f32]) -> anyhow::Result<Option<Vec<f32>>> {
+        let id = self.following[e].policy;
+        if id == ONLINE_ID {
+            return Ok(None);
+        }
+        let (_, policy) = self.store.get(id)?;
+        let mut unit = vec![0.0; self.spec.act_dim];
+        policy.act(obs, &mut unit)?;
+        Ok(Some(unit))
+    }
+
+    /// The K candidates at `obs`, `[K, act_dim]` in the networks' units: π's mean, each
+    /// comparable cached policy's action (as many as fit after it), then samples around π's
+    /// mean clipped to [-1, 1].
+    fn candidates(
+        &self,
+        obs: &[f32],
+        policy: &ActorPolicy,
+        rng: &mut StdRng,
+    ) -> anyhow::Result<Vec<f32>> {
+        let (k, a) = (self.config.candidates, self.spec.act_dim);
+        let online = policy.act_unit(obs, 1, true, rng)?;
+        let mut out = Vec::with_capacity(k * a);
+        out.extend_from_slice(&online);
+        let cached = self
+            .store
+            .policies()
+            .iter()
+            .filter(|(entry, _)| self.online_kind.comparable(&entry.kind));
+        for (_, p) in cached.take(k - 1) {
+            let start = out.len();
+            out.resize(start + a, 0.0);
+            p.act(obs, &mut out[start..])?;
+        }
+        let noise = Normal::new(0.0, self.config.sample_std)?;
+        while out.len() < k * a {
+            for &m in &online {
+                out.push((m + noise.sample(rng) as f32).clamp(-1.0, 1.0));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Q̂ of each candidate from `snapshot` (the real environment's state) and the env steps
+    /// simulated. Each rollout stops at termination (no bootstrap: the episode's value ends
+    /// there), at truncation or after n steps (bootstrapped with V₀), or when its simulation
+    /// diverges (the rewards so far, without a bootstrap).
+    fn estimate(
+        &mut self,
+        snapshot: &[f64],
+        candidates: &[f32],
+        policy: &ActorPolicy,
+        rng: &mut StdRng,
+    ) -> anyhow::Result<(Vec<f64>, u64)> {
+        let (o, a) = (self.spec.obs_dim, self.spec.act_dim);
+        let k = candidates.len() / a;
+        let mut obs = vec![0.0f32; k * o];
+        for (i, env) in self.scratch[..k].iter_mut().enumerate() {
+            env.restore(snapshot, &mut obs[i * o..(i + 1) * o])?;
+        }
+        let mut returns = vec![0.0f64; k];
+        // γ^t of each rollout's next reward, and whether it still runs / bootstraps at its end.
+        let mut weight = vec![1.0f64; k];
+        let mut running = vec![true; k];
+        let mut bootstrap = vec![true; k];
+        let mut simulated = 0u64;
+        let mut unit = candidates.to_vec();
+        let mut action = vec![0.0f32; a];
+        let mut next = vec![0.0f32; o];
+        for t in 0..self.rollout_steps {
+            if t > 0 {
+                // Every rollout's π action in one batch; the stopped ones' are ignored.
+                unit = policy.act_unit(&obs, k, true, rng)?;
+            }
+            for i in 0..k {
+                if !running[i] {
+                    continue;
+                }
+                policy.to_bounds(&unit[i * a..(i + 1) * a], &mut action);
+                simulated += self.repeat;
+                match self.scratch[i].step(&action, &mut next) {
+                    Ok(out) => {
+                        returns[i] += weight[i] * out.reward;
+                        weight[i] *= self.discount;
+                        obs[i * o..(i + 1) * o].copy_from_slice(&next);
+                        if out.terminated || out.truncated {
+                            running[i] = false;
+                            bootstrap[i] = !out.terminated;
+                        }
+                    }
+                    Err(err) => {
+                        tracing::warn!(error = %err, candidate = i, "rollout cut short");
+                        running[i] = false;
+                        bootstrap[i] = false;
+                    }
+                }
+            }
+        }
+        let values = policy.values(&obs, k)?;
+        for i in (0..k).filter(|&i| bootstrap[i]) {
+            returns[i] += weight[i] * values[i];
+        }
+        Ok((returns, simulated))
+    }
+}
+
+/// `cash-decisions-<actor>.csv` in the run directory: one row per decision.
+struct DecisionLog {
+    file: std::io::BufWriter<std::fs::File>,
+    rows: u64,
+}
+
+/// Column names of the decision log.
+pub const DECISION_LOG_HEADER: &str = "env_steps,env,chosen,distance,runner_up_distance,epsilon,runner_up_epsilon,gap,trust_steps,sim_env_steps,value_change,best_estimate,online_estimate";
+
+impl DecisionLog {
+    fn open(path: &Path) -> anyhow::Result<Self> {
+        let file = cash_proto::process::append_csv(path, DECISION_LOG_HEADER)
+            .map_err(anyhow::Error::msg)?;
+        Ok(Self { file, rows: 0 })
+    }
+
+    fn write(
+        &mut self,
+        env_steps: u64,
+        env: usize,
+        d: &Decision,
+        value_change: f64,
+    ) -> anyhow::Result<()> {
+        let ranked = |i: usize| d.answer.as_ref().and_then(|a| a.ranking.get(i));
+        let field = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+        let best = d
+            .estimates
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        writeln!(
+            self.file,
+            "{env_steps},{env},{},{},{},{},{},{},{},{},{value_change},{best},{}",
+            d.chosen,
+            field(ranked(0).map(|r| r.distance)),
+            field(ranked(1).map(|r| r.distance)),
+            field(ranked(0).map(|r| r.epsilon)),
+            field(ranked(1).map(|r| r.epsilon)),
+            field(d.answer.as_ref().map(|a| a.gap)),
+            d.trust_steps,
+            d.sim_env_steps,
+            d.estimates[0],
+        )?;
+        self.rows += 1;
+        // Rows reach the file in groups: a killed actor loses at most the last few decisions
+        // of a diagnostic log, never training data.
+        if self.rows.is_multiple_of(32) {
+            self.file.flush()?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for DecisionLog {
+    fn drop(&mut self) {
+        let _ = self.file.flush();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash_proto::config::{ActorMode, Algorithm, EnvId};
+    use rand::SeedableRng;
+
+    fn walker_config(rollout_steps: usize) -> RunConfig {
+        let mut config = RunConfig::default();
+        config.env.id = EnvId::Walker2dV5;
+        config.env.action_repeat = 2;
+        config.learner.algorithm = Algorithm::Tdmpc;
+        config.actor.mode = ActorMode::Cash;
+        config.cache.serve = true;
+        config.cash.candidates = 5;
+        config.cash.rollout_steps = rollout_steps;
+        config.cash.trust_steps = 3;
+        config
+    }
+
+    fn setup(config: &RunConfig) -> (Cash, ActorPolicy, Box<dyn Env>, tempfile::TempDir) {
+        let dir = tempfile::tempdir().unwrap();
+        let env = cash_sim::make(config.env.id, config.env.action_repeat).unwrap();
+        let spec = env.spec().clone();
+        let cash = Cash::new(config, &spec, 1, dir.path(), None).unwrap();
+        let policy = ActorPolicy::new(config, &spec).unwrap();
+        (cash, policy, env, dir)
+    }
+
+    #[test]
+    fn each_estimate_is_its_rollout_then_pi_then_the_online_value() {
+        let config = walker_config(6);
+        let (mut cash, mut policy, mut env, _dir) = setup(&config);
+        policy.randomise(7);
+        let spec = env.spec().clone();
+        let (o, a) = (spec.obs_dim, spec.act_dim);
+        let mut obs = vec![0.0; o];
+        env.reset(3, &mut obs);
+        let mut rng = StdRng::seed_from_u64(1);
+        let candidates = cash.candidates(&obs, &policy, &mut rng).unwrap();
+        assert_eq!(candidates.len(), 5 * a);
+        let mean = policy.act_unit(&obs, 1, true, &mut rng).unwrap();
+        assert_eq!(&candidates[..a], &mean[..], "π's mean comes first");
+        assert!(candidates.iter().all(|u| (-1.0..=1.0).contains(u)));
+        assert_ne!(&candidates[a..2 * a], &mean[..], "the rest are samples");
+
+        let snapshot = env.snapshot();
+        let (estimates, simulated) = cash
+            .estimate(&snapshot, &candidates, &policy, &mut rng)
+            .unwrap();
+        // Each candidate again, alone, on a fresh simulator.
+        let gamma = config.tdmpc.discount;
+        let mut steps = 0;
+        for (k, &estimate) in estimates.iter().enumerate() {
+            let mut sim = cash_sim::make(config.env.id, 2).unwrap();
+            let mut x = vec![0.0; o];
+            sim.restore(&snapshot, &mut x).unwrap();
+            let (mut expected, mut weight) = (0.0, 1.0);
+            let mut unit = candidates[k * a..(k + 1) * a].to_vec();
+            let mut action = vec![0.0; a];
+            let mut bootstrap = true;
+            for t in 0..6 {
+                if t > 0 {
+                    unit = policy.act_unit(&x, 1, true, &mut rng).unwrap();
+                }
+                policy.to_bounds(&unit, &mut action);
+                let mut next = vec![0.0; o];
+                let out = sim.step(&action, &mut next).unwrap();
+                x = next;
+                steps += 2;
+                expected += weight * out.reward;
+                weight *= gamma;
+                if out.terminated || out.truncated {
+                    bootstrap = !out.terminated;
+                    break;
+                }
+            }
+            if bootstrap {
+                let v = policy.values(&x, 1).unwrap()[0];
+                assert!(v != 0.0, "a bootstrap that adds something");
+                expected += weight * v;
+            }
+            assert!(
+                (estimate - expected).abs() <= 1e-4 * expected.abs().max(1.0),
+                "candidate {k}: {estimate} vs {expected}"
+            );
+        }
+        assert_eq!(simulated, steps, "every simulated env step counted");
+        // The real environment is untouched.
+        assert_eq!(env.snapshot(), snapshot);
+    }
+
+    #[test]
+    fn the_chosen_policy_acts_for_its_steps_and_a_failed_query_leaves_online() {
+        let config = walker_config(2);
+        let (mut cash, policy, mut env, _dir) = setup(&config);
+        let mut obs = vec![0.0; env.spec().obs_dim];
+        env.reset(0, &mut obs);
+        let mut rng = StdRng::seed_from_u64(2);
+        let asked = std::cell::Cell::new(0);
+        let mut failing = |_: &[f32], _: &[f32], _: &[f64]| -> anyhow::Result<CacheAnswer> {
+            asked.set(asked.get() + 1);
+            anyhow::bail!("no cache-server")
+        };
+        for step in 0..7 {
+            let decided = cash
+                .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut failing)
+                .unwrap();
+            // trust_steps = 3: decisions at steps 0, 3 and 6.
+            assert_eq!(decided.is_some(), step % 3 == 0, "step {step}");
+            if let Some(d) = decided {
+                assert_eq!((d.chosen, d.answer, d.trust_steps), (ONLINE_ID, None, 3));
+                assert_eq!(
+                    d.sim_env_steps,
+                    5 * 2 * 2,
+                    "5 candidates × 2 steps × repeat 2"
+                );
+            }
+            assert_eq!(cash.cached_action(0, &obs).unwrap(), None);
+            cash.stepped(0);
+        }
+        assert_eq!(asked.get(), 3);
+        assert_eq!(cash.totals.unanswered, 3);
+        assert_eq!(cash.totals.cached_env_steps, 0);
+        // A new episode decides at once.
+        cash.episode_started(0);
+        assert!(cash
+            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut failing)
+            .unwrap()
+            .is_some());
+        // An answer naming a policy this actor's store does not hold leaves online in charge.
+        cash.episode_started(0);
+        let mut unknown = |_: &[f32], _: &[f32], _: &[f64]| {
+            Ok(CacheAnswer {
+                chosen: 42,
+                gap: 1.0,
+                params_version: 1,
+                ranking: Vec::new(),
+            })
+        };
+        let d = cash
+            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut unknown)
+            .unwrap()
+            .unwrap();
+        assert_eq!((d.chosen, cash.following(0)), (ONLINE_ID, ONLINE_ID));
+        assert_eq!(cash.rollout_steps(), 2);
+    }
+
+    #[test]
+    fn lemma_1_sets_the_rollout_length_when_none_is_fixed() {
+        let mut config = walker_config(0);
+        config.cash.rollout_cost = 1.0;
+        config.cash.reward_max = 1.0;
+        let (cash, ..) = setup(&config);
+        // R_max per agent step = 2 (repeat 2), γ = 0.99.
+        assert_eq!(cash.rollout_steps(), rollout_horizon(1.0, 2.0, 0.99));
+        config.cash.rollout_max = 10;
+        let (capped, ..) = setup(&config);
+        assert_eq!(capped.rollout_steps(), 10);
+    }
+}
