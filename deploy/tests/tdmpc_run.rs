@@ -3,15 +3,20 @@
 //! `cash/plan`, the learner trains the world model from their sub-trajectories and publishes it,
 //! the planner loads it, actor 0 evaluates with the planner (its evaluation episodes outnumber its
 //! environments, so the plan requests must be sized for them), the cache-server serves beside
-//! them, and the run ends cleanly. A tiny
-//! model keeps it to seconds; whether TD-MPC learns is for the runs in docs/results.md.
+//! them, and the run ends cleanly. Then the same run in mode `cash` with that run's policy in the
+//! store: each actor decides through the cache-server, the online policy acting through the
+//! planner. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
+//! docs/results.md.
+
+use std::path::Path;
+
+use cash_cache_server::store::Store;
 
 mod common;
 
-#[test]
-fn a_tdmpc_run_plans_trains_and_finishes() {
-    let tmp = tempfile::tempdir().unwrap();
-    let config = tmp.path().join("tdmpc.toml");
+/// The smoke run's config, in `mode` with `extra` sections, its runs under `tmp`/runs.
+fn smoke_config(tmp: &Path, mode: &str, extra: &str) -> std::path::PathBuf {
+    let config = tmp.join(format!("tdmpc-{mode}.toml"));
     std::fs::write(
         &config,
         format!(
@@ -30,7 +35,7 @@ seed_steps = 300
 publish_batch = 8
 eval_every = 400
 eval_episodes = 3
-mode = "planner"
+mode = "{mode}"
 [learner]
 algorithm = "tdmpc"
 batch_size = 32
@@ -51,11 +56,18 @@ policy_trajectories = 4
 [cache]
 serve = true
 http_addr = "127.0.0.1:0"
-"#,
-            tmp.path().join("runs").display()
+{extra}"#,
+            tmp.join("runs").display()
         ),
     )
     .unwrap();
+    config
+}
+
+#[test]
+fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = smoke_config(tmp.path(), "planner", "");
     let run_id = format!("ttdmpc{}", std::process::id());
     let stdout = common::run_to_end(&config, &run_id);
     let run = tmp.path().join("runs").join(&run_id);
@@ -94,4 +106,41 @@ http_addr = "127.0.0.1:0"
     assert!(cache_log.contains("cache-server ready"), "{cache_log}");
     assert!(run.join("cache").is_dir(), "the run's policy store");
     assert!(stdout.contains("0 restarts"), "{stdout}");
+
+    // CASH: the smoke run's policy stored, both actors deciding, the online one planning.
+    let store = tmp.path().join("store");
+    let (stored, _) = Store::open(&store)
+        .unwrap()
+        .0
+        .insert_from_run(&run, None, "smoke", None)
+        .unwrap();
+    let extra = format!(
+        "dir = \"{}\"\n[cash]\ncandidates = 4\nrollout_steps = 3\ntrust_steps = 5\n",
+        store.display()
+    );
+    let config = smoke_config(tmp.path(), "cash", &extra);
+    let cash_id = format!("tcash{}", std::process::id());
+    let stdout = common::run_to_end(&config, &cash_id);
+    assert!(stdout.contains("0 restarts"), "{stdout}");
+    let cash_run = tmp.path().join("runs").join(&cash_id);
+    for actor in 0..2 {
+        let log =
+            std::fs::read_to_string(cash_run.join(format!("cash-decisions-{actor}.csv"))).unwrap();
+        let rows: Vec<Vec<&str>> = log
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        // (400 − 150 seed steps per actor) / 2 envs, a decision every 5 steps of each env.
+        assert!(rows.len() >= 40, "actor {actor}: {} decisions", rows.len());
+        for r in &rows {
+            let chosen: u64 = r[2].parse().unwrap();
+            assert!(chosen == 0 || chosen == stored, "{r:?}");
+            assert_eq!(r[8], "5", "m as configured: {r:?}");
+            assert_eq!(r[9], "12", "4 candidates × 3 steps simulated: {r:?}");
+            assert!(!r[3].is_empty(), "answered by the cache-server: {r:?}");
+        }
+    }
+    let planner_log = std::fs::read_to_string(cash_run.join("logs/planner.jsonl")).unwrap();
+    assert!(planner_log.contains("answered: "), "{planner_log}");
 }
