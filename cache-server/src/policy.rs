@@ -208,6 +208,58 @@ impl CachedPolicy {
         }
     }
 
+    /// The network's tensors with every Q negated and everything else as it is: the study's
+    /// adversary, which ranks every state's actions in reverse while acting as this policy acts.
+    /// A TD-MPC2 head's outputs are logits over bins symmetric about 0, so reversing their order
+    /// negates the decoded value exactly; a squared-error head (TD-MPC) and a table are negated.
+    /// Refused for two-hot bins that are not symmetric (`vmin ≠ −vmax`).
+    pub fn q_negated_tensors(&self) -> Result<HashMap<String, Tensor>, String> {
+        let mut tensors: HashMap<String, Tensor> = self.named_tensors().into_iter().collect();
+        fn failed(e: impl std::fmt::Display) -> String {
+            e.to_string()
+        }
+        match self {
+            Self::Tdmpc(model) => {
+                let c = &model.shape.config;
+                let bins = model.two_hot().bins;
+                if bins > 1 && c.vmin != -c.vmax {
+                    return Err(format!(
+                        "two-hot bins over [{}, {}] are not symmetric about 0",
+                        c.vmin, c.vmax
+                    ));
+                }
+                for i in 0..c.num_q {
+                    // The output block of each Q: the highest-numbered one.
+                    let prefix = format!("q{i}.");
+                    let last: usize = tensors
+                        .keys()
+                        .filter_map(|n| n.strip_prefix(&prefix)?.split('.').next()?.parse().ok())
+                        .max()
+                        .ok_or_else(|| format!("no tensors of Q {i}"))?;
+                    for part in ["weight", "bias"] {
+                        let name = format!("q{i}.{last}.{part}");
+                        let t = &tensors[&name];
+                        // Outputs are the first axis of a weight [out, in] and of a bias [out].
+                        let flipped = if bins > 1 {
+                            let order: Vec<u32> = (0..bins as u32).rev().collect();
+                            let order =
+                                Tensor::new(order.as_slice(), t.device()).map_err(failed)?;
+                            t.index_select(&order, 0).map_err(failed)?
+                        } else {
+                            t.neg().map_err(failed)?
+                        };
+                        tensors.insert(name, flipped);
+                    }
+                }
+            }
+            Self::Tabular { .. } => {
+                let q = tensors["q"].neg().map_err(failed)?;
+                tensors.insert("q".into(), q);
+            }
+        }
+        Ok(tensors)
+    }
+
     /// Q_c(state, a_k) for each of the `k` candidates (`candidates` row-major `[k, action_dim]`),
     /// appended to `out`. Shapes and ranges are the query's to validate.
     pub fn q_values(

@@ -9,6 +9,7 @@ use cash_cache_server::query::{Query, QueryError, ONLINE_ID};
 use cash_cache_server::store::{Entry, Store};
 use cash_cache_server::CacheConfig;
 use cash_model::{Device, Tensor};
+use cash_proto::config::TdmpcFormulation;
 use cash_proto::ParamsHeader;
 
 const STATES: usize = 2;
@@ -154,11 +155,18 @@ fn malformed_queries_are_refused_by_field() {
 }
 
 #[test]
-fn a_world_model_ranks_itself_at_distance_zero() {
+fn a_world_model_ranks_itself_at_distance_zero_and_its_negation_last() {
+    for formulation in [TdmpcFormulation::TdMpc2, TdmpcFormulation::TdMpc] {
+        world_model_and_its_negation(formulation);
+    }
+}
+
+fn world_model_and_its_negation(formulation: TdmpcFormulation) {
     let config = cash_proto::config::TdmpcConfig {
         latent_dim: 16,
         enc_dim: 32,
         mlp_dim: 32,
+        formulation,
         ..Default::default()
     };
     let kind = NetworkKind::Tdmpc {
@@ -190,12 +198,22 @@ fn a_world_model_ranks_itself_at_distance_zero() {
         kind: kind.clone(),
         layout_hash: header.layout_hash,
     };
-    let id = store.insert(entry, tensors).unwrap();
+    let id = store.insert(entry.clone(), tensors).unwrap();
+    let negated = model.q_negated_tensors().unwrap();
+    let adversary = store
+        .insert(
+            Entry {
+                name: "adversary".into(),
+                ..entry
+            },
+            negated,
+        )
+        .unwrap();
     drop(store);
     let (store, skipped) = Store::open(dir.path()).unwrap();
     assert!(skipped.is_empty(), "{skipped:?}");
 
-    let state = vec![0.1, -0.2, 0.3, 0.05];
+    let state = query_state();
     let candidates: Vec<Vec<f32>> = (0..8)
         .map(|k| vec![k as f32 / 8.0 - 0.5, 0.3 - k as f32 / 10.0])
         .collect();
@@ -207,6 +225,7 @@ fn a_world_model_ranks_itself_at_distance_zero() {
         estimates.windows(2).any(|w| w[0] != w[1]),
         "distinct values: {estimates:?}"
     );
+    let estimates_again = estimates.clone();
     let mut cache = Cache::new(store, kind, CacheConfig::default()).unwrap();
     let answer = cache
         .query(&Query {
@@ -218,6 +237,20 @@ fn a_world_model_ranks_itself_at_distance_zero() {
     assert_eq!(answer.chosen, id, "{answer:?}");
     assert_eq!(answer.ranking[0].distance, 0.0);
     assert!(answer.ranking[0].epsilon < 1e-6);
-    // The untrained online model's zero heads tie every pair: it ranks behind.
-    assert!(answer.ranking[1].distance > 0.0);
+    // The untrained online model's zero heads (TD-MPC2) tie every pair: it ranks behind; the
+    // negated copy reverses every pair, the largest distance there is.
+    let last = answer.ranking.last().unwrap();
+    assert_eq!((last.id, last.distance), (adversary, 28.0), "{answer:?}");
+    let (_, stored) = cache.store.get(adversary).unwrap();
+    let mut negated = Vec::new();
+    stored
+        .q_values(&query_state(), &flat, 8, &mut negated)
+        .unwrap();
+    for (q, n) in estimates_again.iter().zip(&negated) {
+        assert!((q + n).abs() <= 1e-4 * q.abs().max(1.0), "{q} vs {n}");
+    }
+}
+
+fn query_state() -> Vec<f32> {
+    vec![0.1, -0.2, 0.3, 0.05]
 }

@@ -316,6 +316,24 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
         .query(&state, &candidates, &estimates, Duration::from_secs(5))
         .unwrap();
     assert_eq!(a.ranking.len(), 3, "{a:?}");
+    // The study's adversary: a copy with Q negated, stored beside its original.
+    let (ok, out, err) = cli(&[
+        "adversary",
+        "--dir",
+        store_arg,
+        &id.to_string(),
+        "--name",
+        "anti",
+    ]);
+    assert!(ok, "{err}");
+    let anti: u64 = out.trim().parse().unwrap();
+    let (_, out, _) = cli(&["show", "--dir", store_arg, &anti.to_string()]);
+    assert!(
+        out.contains("\"anti\"") && out.contains("Q negated"),
+        "{out}"
+    );
+    let (ok, _, err) = cli(&["adversary", "--dir", store_arg, "99", "--name", "x"]);
+    assert!(!ok && err.contains("no stored policy has id 99"), "{err}");
 
     // The log names what was refused.
     let lines: Vec<String> = std::io::BufReader::new(std::fs::File::open(&log).unwrap())

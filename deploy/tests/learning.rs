@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use cash_cache_server::store::Store;
+use cash_cache_server::store::{Entry, Store};
 
 mod common;
 
@@ -88,19 +88,11 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
         .insert_from_run(&run, None, "pendulum-tdmpc", None)
         .unwrap();
     let (entry, policy) = store.get(trained).unwrap();
-    let mut entry = entry.clone();
-    entry.name = "adversary".into();
-    let bins = 101;
-    let tensors = policy
-        .named_tensors()
-        .into_iter()
-        .map(|(name, t)| {
-            // The two-hot bins are symmetric about 0: reversing a Q head's outputs negates it.
-            let head = name.starts_with('q') && name.contains(".l2.");
-            let t = if head { reverse_bins(&t, bins) } else { t };
-            (name, t)
-        })
-        .collect();
+    let entry = Entry {
+        name: "adversary".into(),
+        ..entry.clone()
+    };
+    let tensors = policy.q_negated_tensors().unwrap();
     let adversary = store.insert(entry, tensors).unwrap();
 
     let cash_id = format!("tcashlearn{}", std::process::id());
@@ -157,12 +149,4 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
         returns.len() >= 8 && mean > -700.0,
         "training returns under CASH {returns:?}"
     );
-}
-
-/// `t` with its `bins` axis (the output axis of a Q head's last layer) reversed.
-fn reverse_bins(t: &cash_model::Tensor, bins: usize) -> cash_model::Tensor {
-    let axis = t.dims().iter().position(|&d| d == bins).unwrap();
-    let index: Vec<u32> = (0..bins as u32).rev().collect();
-    let index = cash_model::Tensor::new(index.as_slice(), t.device()).unwrap();
-    t.index_select(&index, axis).unwrap()
 }

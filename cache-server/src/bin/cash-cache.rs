@@ -51,6 +51,18 @@ enum Command {
         #[arg(long)]
         task: Option<String>,
     },
+    /// Stores a copy of policy ID with every Q negated (it acts as ID does and ranks every
+    /// state's actions in reverse: the study's adversarial cache). Prints the new id.
+    Adversary {
+        /// The store directory.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The policy to copy.
+        id: u64,
+        /// Name of the copy.
+        #[arg(long)]
+        name: String,
+    },
     /// Removes a stored policy.
     Remove {
         /// The store directory.
@@ -126,6 +138,18 @@ fn run(command: Command) -> anyhow::Result<()> {
                 eprintln!("cash-cache: warning: skipped {s}");
             }
             println!("{id}");
+        }
+        Command::Adversary { dir, id, name } => {
+            let mut store = open(&dir)?;
+            let (entry, policy) = store.get(id)?;
+            let tensors = policy.q_negated_tensors().map_err(anyhow::Error::msg)?;
+            let entry = cash_cache_server::store::Entry {
+                name,
+                task: format!("{} (Q negated)", entry.task),
+                source: format!("policy {id} of {}, Q negated", dir.display()),
+                ..entry.clone()
+            };
+            println!("{}", store.insert(entry, tensors)?);
         }
         Command::Remove { dir, id } => {
             let entry = open(&dir)?.remove(id)?;
