@@ -2,6 +2,7 @@
 //! crashed process with backoff, stops everything cleanly, and keeps the run directory
 //! (resolved config, per-process logs, metrics.csv, curves.png, checkpoints).
 
+pub mod cash_summary;
 pub mod metrics;
 pub mod plot;
 pub mod run_dir;

@@ -117,5 +117,22 @@ fn run(config: PathBuf, run_id: Option<String>, runs_dir: Option<PathBuf>) -> an
         outcome.restarts,
         outcome.wall_s
     );
+    match cash_summary(&outcome.run_dir, outcome.env_steps) {
+        Ok(Some(line)) => println!("{line}"),
+        Ok(None) => {}
+        Err(e) => eprintln!("cash-supervisor: no CASH summary: {e:#}"),
+    }
     Ok(())
+}
+
+/// The CASH line of a run that decided through the cache, with the stored policies' names.
+fn cash_summary(run_dir: &std::path::Path, env_steps: u64) -> anyhow::Result<Option<String>> {
+    let Some(summary) = cash_deploy::cash_summary::CashSummary::read(run_dir)? else {
+        return Ok(None);
+    };
+    let config = cash_proto::RunConfig::load(&run_dir.join("config.toml"))?;
+    let store_dir = cash_cache_server::service::store_dir(&config, run_dir);
+    let (store, _) = cash_cache_server::store::Store::open(&store_dir)?;
+    let names = store.entries().map(|e| (e.id, e.name.clone())).collect();
+    Ok(Some(summary.line(&names, env_steps)))
 }
