@@ -257,13 +257,23 @@ impl Cash {
     }
 
     /// The action of the cached policy environment `e` follows at `obs`, in the networks'
-    /// units; `None` when it follows the online policy.
-    pub(crate) fn cached_action(&self, e: usize, obs: &[f32]) -> anyhow::Result<Option<Vec<f32>>> {
+    /// units; `None` when it follows the online policy. A policy removed from the store since
+    /// it was chosen (another environment's decision reread the store) hands over to the online
+    /// one.
+    pub(crate) fn cached_action(
+        &mut self,
+        e: usize,
+        obs: &[f32],
+    ) -> anyhow::Result<Option<Vec<f32>>> {
         let id = self.following[e].policy;
         if id == ONLINE_ID {
             return Ok(None);
         }
-        let (_, policy) = self.store.get(id)?;
+        let Ok((_, policy)) = self.store.get(id) else {
+            tracing::warn!(policy = id, "the policy acting left the store; online acts");
+            self.following[e].policy = ONLINE_ID;
+            return Ok(None);
+        };
         let mut unit = vec![0.0; self.spec.act_dim];
         policy.act(obs, &mut unit)?;
         Ok(Some(unit))
@@ -568,6 +578,43 @@ mod tests {
             .unwrap();
         assert_eq!((d.chosen, cash.following(0)), (ONLINE_ID, ONLINE_ID));
         assert_eq!(cash.rollout_steps(), 2);
+    }
+
+    #[test]
+    fn a_cached_policy_acts_until_it_leaves_the_store() {
+        use cash_cache_server::policy::CachedPolicy;
+        use cash_cache_server::store::Entry;
+        let config = walker_config(2);
+        let (mut cash, _, mut env, dir) = setup(&config);
+        let kind = cash.online_kind.clone();
+        let stored = CachedPolicy::untrained(&kind).unwrap();
+        let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
+        let store_dir = cash_cache_server::service::store_dir(&config, dir.path());
+        let (mut store, _) = Store::open(&store_dir).unwrap();
+        let id = store
+            .insert(entry, stored.named_tensors().into_iter().collect())
+            .unwrap();
+        cash.store.reopen_if_changed().unwrap();
+        let mut obs = vec![0.0; env.spec().obs_dim];
+        env.reset(0, &mut obs);
+        cash.following[0] = Following {
+            policy: id,
+            steps_left: 3,
+            last_decision: None,
+        };
+        let mut expected = vec![0.0; env.spec().act_dim];
+        stored.act(&obs, &mut expected).unwrap();
+        assert_eq!(cash.cached_action(0, &obs).unwrap(), Some(expected));
+        cash.stepped(0);
+        assert_eq!(
+            cash.totals.cached_env_steps, 2,
+            "one agent step at repeat 2"
+        );
+        // Another process removes it; a reread store no longer holds it.
+        store.remove(id).unwrap();
+        cash.store.reopen_if_changed().unwrap();
+        assert_eq!(cash.cached_action(0, &obs).unwrap(), None);
+        assert_eq!(cash.following(0), ONLINE_ID);
     }
 
     #[test]

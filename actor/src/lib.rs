@@ -375,12 +375,19 @@ fn cash_actions(
             batch.just_reset[e] = true;
         }
     }
-    if (0..n_envs).any(|e| cash.following(e) == cash_cache_server::query::ONLINE_ID) {
+    // Cached actions first: a policy that left the store hands its environment to the online one.
+    let mut cached = vec![None; n_envs];
+    for (e, slot) in cached.iter_mut().enumerate() {
+        let before = cash.following(e);
+        *slot = cash.cached_action(e, &batch.obs[e * o..(e + 1) * o])?;
+        batch.just_reset[e] |= before != cash.following(e);
+    }
+    if cached.iter().any(Option::is_none) {
         online_actions(batch, policy, planner, env_steps, rng, unit)?;
     }
-    for e in 0..n_envs {
-        if let Some(u) = cash.cached_action(e, &batch.obs[e * o..(e + 1) * o])? {
-            policy.to_bounds(&u, &mut batch.actions[e * a..(e + 1) * a]);
+    for (e, u) in cached.iter().enumerate() {
+        if let Some(u) = u {
+            policy.to_bounds(u, &mut batch.actions[e * a..(e + 1) * a]);
         }
     }
     Ok(())

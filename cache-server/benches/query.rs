@@ -67,15 +67,13 @@ fn fill_store(dir: &Path, n: usize) {
             ..Default::default()
         };
         policy.load_published(&header, &params).unwrap();
-        let entry = Entry {
-            id: 0,
-            name: format!("policy-{i}"),
-            task: "dmc-walker-walk".into(),
-            created_unix_s: 0,
-            source: "bench".into(),
-            kind: kind(),
-            layout_hash: layout.hash(),
-        };
+        let entry = Entry::new(
+            &format!("policy-{i}"),
+            "dmc-walker-walk",
+            "bench",
+            kind(),
+            layout.hash(),
+        );
         let tensors: HashMap<_, _> = policy.named_tensors().into_iter().collect();
         store.insert(entry, tensors).unwrap();
     }

@@ -36,6 +36,24 @@ pub struct Entry {
     pub layout_hash: u64,
 }
 
+impl Entry {
+    /// An entry to insert, created now (the store assigns its id): `name`, trained on `task`,
+    /// from `source`, a network of `kind` whose flat layout hashes to `layout_hash`.
+    pub fn new(name: &str, task: &str, source: &str, kind: NetworkKind, layout_hash: u64) -> Self {
+        Self {
+            id: 0,
+            name: name.to_owned(),
+            task: task.to_owned(),
+            created_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+            source: source.to_owned(),
+            kind,
+            layout_hash,
+        }
+    }
+}
+
 /// The index file's content.
 #[derive(Debug, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -224,17 +242,8 @@ impl Store {
             .ok()
             .and_then(|v| v.as_str().map(str::to_owned))
             .unwrap_or_default();
-        let entry = Entry {
-            id: 0,
-            name: name.to_owned(),
-            task: task.map_or(env_id, str::to_owned),
-            created_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs()),
-            source: checkpoint.unwrap_or(run).display().to_string(),
-            kind,
-            layout_hash,
-        };
+        let source = checkpoint.unwrap_or(run).display().to_string();
+        let entry = Entry::new(name, task.unwrap_or(&env_id), &source, kind, layout_hash);
         let id = self.insert(entry, loaded.tensors.into_iter().collect())?;
         Ok((id, skipped))
     }

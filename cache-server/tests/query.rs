@@ -25,15 +25,7 @@ fn cache_with(tables: &[(&str, [f32; STATES * ACTIONS])]) -> (tempfile::TempDir,
     let layout_hash = CachedPolicy::untrained(&KIND).unwrap().layout().hash();
     for (name, values) in tables {
         let t = Tensor::from_slice(values, (STATES, ACTIONS), &Device::Cpu).unwrap();
-        let entry = Entry {
-            id: 0,
-            name: (*name).into(),
-            task: "grid".into(),
-            created_unix_s: 0,
-            source: "test".into(),
-            kind: KIND,
-            layout_hash,
-        };
+        let entry = Entry::new(name, "grid", "test", KIND, layout_hash);
         store
             .insert(entry, HashMap::from([("q".to_owned(), t)]))
             .unwrap();
@@ -189,15 +181,7 @@ fn world_model_and_its_negation(formulation: TdmpcFormulation) {
     };
     model.load_published(&header, &params).unwrap();
     let tensors: HashMap<_, _> = model.named_tensors().into_iter().collect();
-    let entry = Entry {
-        id: 0,
-        name: "walker".into(),
-        task: "t".into(),
-        created_unix_s: 0,
-        source: "test".into(),
-        kind: kind.clone(),
-        layout_hash: header.layout_hash,
-    };
+    let entry = Entry::new("walker", "t", "test", kind.clone(), header.layout_hash);
     let id = store.insert(entry.clone(), tensors).unwrap();
     let negated = model.q_negated_tensors().unwrap();
     let adversary = store

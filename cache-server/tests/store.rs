@@ -15,15 +15,7 @@ const KIND: NetworkKind = NetworkKind::Tabular {
 
 fn entry(name: &str) -> Entry {
     let layout_hash = CachedPolicy::untrained(&KIND).unwrap().layout().hash();
-    Entry {
-        id: 0,
-        name: name.into(),
-        task: "gridworld".into(),
-        created_unix_s: 1_797_000_000,
-        source: "test".into(),
-        kind: KIND,
-        layout_hash,
-    }
+    Entry::new(name, "gridworld", "test", KIND, layout_hash)
 }
 
 fn table(values: [f32; 6]) -> HashMap<String, Tensor> {
