@@ -122,7 +122,7 @@ impl Cash {
         for s in &skipped {
             tracing::warn!(store = %dir.display(), "{s}");
         }
-        let online_kind = cash_cache_server::service::online_kind(config)?;
+        let online_kind = cash_cache_server::service::online_kind_for(config, spec)?;
         let scratch = (0..c.candidates)
             .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
             .collect::<Result<_, _>>()

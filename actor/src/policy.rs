@@ -105,13 +105,10 @@ impl ActorPolicy {
         let unit = match &self.net {
             Net::Sac(p) if deterministic => p.mean_action(&obs)?,
             Net::Sac(p) => p.sample(&obs, &standard_normal(rng, &[n, act_dim])?)?.0,
+            Net::Tdmpc(m) if deterministic => m.pi_mean(&m.encode(&obs)?)?,
             Net::Tdmpc(m) => {
-                let out = m.pi(&m.encode(&obs)?, &standard_normal(rng, &[n, act_dim])?)?;
-                if deterministic {
-                    out.mean
-                } else {
-                    out.action
-                }
+                m.pi(&m.encode(&obs)?, &standard_normal(rng, &[n, act_dim])?)?
+                    .action
             }
         };
         Ok(unit.flatten_all()?.to_vec1::<f32>()?)
@@ -125,8 +122,7 @@ impl ActorPolicy {
         };
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
         let z = m.encode(&obs)?;
-        let zeros = Tensor::zeros((n, self.low.len()), cash_model::DType::F32, &Device::Cpu)?;
-        let q = m.q_mean(&z, &m.pi(&z, &zeros)?.mean)?;
+        let q = m.q_mean(&z, &m.pi_mean(&z)?)?;
         Ok(q.flatten_all()?
             .to_vec1::<f32>()?
             .into_iter()

@@ -297,9 +297,10 @@ impl CachedPolicy {
         match self {
             Self::Tdmpc(model) => {
                 let obs = Tensor::from_slice(state, (1, state.len()), &Device::Cpu)?;
-                let z = model.encode(&obs)?;
-                let noise = Tensor::zeros((1, out.len()), cash_model::DType::F32, &Device::Cpu)?;
-                let mean = model.pi(&z, &noise)?.mean.flatten_all()?.to_vec1::<f32>()?;
+                let mean = model
+                    .pi_mean(&model.encode(&obs)?)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?;
                 out.copy_from_slice(&mean);
             }
             Self::Tabular { actions, q } => {

@@ -28,10 +28,16 @@ pub type SharedCache = Arc<Mutex<Cache>>;
 
 /// The network kind of a run's online policy.
 pub fn online_kind(config: &RunConfig) -> anyhow::Result<NetworkKind> {
-    let spec = cash_sim::make(config.env.id, config.env.action_repeat)
-        .map_err(anyhow::Error::msg)?
-        .spec()
-        .clone();
+    let env =
+        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
+    online_kind_for(config, env.spec())
+}
+
+/// The network kind of a run's online policy on environments of `spec` (a caller that has one).
+pub fn online_kind_for(
+    config: &RunConfig,
+    spec: &cash_sim::EnvSpec,
+) -> anyhow::Result<NetworkKind> {
     match config.learner.algorithm {
         Algorithm::Tdmpc => Ok(NetworkKind::Tdmpc {
             obs_dim: spec.obs_dim,

@@ -104,6 +104,34 @@ pub enum StoreError {
     },
 }
 
+/// The entries the index in `dir` lists, their networks neither loaded nor checked (what a tool
+/// that only names them needs; [`Store::open`] serves only those that load).
+pub fn listed_entries(dir: &Path) -> Result<Vec<Entry>, StoreError> {
+    Ok(read_index(dir)?.entries)
+}
+
+/// The index in `dir` (empty when there is none yet).
+fn read_index(dir: &Path) -> Result<Index, StoreError> {
+    let index_path = dir.join("index.json");
+    match std::fs::read(&index_path) {
+        Ok(bytes) => {
+            let index: Index = serde_json::from_slice(&bytes).map_err(|e| StoreError::Io {
+                path: index_path.display().to_string(),
+                message: format!("corrupt index: {e}"),
+            })?;
+            if index.format != INDEX_FORMAT {
+                return Err(StoreError::Io {
+                    path: index_path.display().to_string(),
+                    message: format!("format {:?}, expected {INDEX_FORMAT:?}", index.format),
+                });
+            }
+            Ok(index)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Index::default()),
+        Err(e) => Err(io(&index_path, e)),
+    }
+}
+
 /// When the index file in `dir` was last modified (`None`: no index yet).
 fn index_modified(dir: &Path) -> Option<std::time::SystemTime> {
     std::fs::metadata(dir.join("index.json"))
@@ -127,24 +155,7 @@ impl Store {
         std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
         // Taken before the read: a write during it shows as a change at the next check.
         let index_changed = index_modified(dir);
-        let index_path = dir.join("index.json");
-        let index = match std::fs::read(&index_path) {
-            Ok(bytes) => {
-                let index: Index = serde_json::from_slice(&bytes).map_err(|e| StoreError::Io {
-                    path: index_path.display().to_string(),
-                    message: format!("corrupt index: {e}"),
-                })?;
-                if index.format != INDEX_FORMAT {
-                    return Err(StoreError::Io {
-                        path: index_path.display().to_string(),
-                        message: format!("format {:?}, expected {INDEX_FORMAT:?}", index.format),
-                    });
-                }
-                index
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
-            Err(e) => return Err(io(&index_path, e)),
-        };
+        let index = read_index(dir)?;
         // Every file the index names, served or skipped; any other policy file is an orphan.
         let named: std::collections::HashSet<PathBuf> =
             index.entries.iter().map(|e| file_of(dir, e.id)).collect();
@@ -238,12 +249,14 @@ impl Store {
             .map_err(anyhow::Error::msg)?
             .layout()
             .hash();
-        let env_id = serde_json::to_value(config.env.id)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_owned))
-            .unwrap_or_default();
         let source = checkpoint.unwrap_or(run).display().to_string();
-        let entry = Entry::new(name, task.unwrap_or(&env_id), &source, kind, layout_hash);
+        let entry = Entry::new(
+            name,
+            task.unwrap_or(config.env.id.name()),
+            &source,
+            kind,
+            layout_hash,
+        );
         let id = self.insert(entry, loaded.tensors.into_iter().collect())?;
         Ok((id, skipped))
     }

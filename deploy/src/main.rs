@@ -132,7 +132,9 @@ fn cash_summary(run_dir: &std::path::Path, env_steps: u64) -> anyhow::Result<Opt
     };
     let config = cash_proto::RunConfig::load(&run_dir.join("config.toml"))?;
     let store_dir = cash_cache_server::service::store_dir(&config, run_dir);
-    let (store, _) = cash_cache_server::store::Store::open(&store_dir)?;
-    let names = store.entries().map(|e| (e.id, e.name.clone())).collect();
+    let names = cash_cache_server::store::listed_entries(&store_dir)?
+        .into_iter()
+        .map(|e| (e.id, e.name))
+        .collect();
     Ok(Some(summary.line(&names, env_steps)))
 }

@@ -190,6 +190,16 @@ impl WorldModel {
         Ok((sum / n)?)
     }
 
+    /// π's squashed mean at z, the deterministic action (no noise drawn).
+    pub fn pi_mean(&self, z: &Tensor) -> Result<Tensor> {
+        let a = self.shape.act_dim;
+        Ok(self
+            .policy
+            .forward(z, None)?
+            .narrow(D::Minus1, 0, a)?
+            .tanh()?)
+    }
+
     /// π(z): the squashed mean, a squashed sample (noise from `noise`, standard normal of the
     /// action's shape) and its log-probability.
     pub fn pi(&self, z: &Tensor, noise: &Tensor) -> Result<PolicyOutput> {
