@@ -1,8 +1,9 @@
 //! The actor's copy of the policy: loaded from the flat parameters the learner publishes (SAC's
-//! policy, or TD-MPC's whole world model, whose π acts on the encoded observation), and asked for
-//! actions in the environment's bounds.
+//! policy; TD-MPC's whole world model, whose π acts on the encoded observation; or LOOP's
+//! policy, Q₁ and ensemble), and asked for actions in the environment's bounds.
 
 use cash_model::flat::{self, FlatLayout};
+use cash_model::loop_sac::LoopNetworks;
 use cash_model::sac::{Policy, SacShape};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{standard_normal, Device, Tensor};
@@ -26,6 +27,7 @@ pub(crate) struct ActorPolicy {
 enum Net {
     Sac(Policy),
     Tdmpc(Box<WorldModel>),
+    Loop(Box<LoopNetworks>),
 }
 
 impl ActorPolicy {
@@ -43,10 +45,18 @@ impl ActorPolicy {
                 };
                 Net::Tdmpc(Box::new(WorldModel::new(&shape, 0, &Device::Cpu)?))
             }
+            Algorithm::Loop => Net::Loop(Box::new(LoopNetworks::from_config(
+                spec.obs_dim,
+                spec.act_dim,
+                &config.sac,
+                &config.loop_sac,
+                &Device::Cpu,
+            )?)),
         };
         let layout = match &net {
             Net::Sac(p) => p.layout(),
             Net::Tdmpc(m) => m.layout(),
+            Net::Loop(n) => n.layout(),
         };
         Ok(Self {
             net,
@@ -63,6 +73,7 @@ impl ActorPolicy {
         match &self.net {
             Net::Sac(p) => flat::import_published(&self.layout, p.vars(), header, params)?,
             Net::Tdmpc(m) => flat::import_published(&self.layout, m.layout_vars(), header, params)?,
+            Net::Loop(n) => flat::import_published(&self.layout, n.layout_vars(), header, params)?,
         }
         self.header = Some(*header);
         Ok(())
@@ -105,6 +116,12 @@ impl ActorPolicy {
         let unit = match &self.net {
             Net::Sac(p) if deterministic => p.mean_action(&obs)?,
             Net::Sac(p) => p.sample(&obs, &standard_normal(rng, &[n, act_dim])?)?.0,
+            Net::Loop(l) if deterministic => l.policy.mean_action(&obs)?,
+            Net::Loop(l) => {
+                l.policy
+                    .sample(&obs, &standard_normal(rng, &[n, act_dim])?)?
+                    .0
+            }
             Net::Tdmpc(m) if deterministic => m.pi_mean(&m.encode(&obs)?)?,
             Net::Tdmpc(m) => {
                 m.pi(&m.encode(&obs)?, &standard_normal(rng, &[n, act_dim])?)?
@@ -114,15 +131,21 @@ impl ActorPolicy {
         Ok(unit.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    /// The online value V(s) = Q(s, π(s)) of each observation of a `[n, obs_dim]` batch: the
-    /// ensemble's mean Q at π's mean action (TD-MPC; SAC's published parameters hold no Q).
+    /// The online value V(s) = Q(s, π(s)) of each observation of a `[n, obs_dim]` batch at π's
+    /// mean action: TD-MPC's ensemble mean Q, or LOOP's Q₁ (SAC's published parameters hold no
+    /// Q).
     pub(crate) fn values(&self, obs: &[f32], n: usize) -> anyhow::Result<Vec<f64>> {
-        let Net::Tdmpc(m) = &self.net else {
-            anyhow::bail!("values need TD-MPC's world model; SAC publishes its policy alone");
-        };
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
-        let z = m.encode(&obs)?;
-        let q = m.q_mean(&z, &m.pi_mean(&z)?)?;
+        let q = match &self.net {
+            Net::Tdmpc(m) => {
+                let z = m.encode(&obs)?;
+                m.q_mean(&z, &m.pi_mean(&z)?)?
+            }
+            Net::Loop(l) => l.q1(&obs, &l.policy.mean_action(&obs)?)?,
+            Net::Sac(_) => {
+                anyhow::bail!("values need a published Q; SAC publishes its policy alone")
+            }
+        };
         Ok(q.flatten_all()?
             .to_vec1::<f32>()?
             .into_iter()
@@ -142,6 +165,7 @@ impl ActorPolicy {
         let vars = match &self.net {
             Net::Sac(p) => p.vars().into_iter().collect::<Vec<_>>(),
             Net::Tdmpc(m) => m.layout_vars(),
+            Net::Loop(l) => l.layout_vars(),
         };
         flat::import(&self.layout, vars, &params).unwrap();
     }

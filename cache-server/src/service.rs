@@ -44,9 +44,13 @@ pub fn online_kind_for(
             act_dim: spec.act_dim,
             config: config.tdmpc.clone(),
         }),
-        Algorithm::Sac => anyhow::bail!(
-            "learner.algorithm = \"sac\": the cache ranks policies by their Q over the state, and \
-             SAC's published parameters hold its policy alone; use \"tdmpc\""
+        Algorithm::Sac | Algorithm::Loop => anyhow::bail!(
+            "learner.algorithm = \"{}\": the cache stores TD-MPC policies so far (it ranks \
+             policies by their Q over the state); use \"tdmpc\"",
+            match config.learner.algorithm {
+                Algorithm::Sac => "sac",
+                _ => "loop",
+            }
         ),
     }
 }

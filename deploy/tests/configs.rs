@@ -22,6 +22,9 @@ fn every_shipped_config_loads_and_its_environment_builds() {
         [
             "cash-dmc-walker-run",
             "cash-pendulum",
+            "loop-dmc-walker-walk",
+            "loop-pendulum",
+            "loop-walker2d",
             "sac-dmc-walker-walk",
             "sac-pendulum",
             "sac-walker2d",

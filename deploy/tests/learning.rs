@@ -5,6 +5,9 @@
 //!   reaches about −150;
 //! - TD-MPC in planner mode (deploy/configs/tdmpc-pendulum.toml) after 6 000 env steps — the full
 //!   10 000-step run reached −139.8 at 6 000 (docs/results.md);
+//! - LOOP in planner mode (deploy/configs/loop-pendulum.toml: SAC, the dynamics ensemble
+//!   retrained every 500 env steps, ARC) after 4 000 env steps — the full 6 000-step run reached
+//!   −227 at 4 000 and −167 at 6 000;
 //!
 //! and CASH (deploy/configs/cash-pendulum.toml) with that trained TD-MPC policy and an adversarial
 //! copy of it (its Q negated) in the store: once from scratch, once continuing the trained agent;
@@ -58,6 +61,21 @@ fn sac_learns_pendulum_through_the_supervisor() {
     assert!(
         eval > -700.0,
         "evaluation return {eval} after 5000 steps: {stdout}"
+    );
+}
+
+#[test]
+fn loop_learns_pendulum_through_the_arc_planner() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (eval, stdout) = last_evaluation(
+        tmp.path(),
+        "loop-pendulum.toml",
+        &[("total_env_steps = 6000", "total_env_steps = 4000")],
+        &format!("tlooplearn{}", std::process::id()),
+    );
+    assert!(
+        eval > -700.0,
+        "evaluation return {eval} after 4000 steps: {stdout}"
     );
 }
 

@@ -1,5 +1,6 @@
 //! The learner's algorithm and its replay, behind one interface for the learner loop: SAC over
-//! single transitions, or TD-MPC over sub-trajectories.
+//! single transitions, TD-MPC over sub-trajectories, or LOOP (SAC and its dynamics ensemble)
+//! over single transitions.
 
 use cash_model::flat::{self, FlatLayout};
 use cash_model::sac::SacShape;
@@ -9,6 +10,7 @@ use cash_proto::config::Algorithm as AlgorithmId;
 use cash_proto::RunConfig;
 use rand::rngs::StdRng;
 
+use crate::loop_sac::LoopSac;
 use crate::replay::Replay;
 use crate::sac::{Sac, UpdateStats};
 use crate::sequences::{SequenceReplay, Step};
@@ -24,6 +26,20 @@ pub(crate) enum Algorithm {
         tdmpc: Box<Tdmpc>,
         replay: SequenceReplay,
     },
+    Loop {
+        loop_sac: Box<LoopSac>,
+        replay: Replay,
+    },
+}
+
+/// The first `N` optimiser step counts of a checkpoint, or an error naming how many it holds.
+fn steps<const N: usize>(optimizer_steps: &[u64]) -> cash_model::Result<[u64; N]> {
+    optimizer_steps.try_into().map_err(|_| {
+        cash_model::ModelError::Layout(format!(
+            "checkpoint counters hold {} optimizer step counts, this algorithm has {N}",
+            optimizer_steps.len()
+        ))
+    })
 }
 
 impl Algorithm {
@@ -55,21 +71,36 @@ impl Algorithm {
                     replay: SequenceReplay::new(obs_dim, act_dim, capacity / streams.max(1)),
                 }
             }
+            AlgorithmId::Loop => {
+                let shape = SacShape::from_config(obs_dim, act_dim, &config.sac);
+                Self::Loop {
+                    loop_sac: Box::new(LoopSac::new(
+                        &shape,
+                        &config.sac,
+                        &config.loop_sac,
+                        config.env.action_repeat,
+                        config.run.seed,
+                    )?),
+                    replay: Replay::new(obs_dim, act_dim, capacity),
+                }
+            }
         })
     }
 
-    /// Layout of the published parameters (SAC: the policy; TD-MPC: the whole world model).
+    /// Layout of the published parameters (SAC: the policy; TD-MPC: the whole world model;
+    /// LOOP: the policy, Q₁ and the ensemble).
     pub(crate) fn layout(&self) -> FlatLayout {
         match self {
             Self::Sac { sac, .. } => sac.policy.layout(),
             Self::Tdmpc { tdmpc, .. } => tdmpc.model.layout(),
+            Self::Loop { loop_sac, .. } => loop_sac.layout(),
         }
     }
 
     /// Transitions held.
     pub(crate) fn replay_len(&self) -> usize {
         match self {
-            Self::Sac { replay, .. } => replay.len(),
+            Self::Sac { replay, .. } | Self::Loop { replay, .. } => replay.len(),
             Self::Tdmpc { replay, .. } => replay.len(),
         }
     }
@@ -85,6 +116,16 @@ impl Algorithm {
                 step.terminated,
             ),
             Self::Tdmpc { replay, .. } => replay.push(stream, step),
+            Self::Loop { loop_sac, replay } => {
+                loop_sac.stored();
+                replay.push(
+                    step.obs,
+                    step.action,
+                    step.reward,
+                    step.next_obs,
+                    step.terminated,
+                );
+            }
         }
     }
 
@@ -114,6 +155,7 @@ impl Algorithm {
                     entropy: s.reward,
                 }))
             }
+            Self::Loop { loop_sac, replay } => loop_sac.update(replay, batch_size, rng).map(Some),
         }
     }
 
@@ -122,6 +164,7 @@ impl Algorithm {
         match self {
             Self::Sac { sac, .. } => sac.export_policy(out),
             Self::Tdmpc { tdmpc, .. } => flat::export(tdmpc.model.layout_vars(), out),
+            Self::Loop { loop_sac, .. } => loop_sac.export(out),
         }
     }
 
@@ -130,14 +173,16 @@ impl Algorithm {
         match self {
             Self::Sac { sac, .. } => Ok(sac.state_tensors()),
             Self::Tdmpc { tdmpc, .. } => tdmpc.state_tensors(),
+            Self::Loop { loop_sac, .. } => Ok(loop_sac.state_tensors()),
         }
     }
 
-    /// Step counts of the three optimisers.
-    pub(crate) fn optimizer_steps(&self) -> [u64; 3] {
+    /// Step counts of the optimisers.
+    pub(crate) fn optimizer_steps(&self) -> Vec<u64> {
         match self {
-            Self::Sac { sac, .. } => sac.optimizer_steps(),
-            Self::Tdmpc { tdmpc, .. } => tdmpc.optimizer_steps(),
+            Self::Sac { sac, .. } => sac.optimizer_steps().to_vec(),
+            Self::Tdmpc { tdmpc, .. } => tdmpc.optimizer_steps().to_vec(),
+            Self::Loop { loop_sac, .. } => loop_sac.optimizer_steps().to_vec(),
         }
     }
 
@@ -145,11 +190,12 @@ impl Algorithm {
     pub(crate) fn restore(
         &mut self,
         checkpoint: &cash_model::checkpoint::Checkpoint,
-        optimizer_steps: [u64; 3],
+        optimizer_steps: &[u64],
     ) -> cash_model::Result<()> {
         match self {
-            Self::Sac { sac, .. } => sac.restore(checkpoint, optimizer_steps),
-            Self::Tdmpc { tdmpc, .. } => tdmpc.restore(checkpoint, optimizer_steps),
+            Self::Sac { sac, .. } => sac.restore(checkpoint, steps(optimizer_steps)?),
+            Self::Tdmpc { tdmpc, .. } => tdmpc.restore(checkpoint, steps(optimizer_steps)?),
+            Self::Loop { loop_sac, .. } => loop_sac.restore(checkpoint, steps(optimizer_steps)?),
         }
     }
 }

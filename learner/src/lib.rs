@@ -6,6 +6,7 @@
 //! budget, and the learner never sleeps without having granted every step it can train on.
 
 mod algorithm;
+pub mod loop_sac;
 mod pace;
 pub mod replay;
 pub mod sac;
@@ -48,9 +49,9 @@ pub struct Counters {
     pub actor_env_steps: Vec<u64>,
     /// Parameter publications made.
     pub publications: u64,
-    /// Step counts of the three optimisers (SAC: policy, Q, temperature; TD-MPC: encoder,
-    /// model, policy).
-    pub optimizer_steps: [u64; 3],
+    /// Step counts of the optimisers (SAC: policy, Q, temperature; TD-MPC: encoder, model,
+    /// policy; LOOP: SAC's three, then the ensemble's).
+    pub optimizer_steps: Vec<u64>,
     /// Hash of the published parameter layout.
     pub layout_hash: u64,
 }
@@ -369,7 +370,7 @@ impl Learner<'_> {
             "{}: written for another network layout or actor count than this config's",
             path.display()
         );
-        self.algorithm.restore(&ckpt, counters.optimizer_steps)?;
+        self.algorithm.restore(&ckpt, &counters.optimizer_steps)?;
         self.rng = StdRng::seed_from_u64(self.config.run.seed ^ counters.updates);
         tracing::info!(path = %path.display(), updates = counters.updates, "resumed from checkpoint");
         self.counters = counters;

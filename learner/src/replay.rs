@@ -87,6 +87,12 @@ impl Replay {
         self.next = (self.next + 1) % self.capacity;
     }
 
+    /// Every transition held, column by column (row `i` of each is one transition; the order
+    /// is the ring's, not time's): observations, actions, rewards, next observations.
+    pub fn columns(&self) -> (&[f32], &[f32], &[f32], &[f32]) {
+        (&self.obs, &self.action, &self.reward, &self.next_obs)
+    }
+
     /// `n` transitions drawn uniformly with replacement.
     pub fn sample(&self, n: usize, rng: &mut StdRng) -> cash_model::Result<Batch> {
         assert!(self.len > 0, "sampling from an empty replay");

@@ -113,6 +113,11 @@ impl Sac {
         })
     }
 
+    /// The first online Q network (LOOP's planner takes its terminal value from it).
+    pub fn q1(&self) -> &cash_model::mlp::Mlp {
+        &self.q.online[0]
+    }
+
     /// Appends the policy's flat parameters to `out`.
     pub fn export_policy(&self, out: &mut Vec<f32>) -> cash_model::Result<()> {
         flat::export(self.policy.vars(), out)

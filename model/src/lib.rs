@@ -5,9 +5,11 @@
 pub mod adam;
 pub mod blas;
 pub mod checkpoint;
+pub mod ensemble;
 pub mod flat;
 pub mod fused;
 pub mod layers;
+pub mod loop_sac;
 pub mod mlp;
 pub mod sac;
 pub mod tdmpc;

@@ -46,6 +46,13 @@ fn widths(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
     w
 }
 
+/// One Q network `Q(s, a)` of `shape` named `name` (`q1`, `q2`, their targets): the input is
+/// the observation and the action side by side.
+pub fn q_network(name: &str, shape: &SacShape, seed: u64, device: &Device) -> Result<Mlp> {
+    let w = widths(shape.obs_dim + shape.act_dim, &shape.hidden, 1);
+    Mlp::new(name, &w, seed, device)
+}
+
 /// The tanh-Gaussian policy π(a|s): an MLP giving the mean and a bounded log standard deviation
 /// of a Gaussian whose samples are squashed by tanh.
 #[derive(Debug)]
@@ -131,15 +138,19 @@ pub struct TwinQ {
 impl TwinQ {
     /// Freshly initialised networks; the targets start as copies.
     pub fn new(shape: &SacShape, seed: u64, device: &Device) -> Result<Self> {
-        let w = widths(shape.obs_dim + shape.act_dim, &shape.hidden, 1);
-        let q1 = Mlp::new("q1", &w, seed.wrapping_add(1), device)?;
-        let q2 = Mlp::new("q2", &w, seed.wrapping_add(2), device)?;
-        let t1 = Mlp::new("q1_target", &w, seed.wrapping_add(1), device)?;
-        let t2 = Mlp::new("q2_target", &w, seed.wrapping_add(2), device)?;
+        let q1 = q_network("q1", shape, seed.wrapping_add(1), device)?;
+        let q2 = q_network("q2", shape, seed.wrapping_add(2), device)?;
+        let t1 = q_network("q1_target", shape, seed.wrapping_add(1), device)?;
+        let t2 = q_network("q2_target", shape, seed.wrapping_add(2), device)?;
         Ok(Self {
             online: [q1, q2],
             target: [t1, t2],
         })
+    }
+
+    /// `Q(s, a)` of one network for `[batch, obs]` and `[batch, act]`.
+    pub fn value(q: &Mlp, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        q.forward(&Self::input(obs, action)?)
     }
 
     fn input(obs: &Tensor, action: &Tensor) -> Result<Tensor> {

@@ -1,7 +1,9 @@
-//! The planner (TD-MPC's MPPI; LOOP's ARC later): [`mppi::plan`] plans a batch of environments in
-//! one batched computation. The iceoryx2 request-response service around it comes next (see the
-//! README's status table); its settings are the run config's `[planner]` section.
+//! The planner: TD-MPC's MPPI ([`mppi::plan`]) or LOOP's ARC ([`arc::plan`]), each planning a
+//! batch of environments in one batched computation, behind one iceoryx2 request-response
+//! service ([`service`]) that serves whichever the run's learner algorithm needs. MPPI's
+//! settings are the run config's `[planner]` section, ARC's are in `[loop]`.
 
+pub mod arc;
 pub mod mppi;
 pub mod service;
 

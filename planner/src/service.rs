@@ -1,15 +1,18 @@
 //! The planner process: answers every actor's plan requests with MPPI over the latest world
-//! model. Each wake-up it takes all requests that are waiting, validates them, plans all their
-//! environments in one batched [`plan`] call, and answers each; parameters are swapped in between
-//! two batches as they arrive, so planning never waits on the learner.
+//! model (learner algorithm `tdmpc`) or ARC over the latest dynamics ensemble (`loop`). Each
+//! wake-up it takes all requests that are waiting, validates them, plans all their environments
+//! in one batched call, and answers each; parameters are swapped in between two batches as they
+//! arrive, so planning never waits on the learner.
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use cash_model::flat;
+use cash_model::flat::{self, FlatLayout};
+use cash_model::loop_sac::LoopNetworks;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
-use cash_model::{Device, Tensor};
+use cash_model::{Device, Tensor, Var};
+use cash_proto::config::Algorithm;
 use cash_proto::messages::PlanRefusal;
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, ParamsIn, PlanRequest, PlanServer, Sizing};
@@ -18,7 +21,8 @@ use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-use crate::mppi::{plan, PlanStep, WarmStart};
+use crate::arc::{self, ArcStep};
+use crate::mppi::{self, PlanStep, WarmStart};
 
 /// How long the planner sleeps at most before it looks at stop signals again.
 const IDLE_WAKE: Duration = Duration::from_secs(1);
@@ -63,13 +67,8 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         .map_err(anyhow::Error::msg)?
         .spec()
         .clone();
-    let shape = TdmpcShape {
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-        config: config.tdmpc.clone(),
-    };
-    let model = WorldModel::new(&shape, config.run.seed, &Device::Cpu)?;
-    let layout = model.layout();
+    let method = Method::new(config, &spec)?;
+    let layout = method.layout();
     let node = services::node(scope, "planner")?;
     let sizing = Sizing {
         actors: config.actor.count,
@@ -88,12 +87,12 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
 
     let mut planner = Batcher {
-        model,
+        method,
         config,
         obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
         params_version: 0,
         warm: HashMap::new(),
-        q_pair: StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9),
         summary: PlannerSummary::default(),
     };
     let mut last_report = Instant::now();
@@ -108,7 +107,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         params.ready.clear();
         // Newest parameters first, so that this batch plans with them.
         let loaded = params.latest(|header, values| {
-            flat::import_published(&layout, planner.model.layout_vars(), header, values)
+            flat::import_published(&layout, planner.method.layout_vars(), header, values)
                 .map(|()| header.version)
         })?;
         match loaded {
@@ -139,17 +138,124 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
     Ok(planner.summary)
 }
 
+/// How the planner plans: MPPI over TD-MPC's world model, or ARC over LOOP's networks.
+enum Method {
+    Mppi {
+        model: Box<WorldModel>,
+        /// Draws the two Qs of each plan's value estimate.
+        q_pair: Box<StdRng>,
+    },
+    Arc {
+        nets: Box<LoopNetworks>,
+        /// The task's rule for terminal observations, applied to imagined states.
+        terminal: Option<fn(&[f32]) -> bool>,
+    },
+}
+
+impl Method {
+    /// The method the run's learner algorithm publishes parameters for.
+    fn new(config: &RunConfig, spec: &cash_sim::EnvSpec) -> anyhow::Result<Self> {
+        let (obs_dim, act_dim) = (spec.obs_dim, spec.act_dim);
+        Ok(match config.learner.algorithm {
+            Algorithm::Tdmpc => {
+                let shape = TdmpcShape {
+                    obs_dim,
+                    act_dim,
+                    config: config.tdmpc.clone(),
+                };
+                Self::Mppi {
+                    model: Box::new(WorldModel::new(&shape, config.run.seed, &Device::Cpu)?),
+                    q_pair: Box::new(StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9)),
+                }
+            }
+            Algorithm::Loop => Self::Arc {
+                nets: Box::new(LoopNetworks::from_config(
+                    obs_dim,
+                    act_dim,
+                    &config.sac,
+                    &config.loop_sac,
+                    &Device::Cpu,
+                )?),
+                terminal: cash_sim::terminal_observation(config.env.id),
+            },
+            Algorithm::Sac => anyhow::bail!(
+                "the planner plans for learner.algorithm = \"tdmpc\" or \"loop\"; SAC publishes no model"
+            ),
+        })
+    }
+
+    fn layout(&self) -> FlatLayout {
+        match self {
+            Self::Mppi { model, .. } => model.layout(),
+            Self::Arc { nets, .. } => nets.layout(),
+        }
+    }
+
+    fn layout_vars(&self) -> Vec<&Var> {
+        match self {
+            Self::Mppi { model, .. } => model.layout_vars(),
+            Self::Arc { nets, .. } => nets.layout_vars(),
+        }
+    }
+
+    /// Length of the plans each warm start keeps.
+    fn horizon(&self, config: &RunConfig) -> usize {
+        match self {
+            Self::Mppi { .. } => config.planner.horizon,
+            Self::Arc { .. } => config.loop_sac.horizon,
+        }
+    }
+
+    /// First actions `[rows · act_dim]` for the observations `obs` (`[rows · obs_dim]`), one warm
+    /// start per row; `run_steps` are the run's env steps so far (TD-MPC's schedules).
+    fn plan(
+        &mut self,
+        config: &RunConfig,
+        obs: Vec<f32>,
+        warm: &mut [WarmStart],
+        run_steps: u64,
+        explore: bool,
+    ) -> anyhow::Result<Vec<f32>> {
+        match self {
+            Self::Mppi { model, q_pair } => {
+                let (horizon, min_std) = config.planner.scheduled(run_steps);
+                let step = PlanStep {
+                    horizon,
+                    min_std,
+                    discount: config.tdmpc.discount,
+                    explore,
+                };
+                let rows = warm.len();
+                let obs = Tensor::from_vec(obs, (rows, model.shape.obs_dim), &Device::Cpu)?;
+                let (actions, _) = mppi::plan(model, &obs, warm, &config.planner, step, q_pair)
+                    .context("planning a batch")?;
+                Ok(actions)
+            }
+            Self::Arc { nets, terminal } => {
+                let step = ArcStep {
+                    discount: config.sac.gamma,
+                    explore,
+                    terminal: *terminal,
+                };
+                let plan = arc::plan(nets, &obs, warm, &config.loop_sac, step)
+                    .context("planning a batch")?;
+                Ok(plan.actions)
+            }
+        }
+    }
+}
+
 /// The planner's state between batches.
 struct Batcher<'c> {
-    model: WorldModel,
+    method: Method,
     config: &'c RunConfig,
     obs_dim: usize,
+    act_dim: usize,
     /// Version of the loaded parameters (0: none yet).
     params_version: u64,
     /// Warm start of every (actor, environment, exploring) seen: an actor's evaluation episodes
     /// plan apart from its training environments.
     warm: HashMap<(u32, u32, bool), WarmStart>,
-    q_pair: StdRng,
     summary: PlannerSummary,
 }
 
@@ -203,8 +309,8 @@ impl Batcher<'_> {
         explore: bool,
     ) -> anyhow::Result<()> {
         // One row per environment of every request; their warm starts in the same order.
-        let horizon = self.config.planner.horizon;
-        let act_dim = self.model.shape.act_dim;
+        let horizon = self.method.horizon(self.config);
+        let act_dim = self.act_dim;
         let mut obs = Vec::new();
         let mut keys = Vec::new();
         // The group's warm starts are taken out of the map for the call and put back after it.
@@ -230,24 +336,10 @@ impl Batcher<'_> {
         // actors share the run's steps evenly.
         let actor_steps = group.iter().map(|r| r.user_header().env_steps).max();
         let run_steps = actor_steps.unwrap_or(0) * self.config.actor.count as u64;
-        let (plan_horizon, min_std) = self.config.planner.scheduled(run_steps);
-        let step = PlanStep {
-            horizon: plan_horizon,
-            min_std,
-            discount: self.config.tdmpc.discount,
-            explore,
-        };
         let rows = keys.len();
-        let obs = Tensor::from_vec(obs, (rows, self.obs_dim), &Device::Cpu)?;
-        let (actions, _) = plan(
-            &self.model,
-            &obs,
-            &mut batch,
-            &self.config.planner,
-            step,
-            &mut self.q_pair,
-        )
-        .context("planning a batch")?;
+        let actions = self
+            .method
+            .plan(self.config, obs, &mut batch, run_steps, explore)?;
         self.warm.extend(keys.iter().copied().zip(batch));
         self.summary.batches += 1;
         self.summary.envs_planned += rows as u64;

@@ -28,6 +28,9 @@ id = "pendulum-v1"
 [actor]
 count = 2
 envs = {ENVS}
+mode = "planner"
+[learner]
+algorithm = "tdmpc"
 [tdmpc]
 latent_dim = 16
 enc_dim = 32

@@ -47,9 +47,13 @@ pub enum ConfigError {
 }
 
 mod cash;
+mod loop_sac;
+mod preset;
 mod tdmpc;
 pub use cash::{CashConfig, OnlineActs};
-pub use tdmpc::{TdmpcConfig, TdmpcFormulation, TdmpcPreset};
+pub use loop_sac::LoopConfig;
+pub use preset::Preset;
+pub use tdmpc::{TdmpcConfig, TdmpcFormulation};
 
 /// A whole run: which environment, how many actors, which algorithm with which settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -67,6 +71,10 @@ pub struct RunConfig {
     pub sac: SacConfig,
     /// TD-MPC's world model and training (learner algorithm `tdmpc`).
     pub tdmpc: TdmpcConfig,
+    /// LOOP's dynamics ensemble and ARC planner (learner algorithm `loop`; SAC's part is
+    /// `[sac]`).
+    #[serde(rename = "loop")]
+    pub loop_sac: LoopConfig,
     /// The planner service (served from the TD-MPC issue on; not started yet).
     pub planner: PlannerConfig,
     /// The policy cache service.
@@ -271,6 +279,10 @@ pub enum Algorithm {
     /// TD-MPC's world model (Hansen et al. 2022/2024), settings in `[tdmpc]`.
     #[serde(rename = "tdmpc")]
     Tdmpc,
+    /// LOOP (Sikchi et al. 2021): SAC plus a probabilistic dynamics ensemble that ARC plans
+    /// with, settings in `[sac]` and `[loop]`.
+    #[serde(rename = "loop")]
+    Loop,
 }
 
 /// The learner process.
@@ -499,14 +511,10 @@ impl RunConfig {
 
     /// Parses and validates config text; `file` names its origin in errors.
     pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
-        // `[tdmpc] preset` decides the defaults of the rest of its section, so it is read first
-        // (text that does not parse fails below, with its position).
-        let preset = toml::from_str::<toml::Table>(text)
-            .ok()
-            .and_then(|t| t.get("tdmpc")?.get("preset")?.as_str().map(str::to_owned))
-            .and_then(|p| TdmpcPreset::deserialize(toml::Value::String(p)).ok())
-            .unwrap_or_default();
-        let parsed = tdmpc::with_preset_defaults(preset, || toml::from_str::<Self>(text));
+        // A section's `preset` decides the defaults of the rest of it, so the presets are read
+        // first (text that does not parse fails below, with its position).
+        let presets = preset::Presets::of(text);
+        let parsed = preset::with_defaults(presets, || toml::from_str::<Self>(text));
         let config: Self = parsed.map_err(|e| {
             let offset = e.span().map_or(0, |s| s.start);
             let (line, column) = line_column(text, offset);
@@ -574,9 +582,14 @@ impl RunConfig {
             "must be 1 to 32 (the episodes run side by side, one plan request per step)",
         )?;
         check(
-            a.mode == ActorMode::Policy || self.learner.algorithm == Algorithm::Tdmpc,
+            a.mode != ActorMode::Planner || self.learner.algorithm != Algorithm::Sac,
             "actor.mode",
-            "\"planner\" and \"cash\" need learner.algorithm = \"tdmpc\"",
+            "\"planner\" needs learner.algorithm = \"tdmpc\" (MPPI) or \"loop\" (ARC)",
+        )?;
+        check(
+            a.mode != ActorMode::Cash || self.learner.algorithm == Algorithm::Tdmpc,
+            "actor.mode",
+            "\"cash\" needs learner.algorithm = \"tdmpc\"",
         )?;
         check(
             a.mode != ActorMode::Cash || self.cache.serve,
@@ -652,6 +665,7 @@ impl RunConfig {
             "must be finite and below sac.log_std_max",
         )?;
         self.tdmpc.validate()?;
+        self.loop_sac.validate()?;
         let p = &self.planner;
         check(
             p.samples >= 1 && p.iterations >= 1 && p.horizon >= 1,
@@ -866,6 +880,35 @@ mod tests {
         let text = "[planner]\nhorizon = 3\nhorizon_start = 4\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("planner.horizon_start"), "{err}");
+    }
+
+    #[test]
+    fn the_loop_preset_fills_its_section_and_loop_plans_through_arc() {
+        let text = "[learner]\nalgorithm = \"loop\"\n[actor]\nmode = \"planner\"\n\
+                    [loop]\npreset = \"paper\"\nparticles = 2\n";
+        let config = RunConfig::parse(text, "c.toml").unwrap();
+        assert_eq!(
+            config.loop_sac,
+            LoopConfig {
+                particles: 2,
+                ..LoopConfig::paper()
+            }
+        );
+        // Each section reads its own preset.
+        assert_eq!(config.tdmpc, TdmpcConfig::cpu());
+        assert_eq!(RunConfig::default().loop_sac, LoopConfig::cpu());
+        let bad = "[loop]\nelites = 9\n";
+        let e = RunConfig::parse(bad, "c.toml").unwrap_err().to_string();
+        assert!(
+            e.contains("loop.elites") && e.contains("ensemble_size"),
+            "{e}"
+        );
+        let sac = "[learner]\nalgorithm = \"sac\"\n[actor]\nmode = \"planner\"\n";
+        let e = RunConfig::parse(sac, "c.toml").unwrap_err().to_string();
+        assert!(e.contains("actor.mode") && e.contains("loop"), "{e}");
+        let cash = "[learner]\nalgorithm = \"loop\"\n[actor]\nmode = \"cash\"\n";
+        let e = RunConfig::parse(cash, "c.toml").unwrap_err().to_string();
+        assert!(e.contains("actor.mode") && e.contains("tdmpc"), "{e}");
     }
 
     #[test]

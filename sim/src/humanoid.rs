@@ -90,9 +90,18 @@ impl Humanoid {
     }
 
     fn healthy(&self) -> bool {
-        let z = self.physics.data.qpos()[2];
-        HEALTHY_Z.0 < z && z < HEALTHY_Z.1
+        healthy_height(self.physics.data.qpos()[2])
     }
+}
+
+fn healthy_height(z: f64) -> bool {
+    HEALTHY_Z.0 < z && z < HEALTHY_Z.1
+}
+
+/// Whether an observation (`qpos[2:] ++ …`: the torso height first) is a terminal state: the
+/// health rule on an observation, for states a model imagines.
+pub(crate) fn terminal_observation(obs: &[f32]) -> bool {
+    !healthy_height(f64::from(obs[0]))
 }
 
 impl Env for Humanoid {

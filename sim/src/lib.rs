@@ -188,6 +188,18 @@ pub fn make(id: EnvId, action_repeat: u32) -> Result<Box<dyn Env>, String> {
     })
 }
 
+/// The rule that makes an observation of `id` a terminal state, for states a learned model
+/// imagines (planners stop counting reward past one); `None` for tasks that never terminate.
+pub fn terminal_observation(id: EnvId) -> Option<fn(&[f32]) -> bool> {
+    match id {
+        EnvId::Walker2dV5 => Some(walker2d::terminal_observation),
+        EnvId::HumanoidV5 => Some(humanoid::terminal_observation),
+        EnvId::PendulumV1 | EnvId::DmcWalkerStand | EnvId::DmcWalkerWalk | EnvId::DmcWalkerRun => {
+            None
+        }
+    }
+}
+
 /// Fails with [`EnvError::NonFinite`] naming the first NaN or infinity in `values`.
 pub(crate) fn check_finite<'a>(
     spec: &EnvSpec,
@@ -265,5 +277,39 @@ mod tests {
         assert_eq!(humanoid.spec().action_high, vec![0.4; 17]);
         let repeated = make(EnvId::DmcWalkerWalk, 2).unwrap();
         assert_eq!(repeated.spec().max_episode_steps, 500);
+    }
+
+    #[test]
+    fn the_observation_rule_agrees_with_the_simulators_termination() {
+        for id in [EnvId::Walker2dV5, EnvId::HumanoidV5] {
+            let rule = terminal_observation(id).expect("a task that terminates");
+            let mut env = make(id, 1).unwrap();
+            let (a, o) = (env.spec().act_dim, env.spec().obs_dim);
+            let mut obs = vec![0.0f32; o];
+            let mut terminations = 0;
+            for episode in 0..20u64 {
+                env.reset(episode, &mut obs);
+                assert!(!rule(&obs), "{id:?}: a fresh episode is not terminal");
+                // Full-strength alternating actions make the bipeds fall within an episode.
+                for t in 0..1000 {
+                    let sign = if (t / 10) % 2 == 0 { 1.0 } else { -1.0 };
+                    let action: Vec<f32> = (0..a)
+                        .map(|j| sign * if j % 2 == 0 { 1.0 } else { -1.0 })
+                        .collect();
+                    let out = env.step(&action, &mut obs).unwrap();
+                    assert_eq!(
+                        rule(&obs),
+                        out.terminated,
+                        "{id:?} episode {episode} step {t}"
+                    );
+                    if out.terminated {
+                        terminations += 1;
+                        break;
+                    }
+                }
+            }
+            assert!(terminations >= 10, "{id:?}: {terminations} terminations");
+        }
+        assert!(terminal_observation(EnvId::DmcWalkerRun).is_none());
     }
 }

@@ -53,9 +53,19 @@ impl Walker2d {
 
     fn healthy(&self) -> bool {
         let q = self.physics.data.qpos();
-        let (z, angle) = (q[1], q[2]);
-        0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0
+        healthy_pose(q[1], q[2])
     }
+}
+
+/// Walker2d-v5's health rule: torso height in (0.8, 2) and angle in (−1, 1).
+fn healthy_pose(z: f64, angle: f64) -> bool {
+    0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0
+}
+
+/// Whether an observation (`qpos[1:] ++ qvel`: height first, then angle) is a terminal state:
+/// the health rule on an observation, for states a model imagines.
+pub(crate) fn terminal_observation(obs: &[f32]) -> bool {
+    !healthy_pose(f64::from(obs[0]), f64::from(obs[1]))
 }
 
 impl Env for Walker2d {

@@ -1,19 +1,27 @@
-//! Runs `scripts/bench_tdmpc_reference.py` (the PyTorch side of `bench learner`, `bench planner`
-//! and `bench cache`, which include this file) on one thread and reads the numbers it prints.
+//! Runs a PyTorch reference script on one thread and reads the numbers it prints:
+//! `scripts/bench_tdmpc_reference.py` for `bench learner`, `bench planner` and `bench cache`,
+//! `scripts/bench_arc_reference.py` for `bench arc` (the benches that include this file).
 
 use std::process::Command;
 
-/// The reference's figure for `args`, or NaN (with the reason on stderr) when it cannot run.
+/// The TD-MPC reference's figure for `args`, or NaN (with the reason on stderr) when it cannot
+/// run.
 #[allow(dead_code)] // not every bench that includes this file reads a single figure
 pub(crate) fn pytorch_reference(args: &[&str]) -> f64 {
     pytorch_reference_values(args, 1)[0]
 }
 
-/// The reference's `n` figures for `args` (NaN each when it cannot run).
+/// The TD-MPC reference's `n` figures for `args` (NaN each when it cannot run).
+#[allow(dead_code)] // not every bench that includes this file runs the TD-MPC reference
 pub(crate) fn pytorch_reference_values(args: &[&str], n: usize) -> Vec<f64> {
+    script_values("bench_tdmpc_reference.py", args, n)
+}
+
+/// The `n` figures `scripts/<script>` prints for `args` (NaN each when it cannot run).
+pub(crate) fn script_values(script: &str, args: &[&str], n: usize) -> Vec<f64> {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     let out = Command::new(format!("{root}/.venv/bin/python"))
-        .arg(format!("{root}/scripts/bench_tdmpc_reference.py"))
+        .arg(format!("{root}/scripts/{script}"))
         .args(args)
         .env("OMP_NUM_THREADS", "1")
         .output();

@@ -3,34 +3,9 @@
 //! shared/notes/anchors.md) and [`TdmpcConfig::cpu`] (the default, sized for a 2-core machine).
 //! Fields written in the section override the preset's values.
 
-use std::cell::Cell;
-
 use serde::{Deserialize, Serialize};
 
-/// The starting point of `[tdmpc]`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TdmpcPreset {
-    /// [`TdmpcConfig::cpu`].
-    #[default]
-    Cpu,
-    /// [`TdmpcConfig::paper`].
-    Paper,
-}
-
-thread_local! {
-    /// The preset whose values fill the fields a config does not write: serde's container default
-    /// takes no argument, so the parser sets this around the one deserialisation that reads it.
-    static DEFAULTS: Cell<TdmpcPreset> = const { Cell::new(TdmpcPreset::Cpu) };
-}
-
-/// Runs `f` (a deserialisation of a run config) with `preset` as the defaults of `[tdmpc]`.
-pub(crate) fn with_preset_defaults<R>(preset: TdmpcPreset, f: impl FnOnce() -> R) -> R {
-    let before = DEFAULTS.replace(preset);
-    let out = f();
-    DEFAULTS.set(before);
-    out
-}
+use super::preset::{self, Preset};
 
 /// Which paper's world model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -48,7 +23,7 @@ pub enum TdmpcFormulation {
 #[serde(default, deny_unknown_fields)]
 pub struct TdmpcConfig {
     /// `"cpu"` (default) or `"paper"`: the values of the fields not written.
-    pub preset: TdmpcPreset,
+    pub preset: Preset,
     /// `"tdmpc2"` (default) or `"tdmpc"`.
     pub formulation: TdmpcFormulation,
     /// Latent length (a multiple of `simnorm_dim`).
@@ -104,7 +79,7 @@ impl TdmpcConfig {
     /// clip 20, τ 0.01, ρ 0.5, H 3, coefficients 20 / 0.1 / 0.1, entropy 1e-4).
     pub fn paper() -> Self {
         Self {
-            preset: TdmpcPreset::Paper,
+            preset: Preset::Paper,
             formulation: TdmpcFormulation::TdMpc2,
             latent_dim: 512,
             enc_dim: 256,
@@ -137,7 +112,7 @@ impl TdmpcConfig {
     /// 5 Qs kept (the ensemble is what makes the value estimate pessimistic enough), 101 bins kept.
     pub fn cpu() -> Self {
         Self {
-            preset: TdmpcPreset::Cpu,
+            preset: Preset::Cpu,
             latent_dim: 128,
             enc_dim: 256,
             mlp_dim: 256,
@@ -213,11 +188,11 @@ impl TdmpcConfig {
 }
 
 impl Default for TdmpcConfig {
-    /// The preset being parsed ([`with_preset_defaults`]); `cpu` otherwise.
+    /// The preset being parsed ([`preset::with_defaults`]); `cpu` otherwise.
     fn default() -> Self {
-        match DEFAULTS.get() {
-            TdmpcPreset::Cpu => Self::cpu(),
-            TdmpcPreset::Paper => Self::paper(),
+        match preset::defaults().tdmpc {
+            Preset::Cpu => Self::cpu(),
+            Preset::Paper => Self::paper(),
         }
     }
 }

@@ -1,0 +1,84 @@
+//! What LOOP's learner publishes and its planner and actors load: SAC's policy (ARC's prior and
+//! the actor's own policy), SAC's online Q₁ (ARC's terminal value) and the dynamics ensemble,
+//! in one flat layout.
+
+use candle_core::{Device, Tensor, Var};
+
+use crate::ensemble::{DynamicsEnsemble, EnsembleShape};
+use crate::flat::FlatLayout;
+use crate::mlp::Mlp;
+use crate::sac::{q_network, Policy, SacShape, TwinQ};
+use crate::Result;
+
+/// The published tensors of LOOP, in layout order: policy, Q₁, ensemble.
+pub fn published<'a>(
+    policy: &'a Policy,
+    q1: &'a Mlp,
+    ensemble: &'a DynamicsEnsemble,
+) -> Vec<(&'a str, &'a Var)> {
+    policy
+        .named_vars()
+        .chain(q1.named_vars())
+        .chain(ensemble.named_vars())
+        .collect()
+}
+
+/// A reader's copy of LOOP's published networks.
+#[derive(Debug)]
+pub struct LoopNetworks {
+    /// SAC's tanh-Gaussian policy.
+    pub policy: Policy,
+    /// SAC's first online Q network.
+    pub q1: Mlp,
+    /// The dynamics ensemble.
+    pub ensemble: DynamicsEnsemble,
+}
+
+impl LoopNetworks {
+    /// Networks of the given shapes (their values arrive with the first publication).
+    pub fn new(sac: &SacShape, ensemble: &EnsembleShape, device: &Device) -> Result<Self> {
+        Ok(Self {
+            policy: Policy::new(sac, 0, device)?,
+            q1: q_network("q1", sac, 0, device)?,
+            ensemble: DynamicsEnsemble::new(ensemble, 0, device)?,
+        })
+    }
+
+    /// Networks for an environment's dimensions and a run's `[sac]` and `[loop]` sections.
+    pub fn from_config(
+        obs_dim: usize,
+        act_dim: usize,
+        sac: &cash_proto::config::SacConfig,
+        config: &cash_proto::config::LoopConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        let ensemble = EnsembleShape {
+            obs_dim,
+            act_dim,
+            config: config.clone(),
+        };
+        Self::new(
+            &SacShape::from_config(obs_dim, act_dim, sac),
+            &ensemble,
+            device,
+        )
+    }
+
+    /// The published layout.
+    pub fn layout(&self) -> FlatLayout {
+        FlatLayout::of(published(&self.policy, &self.q1, &self.ensemble))
+    }
+
+    /// The published tensors in layout order.
+    pub fn layout_vars(&self) -> Vec<&Var> {
+        published(&self.policy, &self.q1, &self.ensemble)
+            .into_iter()
+            .map(|(_, v)| v)
+            .collect()
+    }
+
+    /// `Q₁(s, a)` `[batch, 1]`.
+    pub fn q1(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        TwinQ::value(&self.q1, obs, action)
+    }
+}

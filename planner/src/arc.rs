@@ -1,0 +1,314 @@
+//! LOOP's planner as one batched function: Actor-Regularized Control (Sikchi et al., 2021) over
+//! the learned dynamics ensemble, for B environments at once.
+//!
+//! For each environment: the last plan, shifted one step (its last action repeated), is the
+//! mean; the variance starts at `init_std²`. SAC's actor proposes `actor_trajectories` sequences
+//! (its mean action, stepped through a randomly chosen elite member), fixed for the whole plan.
+//! Then `iterations` times: `population` sequences are drawn from a normal around the mean,
+//! truncated at ± `truncation` std and narrowed so that ±2 std stay within [-1, 1]; every
+//! sequence (the actor's included) is repeated for `particles` particles and propagated through
+//! every elite member, each step sampled from the member's Gaussian; its return is
+//! `Σ_{t<H−1} γ^t r_t + γ^{H−1}·Q₁(s_{H−1}, a_{H−1})`, rewards and value counted only while no
+//! imagined state was terminal, averaged over elites and particles. The weights
+//! `exp(κ·(R − max R))` move the mean to the weighted mean and the variance to
+//! `α·var + (1 − α)·weighted variance`. The executed action is the first of a sequence drawn by
+//! weight when exploring (it becomes the next warm start, as in LOOP), the mean's otherwise.
+//!
+//! Two choices differ from LOOP's code and are said here: the rewards are discounted by γ
+//! (LOOP's sums them undiscounted before adding the discounted-sum Q; with H = 3 the two differ
+//! by γ² ≈ 0.98 on the first rewards), and the model is stepped H − 1 times (LOOP steps it H
+//! times and uses the last state only for its termination mask, which the Q at step H − 1
+//! already accounts for).
+//!
+//! Sampling noise comes from each environment's own generator, so a plan does not depend on
+//! which other environments share its batch (tests/arc.rs checks it).
+
+use cash_model::loop_sac::LoopNetworks;
+use cash_model::{Device, Tensor};
+use cash_proto::config::LoopConfig;
+use rand::rngs::StdRng;
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::mppi::WarmStart;
+
+/// One plan's settings besides `[loop]`.
+#[derive(Debug, Clone, Copy)]
+pub struct ArcStep {
+    /// Discount γ of the rewards and the terminal value.
+    pub discount: f64,
+    /// Draw the executed sequence by weight and add `exploration_noise` (training); the
+    /// weighted mean otherwise (evaluation).
+    pub explore: bool,
+    /// The task's rule for terminal observations (imagined states past one earn nothing).
+    pub terminal: Option<fn(&[f32]) -> bool>,
+}
+
+fn normal(rng: &mut StdRng) -> f32 {
+    StandardNormal.sample(rng)
+}
+
+/// A standard normal draw truncated to [−bound, bound] (by rejection: at bound 2, 95 % of draws
+/// are kept).
+fn truncated_normal(rng: &mut StdRng, bound: f32) -> f32 {
+    loop {
+        let x = normal(rng);
+        if x.abs() <= bound {
+            return x;
+        }
+    }
+}
+
+/// `[rows, cols]` tensor from a row-major vector.
+fn tensor(v: Vec<f32>, rows: usize, cols: usize) -> cash_model::Result<Tensor> {
+    Ok(Tensor::from_vec(v, (rows, cols), &Device::Cpu)?)
+}
+
+/// The plan of every environment, `[B · act_dim]` actions in [-1, 1], and the sequences the
+/// plans chose, `[B · H · act_dim]` (the weighted means, or the drawn sequences when exploring).
+pub struct ArcPlan {
+    /// First actions, one row per environment.
+    pub actions: Vec<f32>,
+    /// The chosen sequences, one `H · act_dim` row per environment.
+    pub sequences: Vec<f32>,
+}
+
+/// Plans for every environment of `obs` (`[B · obs_dim]` row-major), updating `warm` (one per
+/// environment, its mean `H · act_dim`).
+pub fn plan(
+    nets: &LoopNetworks,
+    obs: &[f32],
+    warm: &mut [WarmStart],
+    config: &LoopConfig,
+    step: ArcStep,
+) -> cash_model::Result<ArcPlan> {
+    let b = warm.len();
+    let shape = &nets.ensemble.shape;
+    let (o, a, h) = (shape.obs_dim, shape.act_dim, config.horizon);
+    let ha = h * a;
+    let (n, pa) = (config.population, config.actor_trajectories);
+    let per_env = n + pa;
+    let elites = nets.ensemble.elites()?;
+
+    // 1. The prior's actor sequences: π's mean action, stepped through a random elite.
+    let mut actor_seqs = vec![0.0f32; b * pa * ha];
+    if pa > 0 {
+        let mut s: Vec<f32> = obs.chunks_exact(o).flat_map(|row| row.repeat(pa)).collect();
+        for t in 0..h {
+            let st = tensor(s.clone(), b * pa, o)?;
+            let act = nets
+                .policy
+                .mean_action(&st)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            for (row, chunk) in act.chunks_exact(a).enumerate() {
+                let at = row * ha + t * a;
+                actor_seqs[at..at + a].copy_from_slice(chunk);
+            }
+            if t + 1 < h {
+                let members: Vec<usize> = (0..b * pa)
+                    .map(|row| nets.ensemble.random_elite(&elites, &mut warm[row / pa].rng))
+                    .collect();
+                s = step_members(nets, &st, &tensor(act, b * pa, a)?, &members, warm, pa)?.1;
+            }
+        }
+    }
+
+    // 2. Iterations over sampled sequences.
+    let mut mean: Vec<f32> = warm.iter().flat_map(|w| w.mean[..ha].to_vec()).collect();
+    let mut var = vec![(config.init_std * config.init_std) as f32; b * ha];
+    let mut seqs = vec![0.0f32; b * per_env * ha];
+    let mut weights = vec![0.0f32; b * per_env];
+    let bound = config.truncation as f32;
+    for _ in 0..config.iterations {
+        for (e, w) in warm.iter_mut().enumerate() {
+            for i in 0..n {
+                for j in 0..ha {
+                    let m = mean[e * ha + j];
+                    // Narrowed so that ±2 std of the normal stay within the bounds.
+                    let room = ((m + 1.0) / 2.0).min((1.0 - m) / 2.0).max(0.0);
+                    let v = var[e * ha + j].min(room * room);
+                    let x = m + v.sqrt() * truncated_normal(&mut w.rng, bound);
+                    seqs[(e * per_env + i) * ha + j] = x.clamp(-1.0, 1.0);
+                }
+            }
+            for i in 0..pa {
+                let to = (e * per_env + n + i) * ha;
+                let from = (e * pa + i) * ha;
+                seqs[to..to + ha].copy_from_slice(&actor_seqs[from..from + ha]);
+            }
+        }
+        let returns = sequence_returns(nets, obs, &seqs, warm, config, step)?;
+        for e in 0..b {
+            let r = &returns[e * per_env..(e + 1) * per_env];
+            let best = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let w = &mut weights[e * per_env..(e + 1) * per_env];
+            for (slot, &ret) in w.iter_mut().zip(r) {
+                *slot = ((config.kappa as f32) * (ret - best)).exp();
+            }
+            let total: f32 = w.iter().sum::<f32>() + 1e-10;
+            w.iter_mut().for_each(|x| *x /= total);
+            for j in 0..ha {
+                let at = |i: usize| seqs[(e * per_env + i) * ha + j];
+                let mu: f32 = (0..per_env).map(|i| w[i] * at(i)).sum();
+                let new_var: f32 = (0..per_env).map(|i| w[i] * (at(i) - mu).powi(2)).sum();
+                mean[e * ha + j] = mu;
+                let alpha = config.var_smoothing as f32;
+                var[e * ha + j] = alpha * var[e * ha + j] + (1.0 - alpha) * new_var;
+            }
+        }
+    }
+
+    // 3. The executed sequence, its first action, and the next warm start.
+    let mut actions = vec![0.0f32; b * a];
+    let mut sequences = vec![0.0f32; b * ha];
+    for (e, w) in warm.iter_mut().enumerate() {
+        let chosen: Vec<f32> = if step.explore {
+            let mut u: f32 = w.rng.random();
+            let wts = &weights[e * per_env..(e + 1) * per_env];
+            let i = wts
+                .iter()
+                .position(|&x| {
+                    u -= x;
+                    u <= 0.0
+                })
+                .unwrap_or(per_env - 1);
+            seqs[(e * per_env + i) * ha..(e * per_env + i + 1) * ha].to_vec()
+        } else {
+            mean[e * ha..(e + 1) * ha].to_vec()
+        };
+        for j in 0..a {
+            let noise = if step.explore && config.exploration_noise > 0.0 {
+                config.exploration_noise as f32 * normal(&mut w.rng)
+            } else {
+                0.0
+            };
+            actions[e * a + j] = (chosen[j] + noise).clamp(-1.0, 1.0);
+        }
+        // Warm start: shifted one step, the last action repeated (LOOP's shift).
+        w.mean[..ha - a].copy_from_slice(&chosen[a..]);
+        let last = chosen[ha - a..].to_vec();
+        w.mean[ha - a..ha].copy_from_slice(&last);
+        sequences[e * ha..(e + 1) * ha].copy_from_slice(&chosen);
+    }
+    Ok(ArcPlan { actions, sequences })
+}
+
+/// One sampled model step for every row: row `r` goes through member `members[r]`, with noise
+/// from the generator of its environment (`r / rows_per_env`). Returns the rewards and the next
+/// observations (`[rows · obs]`).
+fn step_members(
+    nets: &LoopNetworks,
+    obs: &Tensor,
+    act: &Tensor,
+    members: &[usize],
+    warm: &mut [WarmStart],
+    rows_per_env: usize,
+) -> cash_model::Result<(Vec<f32>, Vec<f32>)> {
+    let o = nets.ensemble.shape.obs_dim;
+    let width = o + 1;
+    let rows = members.len();
+    let mut reward = vec![0.0f32; rows];
+    let mut next = vec![0.0f32; rows * o];
+    let mut used: Vec<usize> = members.to_vec();
+    used.sort_unstable();
+    used.dedup();
+    for m in used {
+        let (mean, std) = nets.ensemble.predict(m, obs, act)?;
+        let mean = mean.flatten_all()?.to_vec1::<f32>()?;
+        let std = std.flatten_all()?.to_vec1::<f32>()?;
+        for r in (0..rows).filter(|&r| members[r] == m) {
+            let rng = &mut warm[r / rows_per_env].rng;
+            let x =
+                |j: usize, rng: &mut StdRng| mean[r * width + j] + std[r * width + j] * normal(rng);
+            reward[r] = x(0, rng);
+            for j in 0..o {
+                next[r * o + j] = x(j + 1, rng);
+            }
+        }
+    }
+    Ok((reward, next))
+}
+
+/// The return of every sequence of `seqs` (`[B · per_env · H · act]`), averaged over the elite
+/// members and the particles.
+fn sequence_returns(
+    nets: &LoopNetworks,
+    obs: &[f32],
+    seqs: &[f32],
+    warm: &mut [WarmStart],
+    config: &LoopConfig,
+    step: ArcStep,
+) -> cash_model::Result<Vec<f32>> {
+    let shape = &nets.ensemble.shape;
+    let (o, a, h, k) = (
+        shape.obs_dim,
+        shape.act_dim,
+        config.horizon,
+        config.particles,
+    );
+    let ha = h * a;
+    let b = warm.len();
+    let sequences = seqs.len() / ha;
+    let per_env = sequences / b;
+    // Rows: [sequence · particles + particle], each environment's rows contiguous.
+    let rows = sequences * k;
+    let start: Vec<f32> = (0..rows)
+        .flat_map(|r| {
+            let e = r / (per_env * k);
+            obs[e * o..(e + 1) * o].to_vec()
+        })
+        .collect();
+    let action_at = |t: usize| -> Vec<f32> {
+        (0..rows)
+            .flat_map(|r| {
+                let at = (r / k) * ha + t * a;
+                seqs[at..at + a].to_vec()
+            })
+            .collect()
+    };
+    let elites = nets.ensemble.elites()?;
+    let mut total = vec![0.0f32; rows];
+    let mut final_states = Vec::with_capacity(elites.len() * rows * o);
+    let mut final_alive = Vec::with_capacity(elites.len() * rows);
+    for &m in &elites {
+        let mut s = start.clone();
+        let mut alive = vec![true; rows];
+        let mut weight = 1.0f32;
+        for t in 0..h - 1 {
+            let st = tensor(s, rows, o)?;
+            let act = tensor(action_at(t), rows, a)?;
+            let (reward, next) = step_members(nets, &st, &act, &vec![m; rows], warm, per_env * k)?;
+            for r in 0..rows {
+                if alive[r] {
+                    total[r] += weight * reward[r];
+                    if let Some(terminal) = step.terminal {
+                        alive[r] = !terminal(&next[r * o..(r + 1) * o]);
+                    }
+                }
+            }
+            s = next;
+            weight *= step.discount as f32;
+        }
+        final_states.extend(s);
+        final_alive.extend(alive);
+    }
+    // Terminal values for every elite's final states in one batch.
+    let e_rows = elites.len() * rows;
+    let last = action_at(h - 1).repeat(elites.len());
+    let q = nets
+        .q1(&tensor(final_states, e_rows, o)?, &tensor(last, e_rows, a)?)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let value_weight = (step.discount as f32).powi(h as i32 - 1);
+    for (i, (&q, &alive)) in q.iter().zip(&final_alive).enumerate() {
+        if alive {
+            total[i % rows] += value_weight * q;
+        }
+    }
+    let samples = (elites.len() * k) as f32;
+    Ok(total
+        .chunks_exact(k)
+        .map(|particles| particles.iter().sum::<f32>() / samples)
+        .collect())
+}
