@@ -14,7 +14,9 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::flat::FlatLayout;
+use crate::fused::{exp, swish_in_place};
 use crate::layers::Linear;
+use crate::mlp::FrozenLinear;
 use crate::Result;
 
 /// Shapes of an ensemble: the environment's dimensions and `[loop]`.
@@ -334,6 +336,153 @@ impl DynamicsEnsemble {
     pub fn random_elite(&self, elites: &[usize], rng: &mut impl Rng) -> usize {
         elites[rng.random_range(0..elites.len())]
     }
+
+    /// The ensemble's values as plain slices, for predictions without autograd.
+    pub fn frozen(&self) -> Result<FrozenEnsemble> {
+        let values = |v: &Var| v.as_tensor().flatten_all()?.to_vec1::<f32>();
+        let members = self
+            .members
+            .iter()
+            .map(|layers| {
+                layers
+                    .iter()
+                    .map(|l| FrozenLinear::of(&l.weight, &l.bias))
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let [input_mean, input_std, target_mean, target_std] = self.scalers()?;
+        Ok(FrozenEnsemble {
+            obs_dim: self.shape.obs_dim,
+            members,
+            max_logvar: values(&self.max_logvar)?,
+            min_logvar: values(&self.min_logvar)?,
+            input_mean,
+            input_std,
+            target_mean,
+            target_std,
+        })
+    }
+}
+
+/// `ln(1 + eˣ)` of one value, without overflow, in a form the compiler vectorises:
+/// `max(x, 0) + ln(1 + y)` with `y = e^−|x|` in (0, 1], and `ln(1 + y) = 2·atanh(z)`,
+/// `z = y / (2 + y)` in (0, ⅓], summed to z¹⁵ (the next term is below 1e-8 relative).
+#[inline]
+fn softplus_f32(x: f32) -> f32 {
+    let y = exp(-x.abs());
+    let z = y / (2.0 + y);
+    let z2 = z * z;
+    let mut series = 1.0 / 15.0;
+    for k in [13.0, 11.0, 9.0, 7.0, 5.0, 3.0, 1.0] {
+        series = series * z2 + 1.0 / k;
+    }
+    x.max(0.0) + 2.0 * z * series
+}
+
+/// Rows of one [`FrozenEnsemble::predict`] block: 1 024 rows × 200 hidden units are 800 KiB,
+/// within this machine's L2 from one layer to the next (`bench arc`, cpu preset, 16
+/// environments: 256 rows 118, 1 024 rows 125, 4 096 rows 124 plans/s).
+const PREDICT_ROWS: usize = 1024;
+
+/// A copy of an ensemble's values for inference: the planner predicts thousands of rows per
+/// plan, and as candle ops each of the dozen element-wise steps of a prediction (scaling, Swish,
+/// the two soft bounds, the unscaling) allocates and walks a fresh tensor; here each layer is
+/// one OpenBLAS product whose bias and Swish are applied in place, and the output layer's
+/// bounds and unscaling are one pass over the rows (`DynamicsEnsemble::predict` is the
+/// reference this is tested against).
+#[derive(Debug, Clone)]
+pub struct FrozenEnsemble {
+    obs_dim: usize,
+    /// Per member, its layers.
+    members: Vec<Vec<FrozenLinear>>,
+    max_logvar: Vec<f32>,
+    min_logvar: Vec<f32>,
+    input_mean: Vec<f32>,
+    input_std: Vec<f32>,
+    target_mean: Vec<f32>,
+    target_std: Vec<f32>,
+}
+
+impl FrozenEnsemble {
+    /// Member `e`'s prediction for `rows` rows of raw `obs` (`[rows · obs]`) and `act`
+    /// (`[rows · act]`): `mean` and `std` of `[r, s′]` (`[rows · (1 + obs)]`, overwritten).
+    pub fn predict(
+        &self,
+        e: usize,
+        obs: &[f32],
+        act: &[f32],
+        rows: usize,
+        mean: &mut Vec<f32>,
+        std: &mut Vec<f32>,
+    ) {
+        let o = self.obs_dim;
+        let a = act.len() / rows.max(1);
+        mean.clear();
+        std.clear();
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for start in (0..rows).step_by(PREDICT_ROWS) {
+            let len = PREDICT_ROWS.min(rows - start);
+            let block_obs = &obs[start * o..(start + len) * o];
+            let block_act = &act[start * a..(start + len) * a];
+            self.member_block(e, block_obs, block_act, &mut x, &mut y);
+            self.unscale(&x, block_obs, mean, std);
+        }
+    }
+
+    /// Appends the mean and std of `[r, s′]` for each row of raw outputs `x` (`obs`: the rows'
+    /// observations).
+    fn unscale(&self, x: &[f32], obs: &[f32], mean: &mut Vec<f32>, std: &mut Vec<f32>) {
+        let o = self.obs_dim;
+        let out = o + 1;
+        let rows = obs.len() / o;
+        let (m0, s0) = (mean.len(), std.len());
+        mean.resize(m0 + rows * out, 0.0);
+        std.resize(s0 + rows * out, 0.0);
+        let (tm, ts) = (&self.target_mean[..out], &self.target_std[..out]);
+        let (max, min) = (&self.max_logvar[..out], &self.min_logvar[..out]);
+        for r in 0..rows {
+            let row = &x[r * 2 * out..(r + 1) * 2 * out];
+            let s = &obs[r * o..(r + 1) * o];
+            let m = &mut mean[m0 + r * out..m0 + (r + 1) * out];
+            m[0] = row[0] * ts[0] + tm[0];
+            for j in 1..out {
+                m[j] = row[j] * ts[j] + tm[j] + s[j - 1];
+            }
+            let d = &mut std[s0 + r * out..s0 + (r + 1) * out];
+            for j in 0..out {
+                let below_max = max[j] - softplus_f32(max[j] - row[out + j]);
+                let logvar = min[j] + softplus_f32(below_max - min[j]);
+                d[j] = exp(0.5 * logvar) * ts[j];
+            }
+        }
+    }
+
+    /// Member `e`'s raw output `[rows, 2·(1 + obs)]` for the rows of `obs` and `act`, into `x`
+    /// (`y` is scratch).
+    fn member_block(&self, e: usize, obs: &[f32], act: &[f32], x: &mut Vec<f32>, y: &mut Vec<f32>) {
+        let o = self.obs_dim;
+        let rows = obs.len() / o;
+        let a = act.len() / rows.max(1);
+        let width = o + a;
+        x.clear();
+        for (s, u) in obs.chunks_exact(o).zip(act.chunks_exact(a)) {
+            x.extend_from_slice(s);
+            x.extend_from_slice(u);
+        }
+        for row in x.chunks_exact_mut(width) {
+            for ((v, m), s) in row.iter_mut().zip(&self.input_mean).zip(&self.input_std) {
+                *v = (*v - m) / s;
+            }
+        }
+        let layers = &self.members[e];
+        for (i, layer) in layers.iter().enumerate() {
+            layer.apply(x, y);
+            if i + 1 < layers.len() {
+                swish_in_place(y);
+            }
+            std::mem::swap(x, y);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -420,6 +569,48 @@ mod tests {
         for j in 0..4 {
             assert!((mean[j] - (m[j] * 2.0 + 5.0 + base[j])).abs() < 1e-4);
             assert!((std[j] - (0.5 * lv[j]).exp() * 2.0).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn the_vectorised_softplus_matches_the_definition() {
+        for i in -4000..4000 {
+            let x = i as f32 * 0.01;
+            let want = (x as f64).exp().ln_1p() as f32;
+            let got = softplus_f32(x);
+            assert!(
+                (got - want).abs() <= 2e-6 * want.max(1e-3),
+                "{x}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_frozen_copy_predicts_what_the_ensemble_does() {
+        let d = Device::Cpu;
+        let ens = DynamicsEnsemble::new(&shape(), 4, &d).unwrap();
+        let inputs: Vec<f32> = (0..50).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let targets: Vec<f32> = (0..40)
+            .map(|i| (i as f32 * 0.11).cos() * 2.0 + 1.0)
+            .collect();
+        ens.fit_scalers(&inputs, &targets).unwrap();
+        let frozen = ens.frozen().unwrap();
+        // More rows than one block; large actions drive log-variances into both soft bounds.
+        let rows = 2 * PREDICT_ROWS + 7;
+        let obs = Tensor::randn(0f32, 2.0, (rows, 3), &d).unwrap();
+        let act = Tensor::randn(0f32, 50.0, (rows, 2), &d).unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for e in 0..3 {
+            let (m, s) = ens.predict(e, &obs, &act).unwrap();
+            let (mut fm, mut fs) = (Vec::new(), Vec::new());
+            frozen.predict(e, &flat(&obs), &flat(&act), rows, &mut fm, &mut fs);
+            assert_eq!(fm.len(), rows * 4);
+            for (x, y) in flat(&m).iter().zip(&fm).chain(flat(&s).iter().zip(&fs)) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * x.abs().max(1.0),
+                    "member {e}: {x} vs {y}"
+                );
+            }
         }
     }
 

@@ -62,7 +62,47 @@ pub fn exp(x: f32) -> f32 {
         * r
         + 0.5;
     let er = p * r * r + r + 1.0;
-    f32::from_bits(((n as i32 + 127) << 23) as u32) * er
+    // 2ⁿ from the bits of `ROUND + n + 127`, whose low mantissa bits hold the integer n + 127
+    // above ROUND's own: integer arithmetic only (`n as i32` saturates and maps NaN to 0, which
+    // the compiler does lane by lane instead of vectorising).
+    let biased = (n + (ROUND + 127.0))
+        .to_bits()
+        .wrapping_sub(ROUND.to_bits());
+    f32::from_bits(biased << 23) * er
+}
+
+/// Runs `f` compiled for the widest vector unit the CPU has, chosen at run time: the baseline
+/// x86-64 target vectorises loops such as [`exp`]'s 4 lanes wide, AVX-512 16 (a planner's
+/// prediction spent as long in its Swish as in its matrix products at 4 lanes). `f` must be a
+/// small closure the compiler inlines (its loops are then compiled with the wider features).
+#[inline(always)]
+pub fn widest_simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU was just checked to have AVX-512F.
+            return unsafe { avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU was just checked to have AVX2 and FMA.
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
+/// Swish, `x·σ(x)`, in place ([`widest_simd`]).
+pub fn swish_in_place(v: &mut [f32]) {
+    widest_simd(|| v.iter_mut().for_each(|x| *x /= 1.0 + exp(-*x)));
 }
 
 /// `Σ f(vᵢ)` over 16 accumulators, so that the compiler vectorises it (a single running sum is a
@@ -592,6 +632,16 @@ mod tests {
             gc.get(x.as_tensor()).unwrap(),
             tol,
         );
+    }
+
+    #[test]
+    fn swish_matches_its_definition() {
+        let mut v: Vec<f32> = (-3000..3000).map(|i| i as f32 * 0.03).collect();
+        let want: Vec<f32> = v.iter().map(|&x| x / (1.0 + (-x).exp())).collect();
+        swish_in_place(&mut v);
+        for (g, w) in v.iter().zip(&want) {
+            assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0), "{g} vs {w}");
+        }
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use candle_core::{Device, Tensor, Var};
 
 use crate::flat::FlatLayout;
-use crate::mlp::Mlp;
+use crate::mlp::{FrozenMlp, Mlp};
 use crate::Result;
 
 /// Shapes of the SAC networks.
@@ -115,6 +115,14 @@ impl Policy {
         self.net.vars()
     }
 
+    /// The policy's values as plain slices, for its mean action on many rows without autograd.
+    pub fn frozen(&self) -> Result<FrozenPolicy> {
+        Ok(FrozenPolicy {
+            net: self.net.frozen()?,
+            act_dim: self.act_dim,
+        })
+    }
+
     /// The flat layout of the policy (what the learner publishes).
     pub fn layout(&self) -> FlatLayout {
         FlatLayout::of(self.net.named_vars())
@@ -123,6 +131,23 @@ impl Policy {
     /// Named parameters, for checkpoints.
     pub fn named_vars(&self) -> impl Iterator<Item = (&str, &Var)> {
         self.net.named_vars()
+    }
+}
+
+/// A copy of a [`Policy`]'s values for inference (see [`FrozenMlp`]).
+#[derive(Debug, Clone)]
+pub struct FrozenPolicy {
+    net: FrozenMlp,
+    act_dim: usize,
+}
+
+impl FrozenPolicy {
+    /// The deterministic action `tanh(μ)` `[rows · act]` for the rows of `obs` `[rows · obs]`.
+    pub fn mean_action(&self, obs: &[f32]) -> Vec<f32> {
+        let out = self.net.forward(obs);
+        out.chunks_exact(2 * self.act_dim)
+            .flat_map(|row| row[..self.act_dim].iter().map(|m| m.tanh()))
+            .collect()
     }
 }
 
@@ -233,6 +258,21 @@ mod tests {
                     .unwrap()
                     > 0.0
             );
+        }
+    }
+
+    #[test]
+    fn the_frozen_policy_acts_as_the_policy_does() {
+        let d = Device::Cpu;
+        let policy = Policy::new(&shape(), 5, &d).unwrap();
+        let obs = Tensor::randn(0f32, 1.0, (6, 3), &d).unwrap();
+        let want = policy.mean_action(&obs).unwrap().flatten_all().unwrap();
+        let want = want.to_vec1::<f32>().unwrap();
+        let flat = obs.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = policy.frozen().unwrap().mean_action(&flat);
+        assert_eq!(got.len(), 12);
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() <= 1e-5, "{g} vs {w}");
         }
     }
 

@@ -23,8 +23,9 @@
 //! Sampling noise comes from each environment's own generator, so a plan does not depend on
 //! which other environments share its batch (tests/arc.rs checks it).
 
+use cash_model::ensemble::FrozenEnsemble;
 use cash_model::loop_sac::LoopNetworks;
-use cash_model::{Device, Tensor};
+use cash_model::mlp::FrozenMlp;
 use cash_proto::config::LoopConfig;
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -59,11 +60,6 @@ fn truncated_normal(rng: &mut StdRng, bound: f32) -> f32 {
     }
 }
 
-/// `[rows, cols]` tensor from a row-major vector.
-fn tensor(v: Vec<f32>, rows: usize, cols: usize) -> cash_model::Result<Tensor> {
-    Ok(Tensor::from_vec(v, (rows, cols), &Device::Cpu)?)
-}
-
 /// The plan of every environment, `[B · act_dim]` actions in [-1, 1], and the sequences the
 /// plans chose, `[B · H · act_dim]` (the weighted means, or the drawn sequences when exploring).
 pub struct ArcPlan {
@@ -89,18 +85,17 @@ pub fn plan(
     let (n, pa) = (config.population, config.actor_trajectories);
     let per_env = n + pa;
     let elites = nets.ensemble.elites()?;
+    // Plain copies of the networks: the plan runs thousands of rows through them.
+    let frozen = nets.ensemble.frozen()?;
+    let policy = nets.policy.frozen()?;
+    let q1 = nets.q1.frozen()?;
 
     // 1. The prior's actor sequences: π's mean action, stepped through a random elite.
     let mut actor_seqs = vec![0.0f32; b * pa * ha];
     if pa > 0 {
         let mut s: Vec<f32> = obs.chunks_exact(o).flat_map(|row| row.repeat(pa)).collect();
         for t in 0..h {
-            let st = tensor(s.clone(), b * pa, o)?;
-            let act = nets
-                .policy
-                .mean_action(&st)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
+            let act = policy.mean_action(&s);
             for (row, chunk) in act.chunks_exact(a).enumerate() {
                 let at = row * ha + t * a;
                 actor_seqs[at..at + a].copy_from_slice(chunk);
@@ -109,7 +104,7 @@ pub fn plan(
                 let members: Vec<usize> = (0..b * pa)
                     .map(|row| nets.ensemble.random_elite(&elites, &mut warm[row / pa].rng))
                     .collect();
-                s = step_members(nets, &st, &tensor(act, b * pa, a)?, &members, warm, pa)?.1;
+                s = step_members(&frozen, &s, &act, &members, warm, pa).1;
             }
         }
     }
@@ -138,7 +133,17 @@ pub fn plan(
                 seqs[to..to + ha].copy_from_slice(&actor_seqs[from..from + ha]);
             }
         }
-        let returns = sequence_returns(nets, obs, &seqs, warm, config, step)?;
+        let returns = sequence_returns(
+            &frozen,
+            &q1,
+            &elites,
+            (o, a),
+            obs,
+            &seqs,
+            warm,
+            config,
+            step,
+        );
         for e in 0..b {
             let r = &returns[e * per_env..(e + 1) * per_env];
             let best = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -194,91 +199,88 @@ pub fn plan(
     Ok(ArcPlan { actions, sequences })
 }
 
-/// One sampled model step for every row: row `r` goes through member `members[r]`, with noise
-/// from the generator of its environment (`r / rows_per_env`). Returns the rewards and the next
-/// observations (`[rows · obs]`).
+/// One sampled model step for every row: row `r` of `obs`/`act` goes through member
+/// `members[r]`, with noise from the generator of its environment (`r / rows_per_env`). Returns
+/// the rewards and the next observations (`[rows · obs]`).
 fn step_members(
-    nets: &LoopNetworks,
-    obs: &Tensor,
-    act: &Tensor,
+    frozen: &FrozenEnsemble,
+    obs: &[f32],
+    act: &[f32],
     members: &[usize],
     warm: &mut [WarmStart],
     rows_per_env: usize,
-) -> cash_model::Result<(Vec<f32>, Vec<f32>)> {
-    let o = nets.ensemble.shape.obs_dim;
-    let width = o + 1;
+) -> (Vec<f32>, Vec<f32>) {
     let rows = members.len();
+    let o = obs.len() / rows.max(1);
+    let width = o + 1;
     let mut reward = vec![0.0f32; rows];
     let mut next = vec![0.0f32; rows * o];
     let mut used: Vec<usize> = members.to_vec();
     used.sort_unstable();
     used.dedup();
+    let (mut mean, mut std) = (Vec::new(), Vec::new());
     for m in used {
-        let (mean, std) = nets.ensemble.predict(m, obs, act)?;
-        let mean = mean.flatten_all()?.to_vec1::<f32>()?;
-        let std = std.flatten_all()?.to_vec1::<f32>()?;
+        frozen.predict(m, obs, act, rows, &mut mean, &mut std);
         for r in (0..rows).filter(|&r| members[r] == m) {
             let rng = &mut warm[r / rows_per_env].rng;
-            let x =
-                |j: usize, rng: &mut StdRng| mean[r * width + j] + std[r * width + j] * normal(rng);
-            reward[r] = x(0, rng);
-            for j in 0..o {
-                next[r * o + j] = x(j + 1, rng);
+            let (mu, sd) = (
+                &mean[r * width..(r + 1) * width],
+                &std[r * width..(r + 1) * width],
+            );
+            reward[r] = mu[0] + sd[0] * normal(rng);
+            for (j, x) in next[r * o..(r + 1) * o].iter_mut().enumerate() {
+                *x = mu[j + 1] + sd[j + 1] * normal(rng);
             }
         }
     }
-    Ok((reward, next))
+    (reward, next)
 }
 
 /// The return of every sequence of `seqs` (`[B · per_env · H · act]`), averaged over the elite
 /// members and the particles.
+#[allow(clippy::too_many_arguments)]
 fn sequence_returns(
-    nets: &LoopNetworks,
+    frozen: &FrozenEnsemble,
+    q1: &FrozenMlp,
+    elites: &[usize],
+    (o, a): (usize, usize),
     obs: &[f32],
     seqs: &[f32],
     warm: &mut [WarmStart],
     config: &LoopConfig,
     step: ArcStep,
-) -> cash_model::Result<Vec<f32>> {
-    let shape = &nets.ensemble.shape;
-    let (o, a, h, k) = (
-        shape.obs_dim,
-        shape.act_dim,
-        config.horizon,
-        config.particles,
-    );
+) -> Vec<f32> {
+    let (h, k) = (config.horizon, config.particles);
     let ha = h * a;
     let b = warm.len();
     let sequences = seqs.len() / ha;
     let per_env = sequences / b;
     // Rows: [sequence · particles + particle], each environment's rows contiguous.
     let rows = sequences * k;
-    let start: Vec<f32> = (0..rows)
-        .flat_map(|r| {
-            let e = r / (per_env * k);
-            obs[e * o..(e + 1) * o].to_vec()
-        })
-        .collect();
+    let mut start = Vec::with_capacity(rows * o);
+    for r in 0..rows {
+        let e = r / (per_env * k);
+        start.extend_from_slice(&obs[e * o..(e + 1) * o]);
+    }
     let action_at = |t: usize| -> Vec<f32> {
-        (0..rows)
-            .flat_map(|r| {
-                let at = (r / k) * ha + t * a;
-                seqs[at..at + a].to_vec()
-            })
-            .collect()
+        let mut out = Vec::with_capacity(rows * a);
+        for r in 0..rows {
+            let at = (r / k) * ha + t * a;
+            out.extend_from_slice(&seqs[at..at + a]);
+        }
+        out
     };
-    let elites = nets.ensemble.elites()?;
     let mut total = vec![0.0f32; rows];
     let mut final_states = Vec::with_capacity(elites.len() * rows * o);
     let mut final_alive = Vec::with_capacity(elites.len() * rows);
-    for &m in &elites {
+    for &m in elites {
         let mut s = start.clone();
         let mut alive = vec![true; rows];
         let mut weight = 1.0f32;
+        let member = vec![m; rows];
         for t in 0..h - 1 {
-            let st = tensor(s, rows, o)?;
-            let act = tensor(action_at(t), rows, a)?;
-            let (reward, next) = step_members(nets, &st, &act, &vec![m; rows], warm, per_env * k)?;
+            let (reward, next) =
+                step_members(frozen, &s, &action_at(t), &member, warm, per_env * k);
             for r in 0..rows {
                 if alive[r] {
                     total[r] += weight * reward[r];
@@ -296,10 +298,12 @@ fn sequence_returns(
     // Terminal values for every elite's final states in one batch.
     let e_rows = elites.len() * rows;
     let last = action_at(h - 1).repeat(elites.len());
-    let q = nets
-        .q1(&tensor(final_states, e_rows, o)?, &tensor(last, e_rows, a)?)?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
+    let mut input = Vec::with_capacity(e_rows * (o + a));
+    for (s, u) in final_states.chunks_exact(o).zip(last.chunks_exact(a)) {
+        input.extend_from_slice(s);
+        input.extend_from_slice(u);
+    }
+    let q = q1.forward(&input);
     let value_weight = (step.discount as f32).powi(h as i32 - 1);
     for (i, (&q, &alive)) in q.iter().zip(&final_alive).enumerate() {
         if alive {
@@ -307,8 +311,8 @@ fn sequence_returns(
         }
     }
     let samples = (elites.len() * k) as f32;
-    Ok(total
+    total
         .chunks_exact(k)
         .map(|particles| particles.iter().sum::<f32>() / samples)
-        .collect())
+        .collect()
 }
