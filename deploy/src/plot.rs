@@ -102,6 +102,43 @@ fn panel<'a, 'b>(
     Ok(chart)
 }
 
+/// An evaluation curve: `points` joined by a line with a dot at each, in the legend as `label`.
+fn evaluations<'b>(
+    chart: &mut Chart<'_, 'b>,
+    points: &[(u64, f64)],
+    label: &str,
+    color: RGBColor,
+) -> anyhow::Result<()> {
+    let style = color.stroke_width(2);
+    chart
+        .draw_series(LineSeries::new(
+            points.iter().map(|&(x, y)| (x as f64, y)),
+            style,
+        ))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], style));
+    chart.draw_series(
+        points
+            .iter()
+            .map(|&(x, y)| Circle::new((x as f64, y), 3, color.filled())),
+    )?;
+    Ok(())
+}
+
+/// The series' legend at `position`.
+fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(position)
+        .draw()?;
+    Ok(())
+}
+
 /// Draws `stats` into `path` (written to a temporary file and renamed, so readers never see a
 /// half-written picture).
 pub fn draw(
@@ -133,26 +170,9 @@ pub fn draw(
             ))?
             .label("training episodes")
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], episode_color));
-        chart
-            .draw_series(LineSeries::new(
-                stats.evals.iter().map(|&(x, y)| (x as f64, y)),
-                RED.stroke_width(2),
-            ))?
-            .label("evaluation (deterministic)")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(2)));
-        chart.draw_series(
-            stats
-                .evals
-                .iter()
-                .map(|&(x, y)| Circle::new((x as f64, y), 3, RED.filled())),
-        )?;
+        evaluations(&mut chart, &stats.evals, "evaluation (deterministic)", RED)?;
         if labels {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::LowerRight)
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
 
         let max_updates = stats.losses.last().map_or(1, |l| l.0).max(1) as f64;
@@ -178,11 +198,44 @@ pub fn draw(
             .label("policy loss")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], GREEN));
         if labels {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Evaluation curves of several runs in one panel, one colour per `(label, [(env steps,
+/// return)])`, into `path` (the comparison plots of docs/).
+pub fn curves(path: &Path, title: &str, runs: &[(String, Vec<(u64, f64)>)]) -> anyhow::Result<()> {
+    const COLORS: [RGBColor; 6] = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(255, 127, 14),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    let labels = fonts_available();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 520)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let points = || runs.iter().flat_map(|r| r.1.iter());
+        let max_x = points().map(|p| p.0).max().unwrap_or(1).max(1) as f64;
+        let (lo, hi) = bounds(points().map(|p| p.1));
+        let axes = Axes {
+            caption: title.to_owned(),
+            x: ("env steps", 0.0..max_x * 1.02),
+            y: ("evaluation return", lo..hi),
+        };
+        let mut chart = panel(&root, labels, axes)?;
+        for (i, (label, evals)) in runs.iter().enumerate() {
+            evaluations(&mut chart, evals, label, COLORS[i % COLORS.len()])?;
+        }
+        if labels {
+            legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         root.present()?;
     }
