@@ -45,12 +45,8 @@ pub fn online_kind_for(
             config: config.tdmpc.clone(),
         }),
         Algorithm::Sac | Algorithm::Loop => anyhow::bail!(
-            "learner.algorithm = \"{}\": the cache stores TD-MPC policies so far (it ranks \
-             policies by their Q over the state); use \"tdmpc\"",
-            match config.learner.algorithm {
-                Algorithm::Sac => "sac",
-                _ => "loop",
-            }
+            "learner.algorithm: the cache stores TD-MPC policies so far (it ranks policies by \
+             their Q over the state); use \"tdmpc\""
         ),
     }
 }

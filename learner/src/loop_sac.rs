@@ -6,7 +6,7 @@
 
 use cash_model::adam::Adam;
 use cash_model::checkpoint::Checkpoint;
-use cash_model::ensemble::{DynamicsEnsemble, EnsembleShape};
+use cash_model::ensemble::{standardise, DynamicsEnsemble, EnsembleShape};
 use cash_model::flat::{self, FlatLayout};
 use cash_model::loop_sac::published;
 use cash_model::sac::SacShape;
@@ -24,7 +24,7 @@ const HOLDOUT_ROWS: usize = 4096;
 /// What one retraining of the ensemble did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitReport {
-    /// Transitions trained on and held out.
+    /// Transitions trained on.
     pub train: usize,
     /// Transitions held out.
     pub holdout: usize,
@@ -53,15 +53,6 @@ pub fn model_data(replay: &Replay, obs_dim: usize, act_dim: usize) -> (Vec<f32>,
         targets.extend(next.iter().zip(s).map(|(n, s)| n - s));
     }
     (inputs, targets)
-}
-
-/// Standardises the columns of row-major `data` in place with `mean` and `std`.
-fn standardise(data: &mut [f32], mean: &[f32], std: &[f32]) {
-    for row in data.chunks_exact_mut(mean.len()) {
-        for ((v, m), s) in row.iter_mut().zip(mean).zip(std) {
-            *v = (*v - m) / s;
-        }
-    }
 }
 
 /// Rows `idx` of row-major `data` (`cols` wide) as a `[idx.len(), cols]` tensor.
@@ -195,8 +186,6 @@ pub struct LoopSac {
     retrain_transitions: u64,
     /// Transitions stored since the last retraining.
     since_retrain: u64,
-    /// The last retraining's report.
-    pub last_fit: Option<FitReport>,
 }
 
 impl LoopSac {
@@ -223,7 +212,6 @@ impl LoopSac {
                 .retrain_every
                 .div_ceil(u64::from(action_repeat.max(1))),
             since_retrain: 0,
-            last_fit: None,
         })
     }
 
@@ -254,7 +242,6 @@ impl LoopSac {
                 seconds = started.elapsed().as_secs_f64(),
                 "dynamics ensemble retrained"
             );
-            self.last_fit = Some(report);
         }
         let batch = replay.sample(batch_size, rng)?;
         self.sac.update(&batch, rng)

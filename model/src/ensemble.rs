@@ -10,7 +10,7 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use cash_proto::config::LoopConfig;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
 use crate::flat::FlatLayout;
@@ -332,11 +332,6 @@ impl DynamicsEnsemble {
         Ok(())
     }
 
-    /// A member drawn uniformly among the elites (ARC's actor sequences step through one).
-    pub fn random_elite(&self, elites: &[usize], rng: &mut impl Rng) -> usize {
-        elites[rng.random_range(0..elites.len())]
-    }
-
     /// The ensemble's values as plain slices, for predictions without autograd.
     pub fn frozen(&self) -> Result<FrozenEnsemble> {
         let values = |v: &Var| v.as_tensor().flatten_all()?.to_vec1::<f32>();
@@ -361,6 +356,16 @@ impl DynamicsEnsemble {
             target_mean,
             target_std,
         })
+    }
+}
+
+/// Standardises the columns of row-major `data` in place, `(v − mean) / std` (`mean.len()`
+/// columns): the learner's training data and the planner's inputs, as the scalers say.
+pub fn standardise(data: &mut [f32], mean: &[f32], std: &[f32]) {
+    for row in data.chunks_exact_mut(mean.len()) {
+        for ((v, m), s) in row.iter_mut().zip(mean).zip(std) {
+            *v = (*v - m) / s;
+        }
     }
 }
 
@@ -404,6 +409,11 @@ pub struct FrozenEnsemble {
 }
 
 impl FrozenEnsemble {
+    /// Observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
     /// Member `e`'s prediction for `rows` rows of raw `obs` (`[rows · obs]`) and `act`
     /// (`[rows · act]`): `mean` and `std` of `[r, s′]` (`[rows · (1 + obs)]`, overwritten).
     pub fn predict(
@@ -463,17 +473,12 @@ impl FrozenEnsemble {
         let o = self.obs_dim;
         let rows = obs.len() / o;
         let a = act.len() / rows.max(1);
-        let width = o + a;
         x.clear();
         for (s, u) in obs.chunks_exact(o).zip(act.chunks_exact(a)) {
             x.extend_from_slice(s);
             x.extend_from_slice(u);
         }
-        for row in x.chunks_exact_mut(width) {
-            for ((v, m), s) in row.iter_mut().zip(&self.input_mean).zip(&self.input_std) {
-                *v = (*v - m) / s;
-            }
-        }
+        standardise(x, &self.input_mean, &self.input_std);
         let layers = &self.members[e];
         for (i, layer) in layers.iter().enumerate() {
             layer.apply(x, y);

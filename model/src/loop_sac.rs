@@ -4,10 +4,10 @@
 
 use candle_core::{Device, Tensor, Var};
 
-use crate::ensemble::{DynamicsEnsemble, EnsembleShape};
+use crate::ensemble::{DynamicsEnsemble, EnsembleShape, FrozenEnsemble};
 use crate::flat::FlatLayout;
-use crate::mlp::Mlp;
-use crate::sac::{q_network, Policy, SacShape, TwinQ};
+use crate::mlp::{FrozenMlp, Mlp};
+use crate::sac::{q_network, FrozenPolicy, Policy, SacShape, TwinQ};
 use crate::Result;
 
 /// The published tensors of LOOP, in layout order: policy, Q₁, ensemble.
@@ -81,4 +81,35 @@ impl LoopNetworks {
     pub fn q1(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
         TwinQ::value(&self.q1, obs, action)
     }
+
+    /// Plain copies of the networks for inference (what ARC plans with): taken once per
+    /// parameter set, not per plan.
+    pub fn frozen(&self) -> Result<FrozenLoop> {
+        Ok(FrozenLoop {
+            policy: self.policy.frozen()?,
+            q1: self.q1.frozen()?,
+            ensemble: self.ensemble.frozen()?,
+            elites: self.ensemble.elites()?,
+            obs_dim: self.ensemble.shape.obs_dim,
+            act_dim: self.ensemble.shape.act_dim,
+        })
+    }
+}
+
+/// A copy of LOOP's networks for inference: SAC's policy and Q₁, the ensemble and which of its
+/// members are elite.
+#[derive(Debug, Clone)]
+pub struct FrozenLoop {
+    /// SAC's policy.
+    pub policy: FrozenPolicy,
+    /// SAC's first online Q network.
+    pub q1: FrozenMlp,
+    /// The dynamics ensemble.
+    pub ensemble: FrozenEnsemble,
+    /// The elite members, in index order.
+    pub elites: Vec<usize>,
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub act_dim: usize,
 }

@@ -10,7 +10,7 @@ use std::time::Instant;
 mod pytorch;
 use pytorch::script_values;
 
-use cash_model::loop_sac::LoopNetworks;
+use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
 use cash_model::{Device, Tensor};
 use cash_planner::arc::{plan, ArcStep};
 use cash_planner::mppi::WarmStart;
@@ -51,7 +51,7 @@ fn nets(config: &LoopConfig) -> LoopNetworks {
 }
 
 /// Environment plans/s of `arc::plan` for `batch` environments.
-fn ours(nets: &LoopNetworks, config: &LoopConfig, batch: usize, seconds: f64) -> f64 {
+fn ours(nets: &FrozenLoop, config: &LoopConfig, batch: usize, seconds: f64) -> f64 {
     let mut rng = StdRng::seed_from_u64(2);
     let obs: Vec<f32> = (0..batch * OBS)
         .map(|_| rng.random_range(-1.0..1.0))
@@ -65,7 +65,7 @@ fn ours(nets: &LoopNetworks, config: &LoopConfig, batch: usize, seconds: f64) ->
         terminal: None,
     };
     let mut run = || {
-        plan(nets, &obs, &mut warm, config, step).unwrap();
+        plan(nets, &obs, &mut warm, config, step);
     };
     for _ in 0..2 {
         run();
@@ -86,7 +86,7 @@ fn main() {
     cash_proto::process::retain_freed_memory();
     let only_ours = std::env::var_os("CASH_BENCH_OURS_ONLY").is_some();
     for (name, config) in [("cpu", LoopConfig::cpu()), ("paper", LoopConfig::paper())] {
-        let n = nets(&config);
+        let n = nets(&config).frozen().unwrap();
         for batch in [1, 16] {
             let (mut best_ours, mut best_ref) = (0.0f64, 0.0f64);
             for _ in 0..ROUNDS {

@@ -24,8 +24,7 @@
 //! which other environments share its batch (tests/arc.rs checks it).
 
 use cash_model::ensemble::FrozenEnsemble;
-use cash_model::loop_sac::LoopNetworks;
-use cash_model::mlp::FrozenMlp;
+use cash_model::loop_sac::FrozenLoop;
 use cash_proto::config::LoopConfig;
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -69,42 +68,38 @@ pub struct ArcPlan {
     pub sequences: Vec<f32>,
 }
 
-/// Plans for every environment of `obs` (`[B · obs_dim]` row-major), updating `warm` (one per
-/// environment, its mean `H · act_dim`).
+/// Plans for every environment of `obs` (`[B · obs_dim]` row-major) with `nets` (the plain
+/// copies of LOOP's networks, `LoopNetworks::frozen`), updating `warm` (one per environment,
+/// its mean `H · act_dim`).
 pub fn plan(
-    nets: &LoopNetworks,
+    nets: &FrozenLoop,
     obs: &[f32],
     warm: &mut [WarmStart],
     config: &LoopConfig,
     step: ArcStep,
-) -> cash_model::Result<ArcPlan> {
+) -> ArcPlan {
     let b = warm.len();
-    let shape = &nets.ensemble.shape;
-    let (o, a, h) = (shape.obs_dim, shape.act_dim, config.horizon);
+    let (o, a, h) = (nets.obs_dim, nets.act_dim, config.horizon);
     let ha = h * a;
     let (n, pa) = (config.population, config.actor_trajectories);
     let per_env = n + pa;
-    let elites = nets.ensemble.elites()?;
-    // Plain copies of the networks: the plan runs thousands of rows through them.
-    let frozen = nets.ensemble.frozen()?;
-    let policy = nets.policy.frozen()?;
-    let q1 = nets.q1.frozen()?;
+    let elites = &nets.elites;
 
     // 1. The prior's actor sequences: π's mean action, stepped through a random elite.
     let mut actor_seqs = vec![0.0f32; b * pa * ha];
     if pa > 0 {
         let mut s: Vec<f32> = obs.chunks_exact(o).flat_map(|row| row.repeat(pa)).collect();
         for t in 0..h {
-            let act = policy.mean_action(&s);
+            let act = nets.policy.mean_action(&s);
             for (row, chunk) in act.chunks_exact(a).enumerate() {
                 let at = row * ha + t * a;
                 actor_seqs[at..at + a].copy_from_slice(chunk);
             }
             if t + 1 < h {
                 let members: Vec<usize> = (0..b * pa)
-                    .map(|row| nets.ensemble.random_elite(&elites, &mut warm[row / pa].rng))
+                    .map(|row| elites[warm[row / pa].rng.random_range(0..elites.len())])
                     .collect();
-                s = step_members(&frozen, &s, &act, &members, warm, pa).1;
+                s = step_members(&nets.ensemble, &s, &act, elites, |r| members[r], warm, pa).1;
             }
         }
     }
@@ -133,17 +128,7 @@ pub fn plan(
                 seqs[to..to + ha].copy_from_slice(&actor_seqs[from..from + ha]);
             }
         }
-        let returns = sequence_returns(
-            &frozen,
-            &q1,
-            &elites,
-            (o, a),
-            obs,
-            &seqs,
-            warm,
-            config,
-            step,
-        );
+        let returns = sequence_returns(nets, obs, &seqs, warm, config, step);
         for e in 0..b {
             let r = &returns[e * per_env..(e + 1) * per_env];
             let best = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -192,36 +177,33 @@ pub fn plan(
         }
         // Warm start: shifted one step, the last action repeated (LOOP's shift).
         w.mean[..ha - a].copy_from_slice(&chosen[a..]);
-        let last = chosen[ha - a..].to_vec();
-        w.mean[ha - a..ha].copy_from_slice(&last);
+        w.mean[ha - a..ha].copy_from_slice(&chosen[ha - a..]);
         sequences[e * ha..(e + 1) * ha].copy_from_slice(&chosen);
     }
-    Ok(ArcPlan { actions, sequences })
+    ArcPlan { actions, sequences }
 }
 
 /// One sampled model step for every row: row `r` of `obs`/`act` goes through member
-/// `members[r]`, with noise from the generator of its environment (`r / rows_per_env`). Returns
-/// the rewards and the next observations (`[rows · obs]`).
+/// `member_of(r)` (one of `members`), with noise from the generator of its environment
+/// (`r / rows_per_env`). Returns the rewards and the next observations (`[rows · obs]`).
 fn step_members(
-    frozen: &FrozenEnsemble,
+    ensemble: &FrozenEnsemble,
     obs: &[f32],
     act: &[f32],
     members: &[usize],
+    member_of: impl Fn(usize) -> usize,
     warm: &mut [WarmStart],
     rows_per_env: usize,
 ) -> (Vec<f32>, Vec<f32>) {
-    let rows = members.len();
-    let o = obs.len() / rows.max(1);
+    let o = ensemble.obs_dim();
+    let rows = obs.len() / o;
     let width = o + 1;
     let mut reward = vec![0.0f32; rows];
     let mut next = vec![0.0f32; rows * o];
-    let mut used: Vec<usize> = members.to_vec();
-    used.sort_unstable();
-    used.dedup();
     let (mut mean, mut std) = (Vec::new(), Vec::new());
-    for m in used {
-        frozen.predict(m, obs, act, rows, &mut mean, &mut std);
-        for r in (0..rows).filter(|&r| members[r] == m) {
+    for &m in members {
+        ensemble.predict(m, obs, act, rows, &mut mean, &mut std);
+        for r in (0..rows).filter(|&r| member_of(r) == m) {
             let rng = &mut warm[r / rows_per_env].rng;
             let (mu, sd) = (
                 &mean[r * width..(r + 1) * width],
@@ -238,20 +220,16 @@ fn step_members(
 
 /// The return of every sequence of `seqs` (`[B · per_env · H · act]`), averaged over the elite
 /// members and the particles.
-#[allow(clippy::too_many_arguments)]
 fn sequence_returns(
-    frozen: &FrozenEnsemble,
-    q1: &FrozenMlp,
-    elites: &[usize],
-    (o, a): (usize, usize),
+    nets: &FrozenLoop,
     obs: &[f32],
     seqs: &[f32],
     warm: &mut [WarmStart],
     config: &LoopConfig,
     step: ArcStep,
 ) -> Vec<f32> {
-    let (h, k) = (config.horizon, config.particles);
-    let ha = h * a;
+    let (o, a, h, k) = (nets.obs_dim, nets.act_dim, config.horizon, config.particles);
+    let (elites, ha) = (&nets.elites, h * a);
     let b = warm.len();
     let sequences = seqs.len() / ha;
     let per_env = sequences / b;
@@ -277,10 +255,16 @@ fn sequence_returns(
         let mut s = start.clone();
         let mut alive = vec![true; rows];
         let mut weight = 1.0f32;
-        let member = vec![m; rows];
         for t in 0..h - 1 {
-            let (reward, next) =
-                step_members(frozen, &s, &action_at(t), &member, warm, per_env * k);
+            let (reward, next) = step_members(
+                &nets.ensemble,
+                &s,
+                &action_at(t),
+                &[m],
+                |_| m,
+                warm,
+                per_env * k,
+            );
             for r in 0..rows {
                 if alive[r] {
                     total[r] += weight * reward[r];
@@ -303,7 +287,7 @@ fn sequence_returns(
         input.extend_from_slice(s);
         input.extend_from_slice(u);
     }
-    let q = q1.forward(&input);
+    let q = nets.q1.forward(&input);
     let value_weight = (step.discount as f32).powi(h as i32 - 1);
     for (i, (&q, &alive)) in q.iter().zip(&final_alive).enumerate() {
         if alive {

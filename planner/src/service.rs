@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use cash_model::flat::{self, FlatLayout};
-use cash_model::loop_sac::LoopNetworks;
+use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor, Var};
 use cash_proto::config::Algorithm;
@@ -107,8 +107,9 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         params.ready.clear();
         // Newest parameters first, so that this batch plans with them.
         let loaded = params.latest(|header, values| {
-            flat::import_published(&layout, planner.method.layout_vars(), header, values)
-                .map(|()| header.version)
+            flat::import_published(&layout, planner.method.layout_vars(), header, values)?;
+            planner.method.loaded()?;
+            Ok::<_, cash_model::ModelError>(header.version)
         })?;
         match loaded {
             Some(Ok(version)) => {
@@ -146,7 +147,10 @@ enum Method {
         q_pair: Box<StdRng>,
     },
     Arc {
+        /// What the parameters are imported into.
         nets: Box<LoopNetworks>,
+        /// Their plain copies, which ARC plans with (taken at each load, not at each plan).
+        frozen: Box<FrozenLoop>,
         /// The task's rule for terminal observations, applied to imagined states.
         terminal: Option<fn(&[f32]) -> bool>,
     },
@@ -168,16 +172,20 @@ impl Method {
                     q_pair: Box::new(StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9)),
                 }
             }
-            Algorithm::Loop => Self::Arc {
-                nets: Box::new(LoopNetworks::from_config(
+            Algorithm::Loop => {
+                let nets = LoopNetworks::from_config(
                     obs_dim,
                     act_dim,
                     &config.sac,
                     &config.loop_sac,
                     &Device::Cpu,
-                )?),
-                terminal: cash_sim::terminal_observation(config.env.id),
-            },
+                )?;
+                Self::Arc {
+                    frozen: Box::new(nets.frozen()?),
+                    nets: Box::new(nets),
+                    terminal: cash_sim::terminal_observation(config.env.id),
+                }
+            }
             Algorithm::Sac => anyhow::bail!(
                 "the planner plans for learner.algorithm = \"tdmpc\" or \"loop\"; SAC publishes no model"
             ),
@@ -196,6 +204,14 @@ impl Method {
             Self::Mppi { model, .. } => model.layout_vars(),
             Self::Arc { nets, .. } => nets.layout_vars(),
         }
+    }
+
+    /// After a parameter set was imported: ARC's plain copies follow it.
+    fn loaded(&mut self) -> cash_model::Result<()> {
+        if let Self::Arc { nets, frozen, .. } = self {
+            **frozen = nets.frozen()?;
+        }
+        Ok(())
     }
 
     /// Length of the plans each warm start keeps.
@@ -231,15 +247,15 @@ impl Method {
                     .context("planning a batch")?;
                 Ok(actions)
             }
-            Self::Arc { nets, terminal } => {
+            Self::Arc {
+                frozen, terminal, ..
+            } => {
                 let step = ArcStep {
                     discount: config.sac.gamma,
                     explore,
                     terminal: *terminal,
                 };
-                let plan = arc::plan(nets, &obs, warm, &config.loop_sac, step)
-                    .context("planning a batch")?;
-                Ok(plan.actions)
+                Ok(arc::plan(frozen, &obs, warm, &config.loop_sac, step).actions)
             }
         }
     }

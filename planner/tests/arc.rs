@@ -125,13 +125,13 @@ const OBS_ROWS: [[f32; OBS]; 3] = [[0.1, -0.2, 0.3], [1.0, 0.5, -0.5], [-0.7, 0.
 #[test]
 fn batching_does_not_change_a_plan() {
     let c = config(3);
-    let nets = nets(&c);
+    let nets = nets(&c).frozen().unwrap();
     let together_obs: Vec<f32> = OBS_ROWS.iter().flatten().copied().collect();
     let mut together = warm(3, 3, 10);
-    let all = plan(&nets, &together_obs, &mut together, &c, step(true)).unwrap();
+    let all = plan(&nets, &together_obs, &mut together, &c, step(true));
     for e in 0..3 {
         let mut alone = vec![WarmStart::new(3, ACT, 10 + e as u64)];
-        let one = plan(&nets, &OBS_ROWS[e], &mut alone, &c, step(true)).unwrap();
+        let one = plan(&nets, &OBS_ROWS[e], &mut alone, &c, step(true));
         // The same draws; the matrix products may sum in another order for another row count.
         let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-5);
         assert!(
@@ -145,11 +145,11 @@ fn batching_does_not_change_a_plan() {
 #[test]
 fn the_warm_start_is_the_chosen_sequence_shifted_with_its_last_action_repeated() {
     let c = config(3);
-    let nets = nets(&c);
+    let nets = nets(&c).frozen().unwrap();
     for explore in [false, true] {
         let mut w = warm(2, 3, 3);
         let obs: Vec<f32> = OBS_ROWS[..2].iter().flatten().copied().collect();
-        let p = plan(&nets, &obs, &mut w, &c, step(explore)).unwrap();
+        let p = plan(&nets, &obs, &mut w, &c, step(explore));
         let plans = p
             .sequences
             .chunks_exact(3 * ACT)
@@ -172,7 +172,7 @@ fn every_action_stays_within_the_bounds() {
         exploration_noise: 3.0,
         ..config(3)
     };
-    let nets = nets(&c);
+    let nets = nets(&c).frozen().unwrap();
     let mut w = warm(3, 3, 4);
     // Warm starts at and beyond the bounds: the narrowed variance keeps samples inside.
     w[0].mean.fill(1.0);
@@ -183,7 +183,7 @@ fn every_action_stays_within_the_bounds() {
         .for_each(|(i, m)| *m = if i % 2 == 0 { 0.99 } else { -0.99 });
     let obs: Vec<f32> = OBS_ROWS.iter().flatten().copied().collect();
     for round in 0..5 {
-        let p = plan(&nets, &obs, &mut w, &c, step(round % 2 == 0)).unwrap();
+        let p = plan(&nets, &obs, &mut w, &c, step(round % 2 == 0));
         assert!(
             p.actions.iter().all(|a| (-1.0..=1.0).contains(a)),
             "{:?}",
@@ -208,13 +208,13 @@ fn the_actors_sequences_join_the_population_and_win_when_best() {
         actor_trajectories: 0,
         ..with_actor.clone()
     };
-    let nets = shaped(&with_actor, [0.8, -0.3]);
+    let nets = shaped(&with_actor, [0.8, -0.3]).frozen().unwrap();
     let mut w = warm(1, 1, 5);
-    let p = plan(&nets, &OBS_ROWS[0], &mut w, &with_actor, step(false)).unwrap();
+    let p = plan(&nets, &OBS_ROWS[0], &mut w, &with_actor, step(false));
     assert!((0.799..0.85).contains(&p.actions[0]), "{:?}", p.actions);
     assert!((p.actions[1] + 0.3).abs() < 0.02, "{:?}", p.actions);
     let mut w = warm(1, 1, 5);
-    let p = plan(&nets, &OBS_ROWS[0], &mut w, &without, step(false)).unwrap();
+    let p = plan(&nets, &OBS_ROWS[0], &mut w, &without, step(false));
     assert!(p.actions[0].abs() < 0.1, "{:?}", p.actions);
 }
 
@@ -229,9 +229,9 @@ fn an_imagined_terminal_state_stops_the_return() {
         actor_trajectories: 0,
         ..config(2)
     };
-    let nets = shaped(&c, [0.8, -0.3]);
+    let nets = shaped(&c, [0.8, -0.3]).frozen().unwrap();
     let mut w = warm(1, 2, 6);
-    let p = plan(&nets, &OBS_ROWS[0], &mut w, &c, step(false)).unwrap();
+    let p = plan(&nets, &OBS_ROWS[0], &mut w, &c, step(false));
     assert!(p.sequences[ACT] > 0.4, "{:?}", p.sequences);
     fn always(_: &[f32]) -> bool {
         true
@@ -241,6 +241,6 @@ fn an_imagined_terminal_state_stops_the_return() {
         ..step(false)
     };
     let mut w = warm(1, 2, 6);
-    let p = plan(&nets, &OBS_ROWS[0], &mut w, &c, terminal).unwrap();
+    let p = plan(&nets, &OBS_ROWS[0], &mut w, &c, terminal);
     assert!(p.sequences[ACT].abs() < 0.2, "{:?}", p.sequences);
 }
