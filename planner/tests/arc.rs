@@ -4,10 +4,12 @@
 //! stop a sequence's return.
 
 use cash_model::loop_sac::LoopNetworks;
-use cash_model::{Device, Tensor, Var};
+use cash_model::{standard_normal, Device, Tensor, Var};
 use cash_planner::arc::{plan, ArcStep};
 use cash_planner::mppi::WarmStart;
 use cash_proto::config::{LoopConfig, SacConfig};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
 
 const OBS: usize = 3;
 const ACT: usize = 2;
@@ -32,9 +34,11 @@ fn nets(config: &LoopConfig) -> LoopNetworks {
         ..SacConfig::default()
     };
     let nets = LoopNetworks::from_config(OBS, ACT, &sac, config, &Device::Cpu).unwrap();
-    // Random weights everywhere (the readers' networks start as an initialisation with seed 0).
+    // Random weights everywhere (the readers' networks start as an initialisation with seed 0),
+    // from a seeded generator so that every run tests the same networks.
+    let mut rng = StdRng::seed_from_u64(11);
     for var in nets.layout_vars() {
-        let noise = Tensor::randn(0f32, 0.3, var.as_tensor().dims(), &Device::Cpu).unwrap();
+        let noise = (standard_normal(&mut rng, var.as_tensor().dims()).unwrap() * 0.3).unwrap();
         var.set(&noise).unwrap();
     }
     nets.ensemble.set_elites(&[0, 2]).unwrap();

@@ -3,7 +3,7 @@
 //! best action.
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
-use cash_model::{Device, Tensor};
+use cash_model::{standard_normal, Device, Tensor};
 use cash_planner::mppi::{plan, PlanStep, WarmStart};
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
 use rand::rngs::StdRng;
@@ -14,10 +14,12 @@ const H: usize = 3;
 fn model(seed: u64) -> WorldModel {
     let model = fresh_model(seed);
     // TD-MPC2's heads start at zero, which would make every sequence score the same: give the
-    // reward and Q heads weights so that the scores differ.
+    // reward and Q heads weights so that the scores differ — from a seeded generator, so that
+    // every run tests the same model (candle's `randn` is unseeded).
+    let mut rng = StdRng::seed_from_u64(seed ^ 0xbeef);
     for (name, var) in model.named_vars() {
         if name.starts_with("reward.") || name.starts_with('q') {
-            let noise = Tensor::randn(0f32, 0.3, var.as_tensor().dims(), &Device::Cpu).unwrap();
+            let noise = (standard_normal(&mut rng, var.as_tensor().dims()).unwrap() * 0.3).unwrap();
             var.set(&(var.as_tensor() + noise).unwrap()).unwrap();
         }
     }
