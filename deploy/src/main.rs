@@ -27,6 +27,9 @@ enum Command {
         /// Directory of run directories (overrides run.runs_dir).
         #[arg(long)]
         runs_dir: Option<PathBuf>,
+        /// Seed of the run (overrides run.seed), for seeds 2, 3, … of one config.
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Redraw a run's curves.png from its metrics.csv (and config.toml, for the title and scale).
     Plot {
@@ -48,7 +51,8 @@ fn main() -> std::process::ExitCode {
             config,
             run_id,
             runs_dir,
-        } => run(config, run_id, runs_dir),
+            seed,
+        } => run(config, run_id, runs_dir, seed),
         Command::Plot { run_dir } => plot(&run_dir),
         Command::Cleanup { run_id } => cash_proto::RunScope::new(&run_id)
             .map_err(anyhow::Error::msg)
@@ -73,7 +77,12 @@ fn plot(run_dir: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run(config: PathBuf, run_id: Option<String>, runs_dir: Option<PathBuf>) -> anyhow::Result<()> {
+fn run(
+    config: PathBuf,
+    run_id: Option<String>,
+    runs_dir: Option<PathBuf>,
+    seed: Option<u64>,
+) -> anyhow::Result<()> {
     // The supervisor's own log goes to runs/<run-id>/logs/supervisor.jsonl, so the id and the
     // directory are settled here, before anything else can log.
     let loaded = cash_proto::RunConfig::load(&config)?;
@@ -100,6 +109,7 @@ fn run(config: PathBuf, run_id: Option<String>, runs_dir: Option<PathBuf>) -> an
             config,
             run_id,
             runs_dir,
+            seed,
             bin_dir,
         },
     ))?;

@@ -27,6 +27,8 @@ pub struct RunOptions {
     pub run_id: Option<String>,
     /// Overrides `run.runs_dir`.
     pub runs_dir: Option<PathBuf>,
+    /// Overrides `run.seed`; the run directory's config.toml records the seed used.
+    pub seed: Option<u64>,
     /// Directory holding the `cash-actor` and `cash-learner` binaries.
     pub bin_dir: PathBuf,
 }
@@ -102,7 +104,10 @@ fn send_signal(pid: u32, sig: libc::c_int) {
 
 /// Runs the config's processes to the end of the run.
 pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
-    let config = RunConfig::load(&opts.config)?;
+    let mut config = RunConfig::load(&opts.config)?;
+    if let Some(seed) = opts.seed {
+        config.run.seed = seed;
+    }
     let runs_dir = opts
         .runs_dir
         .clone()

@@ -48,6 +48,11 @@ fn unique_id(tag: &str) -> String {
 }
 
 fn supervisor(config: &Path, run_id: &str) -> Child {
+    supervisor_with(config, run_id, &[])
+}
+
+/// [`supervisor`] with more arguments of `cash-supervisor run`.
+fn supervisor_with(config: &Path, run_id: &str, extra: &[&str]) -> Child {
     let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
     for sibling in ["cash-actor", "cash-learner"] {
         assert!(
@@ -60,6 +65,7 @@ fn supervisor(config: &Path, run_id: &str) -> Child {
         .args(["run", "--config"])
         .arg(config)
         .args(["--run-id", run_id])
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -235,7 +241,8 @@ fn sigterm_stops_the_run_cleanly_and_two_runs_do_not_interfere() {
     let tmp_b = tempfile::tempdir().unwrap();
     let (id_a, id_b) = (unique_id("a"), unique_id("b"));
     let a = supervisor(&small_config(tmp_a.path(), 200_000), &id_a);
-    let b = supervisor(&small_config(tmp_b.path(), 2000), &id_b);
+    // b also checks `--seed`: it overrides the config's seed (3) in the run's resolved config.
+    let b = supervisor_with(&small_config(tmp_b.path(), 2000), &id_b, &["--seed", "11"]);
     let (dir_a, dir_b) = (run_dir(tmp_a.path(), &id_a), run_dir(tmp_b.path(), &id_b));
     let (ok_b, out_b) = finish(b);
     assert!(ok_b, "{out_b}");
@@ -253,6 +260,15 @@ fn sigterm_stops_the_run_cleanly_and_two_runs_do_not_interfere() {
     assert!(log_of(&dir_a, "learner").contains("checkpoint written"));
     assert_nothing_left(&id_a);
     assert!(std::fs::metadata(dir_b.join("curves.png")).unwrap().len() > 0);
+    let seeds = |dir: &Path| {
+        let text = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        text.lines()
+            .filter(|l| l.starts_with("seed ="))
+            .map(str::to_owned)
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(seeds(&dir_a), ["seed = 3"]);
+    assert_eq!(seeds(&dir_b), ["seed = 11"]);
 }
 
 #[test]
