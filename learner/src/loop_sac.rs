@@ -32,8 +32,15 @@ pub struct FitReport {
     pub epochs: usize,
     /// Each member's holdout mean squared error (standardised targets) before the first epoch.
     pub holdout_before: Vec<f32>,
-    /// Each member's holdout mean squared error after the last epoch.
+    /// Each member's holdout mean squared error at the end: that of the epoch whose weights it
+    /// keeps ([`Self::best_epoch`]).
     pub holdout_after: Vec<f32>,
+    /// The epoch (1-based) whose weights each member keeps: its last epoch that improved its
+    /// holdout error by more than `min_improvement` (relative), as MBPO's and LOOP's
+    /// ensembles keep their best snapshot.
+    pub best_epoch: Vec<usize>,
+    /// The rows of the data held out (indices into the transitions).
+    pub held_out: Vec<usize>,
     /// The elites chosen, best first.
     pub elites: Vec<usize>,
 }
@@ -87,8 +94,8 @@ fn holdout_errors(
 /// Retrains `ensemble` on `inputs`/`targets` (row-major, as [`model_data`] gives them) as LOOP
 /// does: a random holdout, scalers refitted on the rest, epochs of minibatches (each member its
 /// own shuffle of the training rows) until no member's holdout error fell by more than
-/// `min_improvement` for `patience` epochs (or `max_epochs`), then the `elites` members with the
-/// lowest holdout error are marked.
+/// `min_improvement` for `patience` epochs (or `max_epochs`); every member then gets back the
+/// weights of its best epoch, and the `elites` members with the lowest holdout error are marked.
 pub fn fit_ensemble(
     ensemble: &DynamicsEnsemble,
     opt: &mut Adam,
@@ -126,11 +133,13 @@ pub fn fit_ensemble(
     // 3. Epochs until the patience runs out.
     let rows = trained.len();
     let holdout_before = holdout_errors(ensemble, &hold_x, &hold_y, holdout)?;
-    let mut best = vec![f32::INFINITY; ensemble.members()];
+    let members = ensemble.members();
+    let mut best = vec![f32::INFINITY; members];
+    let mut best_epoch = vec![0; members];
+    let mut snapshots: Vec<Vec<Tensor>> = vec![Vec::new(); members];
     let mut since_improved = 0;
     let mut epochs = 0;
-    let mut errors;
-    let mut shuffles: Vec<Vec<usize>> = vec![(0..rows).collect(); ensemble.members()];
+    let mut shuffles: Vec<Vec<usize>> = vec![(0..rows).collect(); members];
     loop {
         shuffles.iter_mut().for_each(|s| s.shuffle(rng));
         for start in (0..rows).step_by(c.model_batch_size) {
@@ -145,11 +154,14 @@ pub fn fit_ensemble(
             opt.step(&loss.backward()?)?;
         }
         epochs += 1;
-        errors = holdout_errors(ensemble, &hold_x, &hold_y, holdout)?;
+        let errors = holdout_errors(ensemble, &hold_x, &hold_y, holdout)?;
         let mut improved = false;
-        for (b, &err) in best.iter_mut().zip(&errors) {
-            if !b.is_finite() || (*b - err) / *b > c.min_improvement as f32 {
-                *b = err;
+        for (e, &err) in errors.iter().enumerate() {
+            let b = best[e];
+            if !b.is_finite() || (b - err) / b > c.min_improvement as f32 {
+                best[e] = err;
+                best_epoch[e] = epochs;
+                snapshots[e] = ensemble.member_snapshot(e)?;
                 improved = true;
             }
         }
@@ -158,6 +170,14 @@ pub fn fit_ensemble(
             break;
         }
     }
+    // Later epochs that did not improve a member are undone (its MSE does not depend on the
+    // shared log-variance bounds, so its best error still holds).
+    for (e, snapshot) in snapshots.iter().enumerate() {
+        if best_epoch[e] < epochs {
+            ensemble.restore_member(e, snapshot)?;
+        }
+    }
+    let errors = best;
 
     // 4. Elites: the lowest holdout errors.
     let mut ranked: Vec<usize> = (0..ensemble.members()).collect();
@@ -170,6 +190,8 @@ pub fn fit_ensemble(
         epochs,
         holdout_before,
         holdout_after: errors,
+        best_epoch,
+        held_out: held.to_vec(),
         elites: ranked,
     })
 }
@@ -238,6 +260,7 @@ impl LoopSac {
                 epochs = report.epochs,
                 holdout_before = ?report.holdout_before,
                 holdout_after = ?report.holdout_after,
+                best_epoch = ?report.best_epoch,
                 elites = ?report.elites,
                 seconds = started.elapsed().as_secs_f64(),
                 "dynamics ensemble retrained"
@@ -416,5 +439,49 @@ mod tests {
         chosen.sort_unstable();
         assert_eq!(marked, chosen);
         assert!(report.holdout_after[report.elites[0]] <= report.holdout_after[report.elites[1]]);
+    }
+
+    #[test]
+    fn each_member_keeps_the_weights_of_its_best_epoch() {
+        let (e, _) = ensemble(200);
+        // A high learning rate on few rows: the holdout error stops falling and bounces, so the
+        // patience runs out with later epochs no better than the best.
+        let mut opt = Adam::new(e.trainable_vars(), 3e-2).unwrap();
+        let (inputs, targets) = system(200, 6);
+        let mut rng = StdRng::seed_from_u64(7);
+        let report = fit_ensemble(&e, &mut opt, &inputs, &targets, &mut rng).unwrap();
+        assert!(report.epochs < 200, "{report:?}");
+        assert!(
+            report
+                .best_epoch
+                .iter()
+                .all(|&b| b >= 1 && b < report.epochs),
+            "{report:?}"
+        );
+        // Each member's error on the held-out rows, recomputed from the weights it has now, is
+        // the best one the report gives (and the elites were ranked on).
+        let [im, is, tm, ts] = e.scalers().unwrap();
+        let rows = |data: &[f32]| -> Vec<f32> {
+            report
+                .held_out
+                .iter()
+                .flat_map(|&r| data[r * 3..r * 3 + 3].iter().copied())
+                .collect()
+        };
+        let (mut x, mut y) = (rows(&inputs), rows(&targets));
+        standardise(&mut x, &im, &is);
+        standardise(&mut y, &tm, &ts);
+        let n = report.held_out.len();
+        assert_eq!(n, 40);
+        let x = Tensor::from_vec(x, (n, 3), &Device::Cpu).unwrap();
+        let y = Tensor::from_vec(y, (n, 3), &Device::Cpu).unwrap();
+        for m in 0..3 {
+            let now = e.member_mse(m, &x, &y).unwrap();
+            let best = report.holdout_after[m];
+            assert!(
+                (now - best).abs() <= 1e-5 * best,
+                "member {m}: {now} vs {best}"
+            );
+        }
     }
 }

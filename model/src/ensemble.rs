@@ -176,6 +176,29 @@ impl DynamicsEnsemble {
         FlatLayout::of(self.named_vars())
     }
 
+    /// A copy of member `e`'s layers (weights and biases, input first), for keeping the best
+    /// epoch of a retraining.
+    pub fn member_snapshot(&self, e: usize) -> Result<Vec<Tensor>> {
+        self.members[e]
+            .iter()
+            .flat_map(|l| [&l.weight, &l.bias])
+            .map(|v| Ok(v.as_tensor().copy()?))
+            .collect()
+    }
+
+    /// Sets member `e`'s layers to `snapshot` (from [`Self::member_snapshot`]); the shared
+    /// log-variance bounds are left as they are, as in MBPO's and LOOP's ensembles.
+    pub fn restore_member(&self, e: usize, snapshot: &[Tensor]) -> Result<()> {
+        for (var, saved) in self.members[e]
+            .iter()
+            .flat_map(|l| [&l.weight, &l.bias])
+            .zip(snapshot)
+        {
+            var.set(saved)?;
+        }
+        Ok(())
+    }
+
     /// What gradient descent trains: every member's layers and the log-variance bounds.
     pub fn trainable_vars(&self) -> Vec<Var> {
         let mut out: Vec<Var> = self
