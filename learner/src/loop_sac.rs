@@ -177,11 +177,10 @@ pub fn fit_ensemble(
             ensemble.restore_member(e, snapshot)?;
         }
     }
-    let errors = best;
 
     // 4. Elites: the lowest holdout errors.
-    let mut ranked: Vec<usize> = (0..ensemble.members()).collect();
-    ranked.sort_by(|&a, &b| errors[a].total_cmp(&errors[b]));
+    let mut ranked: Vec<usize> = (0..members).collect();
+    ranked.sort_by(|&a, &b| best[a].total_cmp(&best[b]));
     ranked.truncate(c.elites);
     ensemble.set_elites(&ranked)?;
     Ok(FitReport {
@@ -189,7 +188,7 @@ pub fn fit_ensemble(
         holdout,
         epochs,
         holdout_before,
-        holdout_after: errors,
+        holdout_after: best,
         best_epoch,
         held_out: held.to_vec(),
         elites: ranked,

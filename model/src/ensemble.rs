@@ -145,12 +145,7 @@ impl DynamicsEnsemble {
     /// Every published tensor, in layout order: the members' layers, the log-variance bounds,
     /// the scalers and the elite mask.
     pub fn layout_vars(&self) -> Vec<&Var> {
-        let mut out: Vec<&Var> = self
-            .members
-            .iter()
-            .flatten()
-            .flat_map(|l| [&l.weight, &l.bias])
-            .collect();
+        let mut out: Vec<&Var> = self.members.iter().flat_map(|m| layer_vars(m)).collect();
         out.extend([
             &self.max_logvar,
             &self.min_logvar,
@@ -179,9 +174,7 @@ impl DynamicsEnsemble {
     /// A copy of member `e`'s layers (weights and biases, input first), for keeping the best
     /// epoch of a retraining.
     pub fn member_snapshot(&self, e: usize) -> Result<Vec<Tensor>> {
-        self.members[e]
-            .iter()
-            .flat_map(|l| [&l.weight, &l.bias])
+        layer_vars(&self.members[e])
             .map(|v| Ok(v.as_tensor().copy()?))
             .collect()
     }
@@ -189,11 +182,7 @@ impl DynamicsEnsemble {
     /// Sets member `e`'s layers to `snapshot` (from [`Self::member_snapshot`]); the shared
     /// log-variance bounds are left as they are, as in MBPO's and LOOP's ensembles.
     pub fn restore_member(&self, e: usize, snapshot: &[Tensor]) -> Result<()> {
-        for (var, saved) in self.members[e]
-            .iter()
-            .flat_map(|l| [&l.weight, &l.bias])
-            .zip(snapshot)
-        {
+        for (var, saved) in layer_vars(&self.members[e]).zip(snapshot) {
             var.set(saved)?;
         }
         Ok(())
@@ -204,8 +193,7 @@ impl DynamicsEnsemble {
         let mut out: Vec<Var> = self
             .members
             .iter()
-            .flatten()
-            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
+            .flat_map(|m| layer_vars(m).cloned())
             .collect();
         out.extend([self.max_logvar.clone(), self.min_logvar.clone()]);
         out
@@ -380,6 +368,11 @@ impl DynamicsEnsemble {
             target_std,
         })
     }
+}
+
+/// A member's weights and biases, input layer first (the order of the layout and of snapshots).
+fn layer_vars(layers: &[Linear]) -> impl Iterator<Item = &Var> {
+    layers.iter().flat_map(|l| [&l.weight, &l.bias])
 }
 
 /// Standardises the columns of row-major `data` in place, `(v − mean) / std` (`mean.len()`

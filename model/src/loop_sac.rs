@@ -90,8 +90,6 @@ impl LoopNetworks {
             q1: self.q1.frozen()?,
             ensemble: self.ensemble.frozen()?,
             elites: self.ensemble.elites()?,
-            obs_dim: self.ensemble.shape.obs_dim,
-            act_dim: self.ensemble.shape.act_dim,
         })
     }
 }
@@ -108,8 +106,16 @@ pub struct FrozenLoop {
     pub ensemble: FrozenEnsemble,
     /// The elite members, in index order.
     pub elites: Vec<usize>,
+}
+
+impl FrozenLoop {
     /// Observation length.
-    pub obs_dim: usize,
+    pub fn obs_dim(&self) -> usize {
+        self.ensemble.obs_dim()
+    }
+
     /// Action length.
-    pub act_dim: usize,
+    pub fn act_dim(&self) -> usize {
+        self.policy.act_dim()
+    }
 }

@@ -142,6 +142,11 @@ pub struct FrozenPolicy {
 }
 
 impl FrozenPolicy {
+    /// Action length.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// The deterministic action `tanh(μ)` `[rows · act]` for the rows of `obs` `[rows · obs]`.
     pub fn mean_action(&self, obs: &[f32]) -> Vec<f32> {
         let out = self.net.forward(obs);

@@ -79,7 +79,7 @@ pub fn plan(
     step: ArcStep,
 ) -> ArcPlan {
     let b = warm.len();
-    let (o, a, h) = (nets.obs_dim, nets.act_dim, config.horizon);
+    let (o, a, h) = (nets.obs_dim(), nets.act_dim(), config.horizon);
     let ha = h * a;
     let (n, pa) = (config.population, config.actor_trajectories);
     let per_env = n + pa;
@@ -228,7 +228,12 @@ fn sequence_returns(
     config: &LoopConfig,
     step: ArcStep,
 ) -> Vec<f32> {
-    let (o, a, h, k) = (nets.obs_dim, nets.act_dim, config.horizon, config.particles);
+    let (o, a, h, k) = (
+        nets.obs_dim(),
+        nets.act_dim(),
+        config.horizon,
+        config.particles,
+    );
     let (elites, ha) = (&nets.elites, h * a);
     let b = warm.len();
     let sequences = seqs.len() / ha;
