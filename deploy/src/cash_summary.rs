@@ -31,7 +31,18 @@ impl CashSummary {
     /// Reads every decision log in `run_dir`; `None` when there is none (not a CASH run). A row
     /// that does not parse is an error naming its file and line.
     pub fn read(run_dir: &Path) -> anyhow::Result<Option<Self>> {
-        let mut summary = Self::default();
+        Ok(Self::read_phases(run_dir, &[])?.and_then(|p| p.into_iter().next()))
+    }
+
+    /// As [`read`](Self::read), split into phases at the env-step counts `ends` (ascending): one
+    /// summary for the decisions before `ends[0]`, one from `ends[0]` until `ends[1]`, …, one from
+    /// the last on.
+    pub fn read_phases(run_dir: &Path, ends: &[u64]) -> anyhow::Result<Option<Vec<Self>>> {
+        anyhow::ensure!(
+            ends.windows(2).all(|w| w[0] < w[1]),
+            "the phases' ends must ascend: {ends:?}"
+        );
+        let mut phases = vec![Self::default(); ends.len() + 1];
         let mut found = false;
         for entry in std::fs::read_dir(run_dir)? {
             let path = entry?.path();
@@ -42,12 +53,17 @@ impl CashSummary {
             found = true;
             let text = std::fs::read_to_string(&path)?;
             for (n, line) in text.lines().enumerate().skip(1) {
-                summary
-                    .add(line)
-                    .map_err(|e| anyhow::anyhow!("{}:{}: {e}: {line}", path.display(), n + 1))?;
+                let at = |e: String| anyhow::anyhow!("{}:{}: {e}: {line}", path.display(), n + 1);
+                let env_steps: u64 = line
+                    .split(',')
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .ok_or_else(|| at("column 1 is not a whole number".into()))?;
+                let phase = ends.partition_point(|&end| end <= env_steps);
+                phases[phase].add(line).map_err(at)?;
             }
         }
-        Ok(found.then_some(summary))
+        Ok(found.then_some(phases))
     }
 
     fn add(&mut self, row: &str) -> Result<(), String> {
@@ -97,9 +113,125 @@ impl CashSummary {
     }
 }
 
+/// The phases of [`CashSummary::read_phases`] as a markdown table: decisions, each policy's
+/// share (named by `names`; 0 is the online policy) and the chosen policy's mean distance.
+pub fn phase_table(phases: &[CashSummary], ends: &[u64], names: &BTreeMap<u64, String>) -> String {
+    let ids: std::collections::BTreeSet<u64> = phases
+        .iter()
+        .flat_map(|p| p.by_policy.keys().copied())
+        .collect();
+    let name = |id: u64| match id {
+        0 => "online".to_owned(),
+        id => names
+            .get(&id)
+            .cloned()
+            .unwrap_or_else(|| format!("policy {id}")),
+    };
+    let k = |v: u64| format!("{}k", v / 1000);
+    let mut out = String::from("| env steps | decisions |");
+    for &id in &ids {
+        let _ = write!(out, " {} |", name(id));
+    }
+    out.push_str(" mean distance of the chosen |\n|---|---|");
+    out.push_str(&"---|".repeat(ids.len() + 1));
+    out.push('\n');
+    for (i, phase) in phases.iter().enumerate() {
+        let total: u64 = phase.by_policy.values().map(|c| c.decisions).sum();
+        if total == 0 {
+            continue;
+        }
+        let span = match (i.checked_sub(1).map(|j| ends[j]), ends.get(i)) {
+            (None, Some(&end)) => format!("< {}", k(end)),
+            (Some(start), Some(&end)) => format!("{}–{}", k(start), k(end)),
+            (Some(start), None) => format!("≥ {}", k(start)),
+            (None, None) => "all".to_owned(),
+        };
+        let _ = write!(out, "| {span} | {total} |");
+        for id in &ids {
+            let chosen = phase.by_policy.get(id).map_or(0, |c| c.decisions);
+            let _ = write!(out, " {:.1} % |", 100.0 * chosen as f64 / total as f64);
+        }
+        let distance: f64 = phase.by_policy.values().map(|c| c.distance_sum).sum();
+        let _ = writeln!(out, " {:.2} |", distance / total as f64);
+    }
+    out
+}
+
+/// What the chosen policy's distance would average if no policy's ranking told anything about
+/// the rollouts': the mean distance between a uniformly random ranking of `candidates` actions
+/// (no ties) and the closest of `policies` independent uniformly random rankings, over `draws`
+/// draws from `seed`.
+pub fn chance_distance(candidates: usize, policies: usize, draws: u32, seed: u64) -> f64 {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut estimates: Vec<f64> = (0..candidates).map(|i| i as f64).collect();
+    let mut ranking = estimates.clone();
+    let mut sum = 0.0;
+    for _ in 0..draws {
+        estimates.shuffle(&mut rng);
+        let mut closest = f64::INFINITY;
+        for _ in 0..policies {
+            ranking.shuffle(&mut rng);
+            let pairs = cash_cache_server::kendall::pairs_quadratic(&estimates, &ranking);
+            closest = closest.min(pairs.discordant as f64);
+        }
+        sum += closest;
+    }
+    sum / f64::from(draws.max(1))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn phases_split_the_decisions_at_their_ends() {
+        let dir = tempfile::tempdir().unwrap();
+        let header = cash_actor::DECISION_LOG_HEADER;
+        let rows = "5000,0,1,4,8,1,1,4,10,320,0,2,1\n\
+                    19990,0,0,12,14,1,1,2,10,320,0,2,1\n\
+                    20000,0,2,10,14,1,1,2,10,320,0,2,1\n\
+                    60000,0,2,6,14,1,1,2,10,320,0,2,1\n";
+        std::fs::write(
+            dir.path().join("cash-decisions-0.csv"),
+            format!("{header}\n{rows}"),
+        )
+        .unwrap();
+        let ends = [20_000, 50_000];
+        let phases = CashSummary::read_phases(dir.path(), &ends)
+            .unwrap()
+            .unwrap();
+        let counts: Vec<u64> = phases
+            .iter()
+            .map(|p| p.by_policy.values().map(|c| c.decisions).sum())
+            .collect();
+        assert_eq!(counts, [2, 1, 1]);
+        let names = BTreeMap::from([(1, "walk".to_owned()), (2, "stand".to_owned())]);
+        assert_eq!(
+            phase_table(&phases, &ends, &names),
+            "| env steps | decisions | online | walk | stand | mean distance of the chosen |\n\
+             |---|---|---|---|---|---|\n\
+             | < 20k | 2 | 50.0 % | 50.0 % | 0.0 % | 8.00 |\n\
+             | 20k–50k | 1 | 0.0 % | 0.0 % | 100.0 % | 10.00 |\n\
+             | ≥ 50k | 1 | 0.0 % | 0.0 % | 100.0 % | 6.00 |\n"
+        );
+        assert!(CashSummary::read_phases(dir.path(), &[50_000, 20_000]).is_err());
+    }
+
+    #[test]
+    fn chance_distance_is_half_the_pairs_for_one_ranking_and_falls_with_more() {
+        // One random ranking against another: on average half of the K(K−1)/2 pairs are
+        // discordant (14 of 28 at K = 8; standard deviation 4.04, so 20 000 draws give ±0.03).
+        let one = chance_distance(8, 1, 20_000, 7);
+        assert!((one - 14.0).abs() < 0.15, "{one}");
+        let three = chance_distance(8, 3, 20_000, 7);
+        let ten = chance_distance(8, 10, 20_000, 7);
+        assert!(
+            three < one - 2.0 && ten < three - 1.0,
+            "{one} {three} {ten}"
+        );
+    }
 
     #[test]
     fn decisions_are_counted_by_policy_and_bad_rows_named() {

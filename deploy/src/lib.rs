@@ -6,4 +6,5 @@ pub mod cash_summary;
 pub mod metrics;
 pub mod plot;
 pub mod run_dir;
+pub mod stats;
 pub mod supervisor;

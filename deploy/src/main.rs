@@ -1,5 +1,6 @@
 //! `cash-supervisor`: runs every process of a cash-rl run on this machine.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
@@ -36,6 +37,15 @@ enum Command {
         /// The run directory (runs/<run-id>).
         run_dir: PathBuf,
     },
+    /// CASH's decisions in a run, phase by phase: each policy's share and the chosen one's mean
+    /// distance, against what chance would give (a markdown table).
+    Decisions {
+        /// The run directory (runs/<run-id>).
+        run_dir: PathBuf,
+        /// Env-step counts where a phase ends, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "20000,50000,80000")]
+        phases: Vec<u64>,
+    },
     /// Remove the iceoryx2 resources a run left behind (after a supervisor was killed).
     Cleanup {
         /// The run id.
@@ -54,6 +64,7 @@ fn main() -> std::process::ExitCode {
             seed,
         } => run(config, run_id, runs_dir, seed),
         Command::Plot { run_dir } => plot(&run_dir),
+        Command::Decisions { run_dir, phases } => decisions(&run_dir, &phases),
         Command::Cleanup { run_id } => cash_proto::RunScope::new(&run_id)
             .map_err(anyhow::Error::msg)
             .and_then(|s| Ok(s.remove_resources()?))
@@ -140,11 +151,41 @@ fn cash_summary(run_dir: &std::path::Path, env_steps: u64) -> anyhow::Result<Opt
     let Some(summary) = cash_deploy::cash_summary::CashSummary::read(run_dir)? else {
         return Ok(None);
     };
+    let (_, names) = config_and_policy_names(run_dir)?;
+    Ok(Some(summary.line(&names, env_steps)))
+}
+
+/// A run's config and the names of the policies in its store, by id.
+fn config_and_policy_names(
+    run_dir: &std::path::Path,
+) -> anyhow::Result<(cash_proto::RunConfig, BTreeMap<u64, String>)> {
     let config = cash_proto::RunConfig::load(&run_dir.join("config.toml"))?;
     let store_dir = cash_cache_server::service::store_dir(&config, run_dir);
     let names = cash_cache_server::store::listed_entries(&store_dir)?
         .into_iter()
         .map(|e| (e.id, e.name))
         .collect();
-    Ok(Some(summary.line(&names, env_steps)))
+    Ok((config, names))
+}
+
+/// Prints the phase table of a CASH run's decisions and the chance level of its distances.
+fn decisions(run_dir: &std::path::Path, phases: &[u64]) -> anyhow::Result<()> {
+    use cash_deploy::cash_summary::{chance_distance, phase_table, CashSummary};
+    let Some(summary) = CashSummary::read_phases(run_dir, phases)? else {
+        anyhow::bail!(
+            "{}: no CASH decision log (cash-decisions-*.csv)",
+            run_dir.display()
+        );
+    };
+    let (config, names) = config_and_policy_names(run_dir)?;
+    println!("{}", phase_table(&summary, phases, &names));
+    // The stored policies and the online one compete in every decision.
+    let (k, policies, draws) = (config.cash.candidates, names.len() + 1, 20_000);
+    println!(
+        "chance: the closest of {policies} independent random rankings of {k} candidates is at \
+         distance {:.2} of {} pairs on average ({draws} draws)",
+        chance_distance(k, policies, draws, 1),
+        k * k.saturating_sub(1) / 2
+    );
+    Ok(())
 }

@@ -206,9 +206,21 @@ pub fn draw(
     Ok(())
 }
 
-/// Evaluation curves of several runs in one panel, one colour per `(label, [(env steps,
-/// return)])`, into `path` (the comparison plots of docs/).
-pub fn curves(path: &Path, title: &str, runs: &[(String, Vec<(u64, f64)>)]) -> anyhow::Result<()> {
+/// One curve of a comparison plot: evaluation returns against env steps, and for a curve that
+/// summarises several runs, the band `(env steps, low, high)` drawn shaded behind it (empty for
+/// one run).
+pub struct Curve {
+    /// The legend's text.
+    pub label: String,
+    /// `(env steps, return)`, joined by a line.
+    pub points: Vec<(u64, f64)>,
+    /// `(env steps, low, high)`, shaded in the curve's colour.
+    pub band: Vec<(u64, f64, f64)>,
+}
+
+/// Several evaluation curves in one panel, one colour each, into `path` (the comparison plots
+/// of docs/).
+pub fn curves(path: &Path, title: &str, curves: &[Curve]) -> anyhow::Result<()> {
     const COLORS: [RGBColor; 6] = [
         RGBColor(214, 39, 40),
         RGBColor(31, 119, 180),
@@ -222,17 +234,30 @@ pub fn curves(path: &Path, title: &str, runs: &[(String, Vec<(u64, f64)>)]) -> a
     {
         let root = BitMapBackend::new(&tmp, (900, 520)).into_drawing_area();
         root.fill(&WHITE)?;
-        let points = || runs.iter().flat_map(|r| r.1.iter());
-        let max_x = points().map(|p| p.0).max().unwrap_or(1).max(1) as f64;
-        let (lo, hi) = bounds(points().map(|p| p.1));
+        let steps = || curves.iter().flat_map(|c| c.points.iter().map(|p| p.0));
+        let values = curves.iter().flat_map(|c| {
+            let band = c.band.iter().flat_map(|b| [b.1, b.2]);
+            c.points.iter().map(|p| p.1).chain(band)
+        });
+        let max_x = steps().max().unwrap_or(1).max(1) as f64;
+        let (lo, hi) = bounds(values);
         let axes = Axes {
             caption: title.to_owned(),
             x: ("env steps", 0.0..max_x * 1.02),
             y: ("evaluation return", lo..hi),
         };
         let mut chart = panel(&root, labels, axes)?;
-        for (i, (label, evals)) in runs.iter().enumerate() {
-            evaluations(&mut chart, evals, label, COLORS[i % COLORS.len()])?;
+        for (i, curve) in curves.iter().enumerate() {
+            let color = COLORS[i % COLORS.len()];
+            if !curve.band.is_empty() {
+                let upper = curve.band.iter().map(|b| (b.0 as f64, b.2));
+                let lower = curve.band.iter().rev().map(|b| (b.0 as f64, b.1));
+                chart.draw_series(std::iter::once(Polygon::new(
+                    upper.chain(lower).collect::<Vec<_>>(),
+                    color.mix(0.18).filled(),
+                )))?;
+            }
+            evaluations(&mut chart, &curve.points, &curve.label, color)?;
         }
         if labels {
             legend(&mut chart, SeriesLabelPosition::LowerRight)?;

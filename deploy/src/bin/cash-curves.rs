@@ -1,14 +1,18 @@
 //! `cash-curves` (`deploy/cash curves`): the evaluation curves of several runs side by side, as a
-//! markdown table on stdout and one PNG, from each run directory's `metrics.csv`. The comparison
-//! tables and plots of docs/ come from it, e.g.
-//! `deploy/cash curves --title "dm_control walker-walk" --out docs/walker-walk-methods.png
-//! runs/tdmpc-walker-walk-s2=TD-MPC runs/loop-walker-walk-s1=LOOP`.
+//! markdown table on stdout and one PNG, from each run directory's `metrics.csv`. Runs given the
+//! same label are seeds of one method: the table adds their mean ± 95 % confidence half-width
+//! (Student's t) and the plot draws their mean, shaded between the lowest and the highest run.
+//! The comparison tables and plots of docs/ come from it, e.g.
+//! `deploy/cash curves --title "dm_control walker-run" --out docs/walker-run-cash.png
+//! runs/tdmpc-walker-run-s1=TD-MPC runs/tdmpc-walker-run-s2=TD-MPC runs/cash-walker-run-s1=CASH`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::Context;
 use cash_deploy::metrics::RunStats;
+use cash_deploy::plot::Curve;
+use cash_deploy::stats::mean_ci;
 use clap::Parser;
 
 /// Compares the evaluation returns of runs.
@@ -21,17 +25,93 @@ struct Cli {
     /// The PNG to write.
     #[arg(long)]
     out: PathBuf,
-    /// Run directories, each `DIR[=LABEL[=SCALE]]`: the label (the directory's name otherwise),
-    /// and a factor for its step counts (runs written before env steps became the unit counted
-    /// agent steps: 2 at action repeat 2).
+    /// Run directories, each `DIR[=LABEL[=SCALE]]`: the label (the directory's name otherwise;
+    /// runs sharing a label are summarised together), and a factor for its step counts (runs
+    /// written before env steps became the unit counted agent steps: 2 at action repeat 2).
     #[arg(required = true)]
     runs: Vec<String>,
 }
 
+/// One run's evaluation returns `(env steps, return)`.
+struct Run {
+    label: String,
+    /// The run directory's name, which tells runs of one label apart.
+    name: String,
+    evals: Vec<(u64, f64)>,
+}
+
+/// The runs of one label, in the order the label first appeared.
+struct Group<'a> {
+    label: &'a str,
+    runs: Vec<&'a Run>,
+}
+
+impl Group<'_> {
+    /// At every env-step count all of the group's runs evaluated at: the returns there.
+    fn aligned(&self) -> Vec<(u64, Vec<f64>)> {
+        let first = self.runs.first().map_or(&[][..], |r| &r.evals[..]);
+        first
+            .iter()
+            .filter_map(|&(step, _)| {
+                let values: Option<Vec<f64>> = self
+                    .runs
+                    .iter()
+                    .map(|r| r.evals.iter().find(|p| p.0 == step).map(|p| p.1))
+                    .collect();
+                values.map(|v| (step, v))
+            })
+            .collect()
+    }
+
+    /// The plotted curve: one run as it is; several as their mean, banded by their range.
+    fn curve(&self) -> Curve {
+        if let [run] = self.runs[..] {
+            return Curve {
+                label: self.label.to_owned(),
+                points: run.evals.clone(),
+                band: Vec::new(),
+            };
+        }
+        let aligned = self.aligned();
+        let extreme = |v: &[f64], pick: fn(f64, f64) -> f64| v.iter().copied().reduce(pick);
+        Curve {
+            label: format!(
+                "{} (mean of {} runs, shaded: their range)",
+                self.label,
+                self.runs.len()
+            ),
+            points: aligned.iter().map(|(s, v)| (*s, mean_ci(v).0)).collect(),
+            band: aligned
+                .iter()
+                .filter_map(|(s, v)| Some((*s, extreme(v, f64::min)?, extreme(v, f64::max)?)))
+                .collect(),
+        }
+    }
+}
+
+/// Groups `runs` by label, keeping the order labels first appear in.
+fn groups(runs: &[Run]) -> Vec<Group<'_>> {
+    let mut out: Vec<Group<'_>> = Vec::new();
+    for run in runs {
+        match out.iter_mut().find(|g| g.label == run.label) {
+            Some(group) => group.runs.push(run),
+            None => out.push(Group {
+                label: &run.label,
+                runs: vec![run],
+            }),
+        }
+    }
+    out
+}
+
 /// The markdown table: one row per run, its evaluation returns at every env-step count any run
-/// evaluated at (`—` where it did not), then its best.
-fn table(runs: &[(String, Vec<(u64, f64)>)]) -> String {
-    let mut steps: Vec<u64> = runs.iter().flat_map(|r| r.1.iter().map(|p| p.0)).collect();
+/// evaluated at (`—` where it did not), then its best; then, for every label with several runs,
+/// their mean ± 95 % confidence half-width where all of them evaluated.
+fn table(runs: &[Run]) -> String {
+    let mut steps: Vec<u64> = runs
+        .iter()
+        .flat_map(|r| r.evals.iter().map(|p| p.0))
+        .collect();
     steps.sort_unstable();
     steps.dedup();
     let mut out = String::from("| run |");
@@ -41,55 +121,98 @@ fn table(runs: &[(String, Vec<(u64, f64)>)]) -> String {
     out.push_str(" best |\n|---|");
     out.push_str(&"---|".repeat(steps.len() + 1));
     out.push('\n');
-    for (label, evals) in runs {
-        let _ = write!(out, "| {label} |");
+    let groups = groups(runs);
+    for group in &groups {
+        for run in &group.runs {
+            match group.runs.len() {
+                1 => {
+                    let _ = write!(out, "| {} |", run.label);
+                }
+                _ => {
+                    let _ = write!(out, "| {} ({}) |", run.label, run.name);
+                }
+            }
+            for s in &steps {
+                match run.evals.iter().find(|p| p.0 == *s) {
+                    Some(p) => {
+                        let _ = write!(out, " {:.0} |", p.1);
+                    }
+                    None => out.push_str(" — |"),
+                }
+            }
+            let best = run
+                .evals
+                .iter()
+                .map(|p| p.1)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let _ = writeln!(out, " {best:.0} |");
+        }
+    }
+    for group in groups.iter().filter(|g| g.runs.len() > 1) {
+        let _ = write!(
+            out,
+            "| **{}**, mean ± 95 % of {} runs |",
+            group.label,
+            group.runs.len()
+        );
+        let aligned = group.aligned();
+        let mut best = f64::NEG_INFINITY;
         for s in &steps {
-            match evals.iter().find(|p| p.0 == *s) {
-                Some(p) => {
-                    let _ = write!(out, " {:.0} |", p.1);
+            match aligned.iter().find(|a| a.0 == *s) {
+                Some((_, values)) => {
+                    let (mean, half) = mean_ci(values);
+                    best = best.max(mean);
+                    let _ = write!(out, " {mean:.0} ± {half:.0} |");
                 }
                 None => out.push_str(" — |"),
             }
         }
-        let best = evals.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
         let _ = writeln!(out, " {best:.0} |");
     }
     out
 }
 
+/// One `DIR[=LABEL[=SCALE]]` argument read into its run.
+fn run(arg: &str) -> anyhow::Result<Run> {
+    let mut parts = arg.split('=');
+    let dir = PathBuf::from(parts.next().unwrap_or_default());
+    let name = dir
+        .file_name()
+        .map_or(arg.to_owned(), |n| n.to_string_lossy().into());
+    let label = parts.next().map_or_else(|| name.clone(), str::to_owned);
+    let scale: u64 = match parts.next() {
+        Some(s) => s
+            .parse()
+            .ok()
+            .filter(|&k| k >= 1)
+            .with_context(|| format!("{arg}: the step scale must be an integer ≥ 1"))?,
+        None => 1,
+    };
+    let mut stats = RunStats::from_csv(&dir.join("metrics.csv"))
+        .with_context(|| format!("reading the run {}", dir.display()))?;
+    stats.evals.iter_mut().for_each(|p| p.0 *= scale);
+    anyhow::ensure!(
+        !stats.evals.is_empty(),
+        "{}: the run has no evaluation yet",
+        dir.display()
+    );
+    Ok(Run {
+        label,
+        name,
+        evals: stats.evals,
+    })
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    let mut runs = Vec::new();
-    for arg in &cli.runs {
-        let mut parts = arg.split('=');
-        let dir = PathBuf::from(parts.next().unwrap_or_default());
-        let label = parts.next().map_or_else(
-            || {
-                dir.file_name()
-                    .map_or(arg.clone(), |n| n.to_string_lossy().into())
-            },
-            str::to_owned,
-        );
-        let scale: u64 = match parts.next() {
-            Some(s) => s
-                .parse()
-                .ok()
-                .filter(|&k| k >= 1)
-                .with_context(|| format!("{arg}: the step scale must be an integer ≥ 1"))?,
-            None => 1,
-        };
-        let mut stats = RunStats::from_csv(&dir.join("metrics.csv"))
-            .with_context(|| format!("reading the run {}", dir.display()))?;
-        stats.evals.iter_mut().for_each(|p| p.0 *= scale);
-        anyhow::ensure!(
-            !stats.evals.is_empty(),
-            "{}: the run has no evaluation yet",
-            dir.display()
-        );
-        runs.push((label, stats.evals));
-    }
+    let runs = cli
+        .runs
+        .iter()
+        .map(|a| run(a))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     println!("{}", table(&runs));
-    cash_deploy::plot::curves(&cli.out, &cli.title, &runs)?;
+    let curves: Vec<Curve> = groups(&runs).iter().map(Group::curve).collect();
+    cash_deploy::plot::curves(&cli.out, &cli.title, &curves)?;
     eprintln!("wrote {}", cli.out.display());
     Ok(())
 }
@@ -98,15 +221,47 @@ fn main() -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    fn run(label: &str, name: &str, evals: &[(u64, f64)]) -> Run {
+        Run {
+            label: label.to_owned(),
+            name: name.to_owned(),
+            evals: evals.to_vec(),
+        }
+    }
+
     #[test]
     fn the_table_aligns_runs_on_their_evaluation_steps() {
         let runs = vec![
-            ("a".to_owned(), vec![(10_000, 1.0), (20_000, 2.4)]),
-            ("b".to_owned(), vec![(20_000, -3.0)]),
+            run("a", "a", &[(10_000, 1.0), (20_000, 2.4)]),
+            run("b", "b", &[(20_000, -3.0)]),
         ];
         assert_eq!(
             table(&runs),
             "| run | 10k | 20k | best |\n|---|---|---|---|\n| a | 1 | 2 | 2 |\n| b | — | -3 | -3 |\n"
         );
+    }
+
+    #[test]
+    fn runs_sharing_a_label_get_a_mean_row_where_all_of_them_evaluated() {
+        let runs = vec![
+            run("A", "a-s1", &[(10_000, 1.0), (20_000, 4.0)]),
+            run("B", "b-s1", &[(10_000, 7.0)]),
+            run("A", "a-s2", &[(10_000, 3.0), (20_000, 6.0)]),
+            run("A", "a-s3", &[(10_000, 2.0)]),
+        ];
+        // At 10k all three A runs evaluated: mean 2, sd 1, 4.303 / √3 = 2.48; at 20k only two.
+        assert_eq!(
+            table(&runs),
+            "| run | 10k | 20k | best |\n|---|---|---|---|\n\
+             | A (a-s1) | 1 | 4 | 4 |\n| A (a-s2) | 3 | 6 | 6 |\n| A (a-s3) | 2 | — | 2 |\n\
+             | B | 7 | — | 7 |\n\
+             | **A**, mean ± 95 % of 3 runs | 2 ± 2 | — | 2 |\n"
+        );
+        let curves: Vec<Curve> = groups(&runs).iter().map(Group::curve).collect();
+        assert_eq!(curves.len(), 2);
+        assert_eq!(curves[0].points, vec![(10_000, 2.0)]);
+        assert_eq!(curves[0].band, vec![(10_000, 1.0, 3.0)]);
+        assert_eq!(curves[1].points, vec![(10_000, 7.0)]);
+        assert!(curves[1].band.is_empty());
     }
 }

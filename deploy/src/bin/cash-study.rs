@@ -8,8 +8,8 @@ use std::path::PathBuf;
 
 use cash_cache_server::study::gridworld::{Grid, Reward, Task};
 use cash_cache_server::study::tabular::{learn, CachedTable, Outcome, Rollout, Settings, Trust};
+use cash_deploy::stats::mean_ci;
 use clap::Parser;
-use statrs::distribution::{ContinuousCDF, StudentsT};
 
 /// Runs the tabular CASH study and writes its tables and plots.
 #[derive(Parser)]
@@ -26,18 +26,6 @@ struct Cli {
 /// The conditions the horizon sweeps vary.
 const HELPFUL: &str = "CASH, helpful: reward ×10";
 const ADVERSARIAL: &str = "CASH, adversarial";
-
-/// Mean and half-width of the 95 % confidence interval (Student's t).
-fn mean_ci(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    if values.len() < 2 {
-        return (mean, f64::NAN);
-    }
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    let t = StudentsT::new(0.0, 1.0, n - 1.0).map_or(1.96, |d| d.inverse_cdf(0.975));
-    (mean, t * (var / n).sqrt())
-}
 
 /// One condition's outcomes over the seeds.
 #[derive(Clone)]
