@@ -54,50 +54,44 @@ impl CashSummary {
             let text = std::fs::read_to_string(&path)?;
             for (n, line) in text.lines().enumerate().skip(1) {
                 let at = |e: String| anyhow::anyhow!("{}:{}: {e}: {line}", path.display(), n + 1);
-                let env_steps: u64 = line
-                    .split(',')
-                    .next()
-                    .and_then(|v| v.parse().ok())
-                    .ok_or_else(|| at("column 1 is not a whole number".into()))?;
+                let row: Vec<&str> = line.split(',').collect();
+                let env_steps = column(&row, 0).map_err(at)?;
                 let phase = ends.partition_point(|&end| end <= env_steps);
-                phases[phase].add(line).map_err(at)?;
+                phases[phase].add(&row).map_err(at)?;
             }
         }
         Ok(found.then_some(phases))
     }
 
-    fn add(&mut self, row: &str) -> Result<(), String> {
-        let f: Vec<&str> = row.split(',').collect();
-        let int = |i: usize| -> Result<u64, String> {
-            f.get(i)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| format!("column {} is not a whole number", i + 1))
-        };
-        let c = self.by_policy.entry(int(2)?).or_default();
+    /// Counts one decision log row, split into its columns.
+    fn add(&mut self, row: &[&str]) -> Result<(), String> {
+        let c = self.by_policy.entry(column(row, 2)?).or_default();
         c.decisions += 1;
         // An unanswered decision has no distance.
-        c.distance_sum += f.get(3).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-        c.trust_steps += int(8)?;
-        self.sim_env_steps += int(9)?;
+        c.distance_sum += row
+            .get(3)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0);
+        c.trust_steps += column(row, 8)?;
+        self.sim_env_steps += column(row, 9)?;
         Ok(())
+    }
+
+    /// Decisions of every policy together.
+    fn decisions(&self) -> u64 {
+        self.by_policy.values().map(|c| c.decisions).sum()
     }
 
     /// One line: decisions, each policy's share and mean distance, simulated per real env step.
     /// `names` gives the stored policies' names; `real_env_steps` the run's env steps.
     pub fn line(&self, names: &BTreeMap<u64, String>, real_env_steps: u64) -> String {
-        let total: u64 = self.by_policy.values().map(|c| c.decisions).sum();
+        let total = self.decisions();
         let mut out = format!("CASH: {total} decisions");
-        for (id, c) in &self.by_policy {
-            let name = match id {
-                0 => "online".to_owned(),
-                id => names
-                    .get(id)
-                    .cloned()
-                    .unwrap_or_else(|| format!("policy {id}")),
-            };
+        for (&id, c) in &self.by_policy {
             let _ = write!(
                 out,
-                "; {name} {:.1} % (mean distance {:.2}, mean m {:.1})",
+                "; {} {:.1} % (mean distance {:.2}, mean m {:.1})",
+                policy_name(id, names),
                 100.0 * c.decisions as f64 / total.max(1) as f64,
                 c.distance_sum / c.decisions as f64,
                 c.trust_steps as f64 / c.decisions as f64,
@@ -113,6 +107,24 @@ impl CashSummary {
     }
 }
 
+/// Column `i` of a decision log row as a whole number.
+fn column(row: &[&str], i: usize) -> Result<u64, String> {
+    row.get(i)
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| format!("column {} is not a whole number", i + 1))
+}
+
+/// A policy's name in the tables: 0 is the online policy, the rest as the store names them.
+fn policy_name(id: u64, names: &BTreeMap<u64, String>) -> String {
+    match id {
+        0 => "online".to_owned(),
+        id => names
+            .get(&id)
+            .cloned()
+            .unwrap_or_else(|| format!("policy {id}")),
+    }
+}
+
 /// The phases of [`CashSummary::read_phases`] as a markdown table: decisions, each policy's
 /// share (named by `names`; 0 is the online policy) and the chosen policy's mean distance.
 pub fn phase_table(phases: &[CashSummary], ends: &[u64], names: &BTreeMap<u64, String>) -> String {
@@ -120,23 +132,16 @@ pub fn phase_table(phases: &[CashSummary], ends: &[u64], names: &BTreeMap<u64, S
         .iter()
         .flat_map(|p| p.by_policy.keys().copied())
         .collect();
-    let name = |id: u64| match id {
-        0 => "online".to_owned(),
-        id => names
-            .get(&id)
-            .cloned()
-            .unwrap_or_else(|| format!("policy {id}")),
-    };
     let k = |v: u64| format!("{}k", v / 1000);
     let mut out = String::from("| env steps | decisions |");
     for &id in &ids {
-        let _ = write!(out, " {} |", name(id));
+        let _ = write!(out, " {} |", policy_name(id, names));
     }
     out.push_str(" mean distance of the chosen |\n|---|---|");
     out.push_str(&"---|".repeat(ids.len() + 1));
     out.push('\n');
     for (i, phase) in phases.iter().enumerate() {
-        let total: u64 = phase.by_policy.values().map(|c| c.decisions).sum();
+        let total = phase.decisions();
         if total == 0 {
             continue;
         }
@@ -202,10 +207,7 @@ mod tests {
         let phases = CashSummary::read_phases(dir.path(), &ends)
             .unwrap()
             .unwrap();
-        let counts: Vec<u64> = phases
-            .iter()
-            .map(|p| p.by_policy.values().map(|c| c.decisions).sum())
-            .collect();
+        let counts: Vec<u64> = phases.iter().map(CashSummary::decisions).collect();
         assert_eq!(counts, [2, 1, 1]);
         let names = BTreeMap::from([(1, "walk".to_owned()), (2, "stand".to_owned())]);
         assert_eq!(

@@ -40,6 +40,13 @@ struct Run {
     evals: Vec<(u64, f64)>,
 }
 
+impl Run {
+    /// The return evaluated at `env_steps`, if the run evaluated there.
+    fn at(&self, env_steps: u64) -> Option<f64> {
+        self.evals.iter().find(|p| p.0 == env_steps).map(|p| p.1)
+    }
+}
+
 /// The runs of one label, in the order the label first appeared.
 struct Group<'a> {
     label: &'a str,
@@ -53,11 +60,7 @@ impl Group<'_> {
         first
             .iter()
             .filter_map(|&(step, _)| {
-                let values: Option<Vec<f64>> = self
-                    .runs
-                    .iter()
-                    .map(|r| r.evals.iter().find(|p| p.0 == step).map(|p| p.1))
-                    .collect();
+                let values: Option<Vec<f64>> = self.runs.iter().map(|r| r.at(step)).collect();
                 values.map(|v| (step, v))
             })
             .collect()
@@ -73,7 +76,6 @@ impl Group<'_> {
             };
         }
         let aligned = self.aligned();
-        let extreme = |v: &[f64], pick: fn(f64, f64) -> f64| v.iter().copied().reduce(pick);
         Curve {
             label: format!(
                 "{} (mean of {} runs, shaded: their range)",
@@ -83,7 +85,11 @@ impl Group<'_> {
             points: aligned.iter().map(|(s, v)| (*s, mean_ci(v).0)).collect(),
             band: aligned
                 .iter()
-                .filter_map(|(s, v)| Some((*s, extreme(v, f64::min)?, extreme(v, f64::max)?)))
+                .map(|(s, v)| {
+                    let low = v.iter().copied().fold(f64::INFINITY, f64::min);
+                    let high = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    (*s, low, high)
+                })
                 .collect(),
         }
     }
@@ -124,52 +130,53 @@ fn table(runs: &[Run]) -> String {
     let groups = groups(runs);
     for group in &groups {
         for run in &group.runs {
-            match group.runs.len() {
-                1 => {
-                    let _ = write!(out, "| {} |", run.label);
-                }
-                _ => {
-                    let _ = write!(out, "| {} ({}) |", run.label, run.name);
-                }
-            }
-            for s in &steps {
-                match run.evals.iter().find(|p| p.0 == *s) {
-                    Some(p) => {
-                        let _ = write!(out, " {:.0} |", p.1);
-                    }
-                    None => out.push_str(" — |"),
-                }
-            }
-            let best = run
-                .evals
-                .iter()
-                .map(|p| p.1)
-                .fold(f64::NEG_INFINITY, f64::max);
-            let _ = writeln!(out, " {best:.0} |");
+            let label = match group.runs.len() {
+                1 => run.label.clone(),
+                _ => format!("{} ({})", run.label, run.name),
+            };
+            let cell = |s: u64| {
+                let value = run.at(s)?;
+                Some((value, format!("{value:.0}")))
+            };
+            table_row(&mut out, &label, &steps, cell);
         }
     }
     for group in groups.iter().filter(|g| g.runs.len() > 1) {
-        let _ = write!(
-            out,
-            "| **{}**, mean ± 95 % of {} runs |",
+        let label = format!(
+            "**{}**, mean ± 95 % of {} runs",
             group.label,
             group.runs.len()
         );
         let aligned = group.aligned();
-        let mut best = f64::NEG_INFINITY;
-        for s in &steps {
-            match aligned.iter().find(|a| a.0 == *s) {
-                Some((_, values)) => {
-                    let (mean, half) = mean_ci(values);
-                    best = best.max(mean);
-                    let _ = write!(out, " {mean:.0} ± {half:.0} |");
-                }
-                None => out.push_str(" — |"),
-            }
-        }
-        let _ = writeln!(out, " {best:.0} |");
+        let cell = |s: u64| {
+            let (mean, half) = mean_ci(&aligned.iter().find(|a| a.0 == s)?.1);
+            Some((mean, format!("{mean:.0} ± {half:.0}")))
+        };
+        table_row(&mut out, &label, &steps, cell);
     }
     out
+}
+
+/// One row of the table: `label`, a cell per env-step count from `cell` (its value and its text;
+/// `—` where it has none), and the best value.
+fn table_row(
+    out: &mut String,
+    label: &str,
+    steps: &[u64],
+    cell: impl Fn(u64) -> Option<(f64, String)>,
+) {
+    let _ = write!(out, "| {label} |");
+    let mut best = f64::NEG_INFINITY;
+    for &s in steps {
+        match cell(s) {
+            Some((value, text)) => {
+                best = best.max(value);
+                let _ = write!(out, " {text} |");
+            }
+            None => out.push_str(" — |"),
+        }
+    }
+    let _ = writeln!(out, " {best:.0} |");
 }
 
 /// One `DIR[=LABEL[=SCALE]]` argument read into its run.
@@ -221,7 +228,7 @@ fn main() -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    fn run(label: &str, name: &str, evals: &[(u64, f64)]) -> Run {
+    fn fixture(label: &str, name: &str, evals: &[(u64, f64)]) -> Run {
         Run {
             label: label.to_owned(),
             name: name.to_owned(),
@@ -232,8 +239,8 @@ mod tests {
     #[test]
     fn the_table_aligns_runs_on_their_evaluation_steps() {
         let runs = vec![
-            run("a", "a", &[(10_000, 1.0), (20_000, 2.4)]),
-            run("b", "b", &[(20_000, -3.0)]),
+            fixture("a", "a", &[(10_000, 1.0), (20_000, 2.4)]),
+            fixture("b", "b", &[(20_000, -3.0)]),
         ];
         assert_eq!(
             table(&runs),
@@ -244,10 +251,10 @@ mod tests {
     #[test]
     fn runs_sharing_a_label_get_a_mean_row_where_all_of_them_evaluated() {
         let runs = vec![
-            run("A", "a-s1", &[(10_000, 1.0), (20_000, 4.0)]),
-            run("B", "b-s1", &[(10_000, 7.0)]),
-            run("A", "a-s2", &[(10_000, 3.0), (20_000, 6.0)]),
-            run("A", "a-s3", &[(10_000, 2.0)]),
+            fixture("A", "a-s1", &[(10_000, 1.0), (20_000, 4.0)]),
+            fixture("B", "b-s1", &[(10_000, 7.0)]),
+            fixture("A", "a-s2", &[(10_000, 3.0), (20_000, 6.0)]),
+            fixture("A", "a-s3", &[(10_000, 2.0)]),
         ];
         // At 10k all three A runs evaluated: mean 2, sd 1, 4.303 / √3 = 2.48; at 20k only two.
         assert_eq!(
