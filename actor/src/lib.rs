@@ -35,6 +35,11 @@ use policy::ActorPolicy;
 /// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor
 /// how many env steps it had already contributed.
 const RESUME_WAIT: Duration = Duration::from_millis(1500);
+/// How long a restarted actor waits for two publications newer than the one it found: the count
+/// in the found one may predate samples its killed predecessor delivered but the learner had not
+/// yet taken; a publication made after this actor started was made after they were taken (two,
+/// because the first may have been computed before the learner's last drain).
+const FRESH_COUNT_WAIT: Duration = Duration::from_secs(10);
 /// Longest sleep while waiting for budget, after which the actor checks for termination again.
 const BUDGET_WAIT: Duration = Duration::from_millis(500);
 /// Longest wait for the planner's answer before the actor acts with the policy network instead.
@@ -121,7 +126,7 @@ pub fn run(
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
     };
-    let transitions = TransitionsOut::open(
+    let mut transitions = TransitionsOut::open(
         &node,
         sizing,
         layout,
@@ -174,6 +179,9 @@ pub fn run(
     services::sleep_until_woken(&waitset, RESUME_WAIT)?;
     params.ready.clear();
     policy.take_latest(&params)?;
+    if policy.header.is_some_and(|h| h.actor_env_steps[index] > 0) {
+        await_fresh_count(&waitset, &params, &mut policy)?;
+    }
     let mut summary = ActorSummary {
         env_steps: policy
             .header
@@ -196,11 +204,17 @@ pub fn run(
     }
     let mut records: Vec<f32> =
         Vec::with_capacity((config.actor.publish_batch + n_envs) * layout.stride());
-    let flush = |records: &mut Vec<f32>, steps: u64| -> anyhow::Result<()> {
-        if !records.is_empty() {
-            transitions.send(records, steps)?;
-            records.clear();
-        }
+    // Agent steps recorded as bad as of the last sample sent: the next sample's span covers the
+    // ones since, which carry no record.
+    let mut bad_sent = summary.bad_steps;
+    let mut flush = |transitions: &mut TransitionsOut,
+                     records: &mut Vec<f32>,
+                     summary: &ActorSummary|
+     -> anyhow::Result<()> {
+        let skipped = (summary.bad_steps - bad_sent) as u32;
+        transitions.send(records, skipped, summary.env_steps)?;
+        bad_sent = summary.bad_steps;
+        records.clear();
         Ok(())
     };
     let evaluates = index == 0 && config.actor.eval_every > 0;
@@ -213,7 +227,8 @@ pub fn run(
             tracing::info!("termination requested");
             break;
         }
-        policy.take_latest(&params)?;
+        take_and_confirm(&mut policy, &params, &mut transitions, index)?;
+        transitions.resend_stale()?;
         if summary.env_steps >= my_total {
             break;
         }
@@ -228,10 +243,9 @@ pub fn run(
                 version = policy.header.map(|h| h.version),
                 "waiting for budget"
             );
-            // An empty sample still carries this actor's step count: a learner restarted from
-            // an older checkpoint learns where the actor is and grants budget from there.
-            transitions.send(&records, summary.env_steps)?;
-            records.clear();
+            // Even an empty sample carries this actor's step count: a restarted learner learns
+            // where the actor is and grants budget from there.
+            flush(&mut transitions, &mut records, &summary)?;
             if !services::sleep_until_woken(&waitset, BUDGET_WAIT)? {
                 break;
             }
@@ -282,7 +296,7 @@ pub fn run(
             }
         }
         if records.len() >= config.actor.publish_batch * layout.stride() {
-            flush(&mut records, summary.env_steps)?;
+            flush(&mut transitions, &mut records, &summary)?;
         }
         if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
             next_eval += config.actor.eval_every;
@@ -313,9 +327,54 @@ pub fn run(
         }
     }
     summary.cash = cash.map(|(c, _)| c.totals);
-    flush(&mut records, summary.env_steps)?;
-    wait_until_received(&waitset, &params, &mut policy, index, summary.env_steps);
+    flush(&mut transitions, &mut records, &summary)?;
+    wait_until_received(
+        (&waitset, &params, &mut transitions),
+        &mut policy,
+        index,
+        summary.env_steps,
+    );
     Ok(summary)
+}
+
+/// Takes the latest parameters; a new publication confirms this actor's samples up to the
+/// learner's count of its env steps.
+fn take_and_confirm(
+    policy: &mut ActorPolicy,
+    params: &ParamsIn,
+    transitions: &mut TransitionsOut,
+    index: usize,
+) -> Result<(), services::ServiceError> {
+    let before = policy.header.map(|h| h.version);
+    policy.take_latest(params)?;
+    if let Some(h) = policy.header.filter(|h| Some(h.version) != before) {
+        transitions.publication_seen();
+        transitions.confirm(h.actor_env_steps[index]);
+    }
+    Ok(())
+}
+
+/// Waits (at most `FRESH_COUNT_WAIT`) for two publications newer than the one `policy` holds.
+fn await_fresh_count(
+    waitset: &WaitSet<Ipc>,
+    params: &ParamsIn,
+    policy: &mut ActorPolicy,
+) -> anyhow::Result<()> {
+    let found = policy.header.map_or(0, |h| h.version);
+    let deadline = std::time::Instant::now() + FRESH_COUNT_WAIT;
+    while policy.header.is_some_and(|h| h.version < found + 2) {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        if left.is_zero() {
+            tracing::warn!("no fresh publication from the learner; resuming from the count found");
+            break;
+        }
+        if !services::sleep_until_woken(waitset, left.min(BUDGET_WAIT))? {
+            break;
+        }
+        params.ready.clear();
+        policy.take_latest(params)?;
+    }
+    Ok(())
 }
 
 /// The online policy's actions for the whole batch: planned (the environments in
@@ -398,10 +457,9 @@ const FINAL_WAIT: Duration = Duration::from_secs(10);
 
 /// Waits until the learner's parameters show that it received all `steps` of this actor: a
 /// publisher that exits while its samples are still unread in the learner's buffer takes them
-/// with it.
+/// with it. Unconfirmed samples are sent again meanwhile, as in the run.
 fn wait_until_received(
-    waitset: &WaitSet<Ipc>,
-    params: &ParamsIn,
+    (waitset, params, transitions): (&WaitSet<Ipc>, &ParamsIn, &mut TransitionsOut),
     policy: &mut ActorPolicy,
     index: usize,
     steps: u64,
@@ -422,8 +480,11 @@ fn wait_until_received(
             return;
         }
         params.ready.clear();
-        if let Err(e) = policy.take_latest(params) {
+        if let Err(e) = take_and_confirm(policy, params, transitions, index) {
             tracing::warn!(error = %e, "receiving parameters failed");
+        }
+        if let Err(e) = transitions.resend_stale() {
+            tracing::warn!(error = %e, "sending transitions again failed");
         }
     }
 }

@@ -163,10 +163,18 @@ impl<'a> Checked<'a> {
             let at = format!("candidate {i}: ");
             finite("candidates", &at, c.iter().map(|&x| f64::from(x)))?;
         }
-        if let NetworkKind::Tabular { states, actions } = kind {
-            index_in("state", state[0], *states)?;
-            for &a in &candidates {
-                index_in("candidates", a, *actions)?;
+        match kind {
+            NetworkKind::Tabular { states, actions } => {
+                index_in("state", state[0], *states)?;
+                for &a in &candidates {
+                    index_in("candidates", a, *actions)?;
+                }
+            }
+            NetworkKind::Tdmpc { .. } => {
+                within("state", "", state, STATE_BOUND)?;
+                for (i, c) in candidates.chunks_exact(action_dim).enumerate() {
+                    within("candidates", &format!("candidate {i}: "), c, ACTION_BOUND)?;
+                }
             }
         }
         Ok(Self {
@@ -175,6 +183,26 @@ impl<'a> Checked<'a> {
             k,
             estimates,
         })
+    }
+}
+
+/// Candidate actions of a TD-MPC policy are in the networks' units: π and the planner emit
+/// [-1, 1], and a Q outside that box was never trained (its ε would mean nothing).
+pub const ACTION_BOUND: f32 = 1.0;
+/// States beyond this magnitude are refused: no task we ship comes near it (MuJoCo resets a
+/// simulation past 1e10), and a Q of such a state is noise.
+pub const STATE_BOUND: f32 = 1e6;
+
+fn within(field: &'static str, prefix: &str, values: &[f32], bound: f32) -> Result<(), QueryError> {
+    match values.iter().position(|x| x.abs() > bound) {
+        Some(i) => Err(invalid(
+            field,
+            format!(
+                "{prefix}value {} at {i} lies outside [-{bound}, {bound}]",
+                values[i]
+            ),
+        )),
+        None => Ok(()),
     }
 }
 
@@ -249,4 +277,43 @@ pub fn rank<'p>(
         chosen,
         gap,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tdmpc_queries_out_of_bounds_are_refused_by_field() {
+        let kind = NetworkKind::Tdmpc {
+            obs_dim: 2,
+            act_dim: 1,
+            config: Default::default(),
+        };
+        let check = |state: &[f32], candidates: Vec<f32>| match Checked::new(
+            &kind,
+            8,
+            state,
+            candidates,
+            &[1.0, 2.0, 3.0],
+        ) {
+            Ok(_) => "ok".to_owned(),
+            Err(QueryError::Invalid { field, message }) => format!("{field}: {message}"),
+            Err(e) => panic!("{e:?}"),
+        };
+        assert_eq!(check(&[0.5, -3.0], vec![-1.0, 0.0, 1.0]), "ok");
+        for bad in [5.0, -7.0, 2e38] {
+            let got = check(&[0.5, -3.0], vec![0.0, bad, 0.5]);
+            assert!(
+                got.starts_with("candidates: candidate 1: value")
+                    && got.contains("outside [-1, 1]"),
+                "{got}"
+            );
+        }
+        let got = check(&[0.5, 3e7], vec![0.0, 0.1, 0.5]);
+        assert!(
+            got.starts_with("state: value 30000000 at 1 lies outside"),
+            "{got}"
+        );
+    }
 }

@@ -147,11 +147,15 @@ fn iox_transitions_in(scope: &RunScope, batch: usize, total: usize) -> (usize, f
 fn iox_actor(run_id: &str, batch: usize, total: usize) {
     let scope = RunScope::new(run_id).unwrap();
     let node = services::node(&scope, "bench-actor").unwrap();
-    let tx = TransitionsOut::open(&node, Sizing { actors: 1 }, LAYOUT, 0, batch).unwrap();
+    let mut tx = TransitionsOut::open(&node, Sizing { actors: 1 }, LAYOUT, 0, batch).unwrap();
     let data = records(batch);
     std::thread::sleep(Duration::from_millis(100)); // let the subscriber connect
     for i in 0..total / batch {
-        tx.send(&data, (i * batch) as u64).unwrap();
+        let steps = ((i + 1) * batch) as u64;
+        tx.send(&data, 0, steps).unwrap();
+        // The bench's reader confirms nothing: what was delivered is forgotten at once, so the
+        // figure counts the actor's copy into its outbox and the delivery, as in a run.
+        tx.confirm(steps);
     }
     wait_for_parent();
 }

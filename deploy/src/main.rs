@@ -124,10 +124,17 @@ fn run(
             bin_dir,
         },
     ))?;
+    let restarts = outcome
+        .restart_log
+        .iter()
+        .map(|(process, cause, t)| format!("{process} at {t:.0} s ({cause})"))
+        .collect::<Vec<_>>();
     println!(
-        "run {} {}: {} env steps, {} updates, last evaluation return {}, {} restarts, {:.0} s",
+        "run {} {}: {} env steps, {} updates, last evaluation return {}, {} restarts{}, {:.0} s",
         outcome.run_dir.display(),
-        if outcome.interrupted {
+        if outcome.already_finished {
+            "had already finished; nothing to do"
+        } else if outcome.interrupted {
             "stopped"
         } else {
             "finished"
@@ -136,6 +143,11 @@ fn run(
         outcome.updates,
         outcome.last_eval.map_or("-".into(), |r| format!("{r:.1}")),
         outcome.restarts,
+        if restarts.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", restarts.join(", "))
+        },
         outcome.wall_s
     );
     match cash_summary(&outcome.run_dir, outcome.env_steps) {

@@ -12,7 +12,7 @@ use cash_proto::{MetricKind, MetricsSample, RunScope};
 use iceoryx2::prelude::*;
 
 /// Column names of metrics.csv.
-pub const CSV_HEADER: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len";
+pub const CSV_HEADER: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len,cause";
 
 /// Starts the thread that receives metrics records and sends them to `out` until `stop` is set.
 /// iceoryx2 ports are not `Send`, so the node and its ports live and die on that thread.
@@ -61,6 +61,8 @@ pub struct RunStats {
     pub losses: Vec<(u64, f64, f64)>,
     /// Learner updates so far.
     pub updates: u64,
+    /// Env steps the learner had received at its latest report.
+    pub learner_env_steps: u64,
     /// Learner updates per second in the latest report.
     pub updates_per_s: f64,
 }
@@ -74,9 +76,14 @@ impl RunStats {
         }
     }
 
-    /// Env steps of all actors together.
+    /// Env steps of all actors together: what they reported with their episodes, or what the
+    /// learner had received at its latest report if that is more (an actor reports only at the
+    /// end of an episode; the learner's last report is exact).
     pub fn env_steps(&self) -> u64 {
-        self.actor_steps.iter().sum()
+        self.actor_steps
+            .iter()
+            .sum::<u64>()
+            .max(self.learner_env_steps)
     }
 
     /// Mean return of the last `n` training episodes.
@@ -114,6 +121,7 @@ impl RunStats {
             }
             MetricKind::Train => {
                 self.updates = r.updates;
+                self.learner_env_steps = self.learner_env_steps.max(r.env_steps);
                 self.updates_per_s = f64::from(r.values[4]);
                 self.losses
                     .push((r.updates, f64::from(r.values[0]), f64::from(r.values[1])));
@@ -139,6 +147,7 @@ impl RunStats {
             match f.get(1).copied() {
                 Some("episode") => stats.episodes.push((num(3)? as u64, num(5)?)),
                 Some("eval") => stats.evals.push((num(3)? as u64, num(5)?)),
+                Some("restart") => {}
                 Some("train") => {
                     stats.updates = num(4)? as u64;
                     stats.losses.push((stats.updates, num(7)?, num(8)?));
@@ -201,17 +210,39 @@ impl CsvWriter {
         )?;
         match kind {
             MetricKind::Episode | MetricKind::Eval => {
-                writeln!(self.file, "{},{},,,,,,", r.episode_return, r.episode_length)
+                writeln!(
+                    self.file,
+                    "{},{},,,,,,,",
+                    r.episode_return, r.episode_length
+                )
             }
             MetricKind::Train => {
                 let v = r.values;
                 writeln!(
                     self.file,
-                    ",,{},{},{},{},{},{}",
+                    ",,{},{},{},{},{},{},",
                     v[0], v[1], v[2], v[3], v[4], v[5]
                 )
             }
         }
+    }
+
+    /// Appends a `restart` row: `process` exited with `cause` and is being restarted.
+    pub fn write_restart(
+        &mut self,
+        process: &str,
+        cause: &str,
+        env_steps: u64,
+        updates: u64,
+    ) -> std::io::Result<()> {
+        let t = self.started.elapsed().as_secs_f64();
+        let cause = cause.replace(',', ";");
+        writeln!(
+            self.file,
+            "{t:.3},restart,{process},{env_steps},{updates},,,,,,,,,{cause}"
+        )?;
+        // A restart is rare and the moment worth keeping: on disk at once.
+        self.file.flush()
     }
 
     /// Pushes buffered rows to the file.

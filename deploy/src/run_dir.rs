@@ -16,9 +16,23 @@ pub struct RunDir {
 
 impl RunDir {
     /// Creates `runs_dir/<id>/` with its `logs/` and `checkpoints/` and writes the resolved config.
-    /// An existing run directory is reused (the learner then resumes from its checkpoints).
+    /// An existing run directory is reused (the learner then resumes from its checkpoints and
+    /// replay log) only for the same config: another one is refused, naming the first field that
+    /// differs (`[supervisor]` may change).
     pub fn create(runs_dir: &Path, id: &str, config: &RunConfig) -> anyhow::Result<Self> {
         let root = runs_dir.join(id);
+        let existing = root.join("config.toml");
+        if existing.is_file() {
+            let before = RunConfig::load(&existing)?;
+            if let Some((field, was, now)) = before.first_difference(config) {
+                anyhow::bail!(
+                    "run {id} exists with another config: `{field}` is {was} in {} and {now} \
+                     in this one; resume it with its own config (or the same --seed), or start \
+                     a new run id",
+                    existing.display()
+                );
+            }
+        }
         for dir in [root.join("logs"), root.join("checkpoints")] {
             std::fs::create_dir_all(&dir)
                 .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
@@ -75,6 +89,10 @@ impl RunDir {
     /// Checkpoints of the learner.
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoints")
+    }
+    /// Written when the run finished (not when it was stopped): what it reached.
+    pub fn finished_json(&self) -> PathBuf {
+        self.root.join("finished.json")
     }
     /// The live process table (`{"learner": pid, "actor-0": pid, …}`), rewritten at each start.
     pub fn processes_json(&self) -> PathBuf {

@@ -1,6 +1,9 @@
-//! Starts the processes of a run, restarts a crashed one with exponential backoff up to a limit,
-//! stops them all on Ctrl-C/SIGTERM or when the actors have finished, and removes the run's
-//! iceoryx2 resources at the end.
+//! Starts the processes of a run, restarts a crashed one with exponential backoff up to a limit
+//! within a time window, stops them all on Ctrl-C/SIGTERM/SIGHUP or when the actors have
+//! finished, and removes the run's iceoryx2 resources at the end. Its children die with it: each
+//! gets SIGTERM from the kernel when the supervisor dies, however it dies (PR_SET_PDEATHSIG), and
+//! ignores the hang-up that reaches the whole process group when a terminal closes, so that the
+//! supervisor stops them in order (final checkpoint first) instead.
 
 use std::collections::HashMap;
 use std::io::IsTerminal;
@@ -34,7 +37,7 @@ pub struct RunOptions {
 }
 
 /// What a finished run reports.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct RunOutcome {
     /// The run directory.
     pub run_dir: PathBuf,
@@ -50,6 +53,12 @@ pub struct RunOutcome {
     pub wall_s: f64,
     /// Whether the run stopped because it was asked to (signal) before finishing.
     pub interrupted: bool,
+    /// Every restart: process, how it had exited, seconds into this session.
+    #[serde(default)]
+    pub restart_log: Vec<(String, String, f64)>,
+    /// The run had finished before this start: nothing was run, the outcome is the one recorded.
+    #[serde(default)]
+    pub already_finished: bool,
 }
 
 struct Proc {
@@ -59,7 +68,11 @@ struct Proc {
     threads: usize,
     pid: Option<u32>,
     generation: u32,
-    restarts: u32,
+    /// When this process was restarted within the current window.
+    recent_restarts: std::collections::VecDeque<tokio::time::Instant>,
+    /// It ends by itself when the run is done (actors, learner), rather than serving until it
+    /// is stopped (planner, cache-server).
+    runs_to_end: bool,
     finished: bool,
     restart_at: Option<tokio::time::Instant>,
 }
@@ -74,7 +87,8 @@ impl Proc {
             threads,
             pid: None,
             generation: 0,
-            restarts: 0,
+            recent_restarts: Default::default(),
+            runs_to_end: matches!(binary, "cash-actor" | "cash-learner"),
             finished: false,
             restart_at: None,
         }
@@ -118,6 +132,14 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         .unwrap_or_else(|| RunDir::new_id(&config.run.name));
     let scope = RunScope::new(&id).map_err(anyhow::Error::msg)?;
     let dir = RunDir::create(&runs_dir, &id, &config)?;
+    if let Ok(text) = std::fs::read_to_string(dir.finished_json()) {
+        let mut outcome: RunOutcome = serde_json::from_str(&text).map_err(|e| {
+            anyhow::anyhow!("{}: not a run outcome: {e}", dir.finished_json().display())
+        })?;
+        outcome.already_finished = true;
+        tracing::info!(run_id = %id, "run already finished; nothing to do");
+        return Ok(outcome);
+    }
     let mut procs = vec![Proc::new(
         "learner".into(),
         "cash-learner",
@@ -174,12 +196,14 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
 
     let mut sigterm = signal(SignalKind::terminate())?;
     let mut sigint = signal(SignalKind::interrupt())?;
+    let mut sighup = signal(SignalKind::hangup())?;
     let mut tick = tokio::time::interval(Duration::from_millis(250));
     let mut last_plot = Instant::now();
     let mut interrupted = false;
     let mut failure: Option<String> = None;
-    let mut total_restarts = 0;
-    let backoff = |restarts: u32| {
+    let mut restart_log = Vec::new();
+    let window = Duration::from_secs(config.supervisor.restart_window_s);
+    let backoff = |restarts: usize| {
         let ms = config
             .supervisor
             .restart_backoff_ms
@@ -191,6 +215,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         tokio::select! {
             _ = sigterm.recv() => { interrupted = true; break; }
             _ = sigint.recv() => { interrupted = true; break; }
+            _ = sighup.recv() => { interrupted = true; break; }
             Some(record) = metrics_rx.recv() => {
                 metrics::ingest(&mut stats, &mut csv, &record)?;
                 progress.update(&stats);
@@ -198,19 +223,25 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
             Some(exit) = exit_rx.recv() => {
                 let Some(p) = exited(&mut procs, &exit) else { continue };
                 p.pid = None;
-                if exit.success && p.binary == "cash-actor" {
+                if exit.success && p.runs_to_end {
                     p.finished = true;
                     tracing::info!(process = %p.name, "finished");
-                } else if p.restarts >= config.supervisor.max_restarts {
-                    failure = Some(format!("{} exited ({}) and reached supervisor.max_restarts = {}; see {}", p.name, exit.status, config.supervisor.max_restarts, dir.stderr(&p.name).display()));
-                    break;
                 } else {
-                    let wait = backoff(p.restarts);
+                    let now = tokio::time::Instant::now();
+                    while p.recent_restarts.front().is_some_and(|t| now.duration_since(*t) >= window) {
+                        p.recent_restarts.pop_front();
+                    }
+                    if p.recent_restarts.len() >= config.supervisor.max_restarts as usize {
+                        failure = Some(format!("{} exited ({}) after {} restarts within supervisor.restart_window_s = {} s (supervisor.max_restarts = {}); see {}", p.name, exit.status, p.recent_restarts.len(), config.supervisor.restart_window_s, config.supervisor.max_restarts, dir.stderr(&p.name).display()));
+                        break;
+                    }
+                    let wait = backoff(p.recent_restarts.len());
                     tracing::warn!(process = %p.name, status = %exit.status, restart_in_ms = wait.as_millis() as u64, "process exited; restarting");
                     progress.println(format!("{} exited ({}); restarting in {} ms", p.name, exit.status, wait.as_millis()));
-                    p.restarts += 1;
-                    total_restarts += 1;
-                    p.restart_at = Some(tokio::time::Instant::now() + wait);
+                    csv.write_restart(&p.name, &exit.status, stats.env_steps(), stats.updates)?;
+                    restart_log.push((p.name.clone(), exit.status.clone(), started.elapsed().as_secs_f64()));
+                    p.recent_restarts.push_back(now);
+                    p.restart_at = Some(now + wait);
                 }
             }
             _ = tick.tick() => {
@@ -231,7 +262,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
                         tracing::warn!(error = %e, "curves.png not drawn");
                     }
                 }
-                if procs.iter().filter(|p| p.binary == "cash-actor").all(|p| p.finished) {
+                if procs.iter().filter(|p| p.runs_to_end).all(|p| p.finished) {
                     break;
                 }
             }
@@ -301,13 +332,22 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         env_steps: stats.env_steps(),
         updates: stats.updates,
         last_eval: stats.evals.last().map(|e| e.1),
-        restarts: total_restarts,
+        restarts: restart_log.len() as u32,
         wall_s: started.elapsed().as_secs_f64(),
         interrupted,
+        restart_log,
+        already_finished: false,
     };
     match failure {
         Some(f) => Err(anyhow::anyhow!(f)),
-        None => Ok(outcome),
+        None => {
+            if !interrupted {
+                let path = dir.finished_json();
+                std::fs::write(&path, serde_json::to_vec_pretty(&outcome)?)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))?;
+            }
+            Ok(outcome)
+        }
     }
 }
 
@@ -317,7 +357,27 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .append(true)
         .open(dir.stderr(&p.name))?;
     let bin = std::env::current_exe()?.with_file_name(p.binary);
-    let mut child = tokio::process::Command::new(&bin)
+    let supervisor = std::process::id() as libc::pid_t;
+    let mut command = tokio::process::Command::new(&bin);
+    // SAFETY: between fork and exec the closure makes only async-signal-safe calls (prctl,
+    // signal, getppid, _exit) and touches no memory of the parent.
+    unsafe {
+        command.pre_exec(move || {
+            // SIGTERM when the thread that forked us (the supervisor's only runtime thread)
+            // dies, SIGKILL included: a clean stop, final checkpoint and all.
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // A supervisor that died before the line above leaves us re-parented already.
+            if libc::getppid() != supervisor {
+                libc::_exit(1);
+            }
+            // The terminal's hang-up reaches the whole group; the supervisor stops us in order.
+            libc::signal(libc::SIGHUP, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let mut child = command
         .arg("--config")
         .arg(dir.config())
         .arg("--run-id")

@@ -51,6 +51,53 @@ fn supervisor(config: &Path, run_id: &str) -> Child {
     supervisor_with(config, run_id, &[])
 }
 
+/// [`supervisor`] leading a process group of its own, as a shell's foreground job does.
+fn supervisor_in_own_group(config: &Path, run_id: &str) -> Child {
+    use std::os::unix::process::CommandExt;
+    Command::new(env!("CARGO_BIN_EXE_cash-supervisor"))
+        .args(["run", "--config"])
+        .arg(config)
+        .args(["--run-id", run_id])
+        .process_group(0)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The numeric fields of the learner's last "learner finished" line.
+fn learner_summary(dir: &Path) -> serde_json::Value {
+    let log = log_of(dir, "learner");
+    let line = log
+        .lines()
+        .rfind(|l| l.contains("learner finished"))
+        .unwrap_or_else(|| panic!("no learner summary in {log}"));
+    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
+}
+
+/// Whether `pid` is gone (or a zombie waiting for a reaper that is not its parent).
+fn gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+    }
+}
+
+/// Every pid in the run's process table.
+fn all_pids(dir: &Path) -> Vec<u32> {
+    let text = std::fs::read_to_string(dir.join("processes.json")).unwrap();
+    let table: serde_json::Value = serde_json::from_str(&text).unwrap();
+    table
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(|v| v.as_u64().map(|p| p as u32))
+        .collect()
+}
+
 /// [`supervisor`] with more arguments of `cash-supervisor run`.
 fn supervisor_with(config: &Path, run_id: &str, extra: &[&str]) -> Child {
     let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
@@ -223,7 +270,8 @@ fn corrupt_newest_checkpoint_is_reported_and_the_previous_one_used() {
     let newest = ckpts.last().unwrap().clone();
     let bytes = std::fs::read(&newest).unwrap();
     std::fs::write(&newest, &bytes[..bytes.len() - 100]).unwrap();
-    // Same run id again: the learner resumes, skipping the damaged file.
+    // Same run id again, past its finish marker: the learner resumes, skipping the damaged file.
+    std::fs::remove_file(dir.join("finished.json")).unwrap();
     let (ok, out) = finish(supervisor(&config, &id));
     assert!(ok, "{out}");
     let log = log_of(&dir, "learner");
@@ -289,4 +337,202 @@ fn bad_config_gets_a_clear_error_naming_file_line_and_field() {
         !ok && out.contains("actor.count") && !out.contains("panicked"),
         "{out}"
     );
+}
+
+/// Updates the small config's ratio asks for at `env_steps`: one per transition after the seed
+/// phase of 400 (action repeat 1).
+fn due_updates(env_steps: u64) -> u64 {
+    env_steps - 400
+}
+
+#[test]
+fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_restored() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 5000);
+    let whole = unique_id("whole");
+    let (ok, out) = finish(supervisor(&config, &whole));
+    assert!(ok, "{out}");
+    let uninterrupted = learner_summary(&run_dir(tmp.path(), &whole));
+
+    let id = unique_id("resumed");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 1000);
+    kill(child.id(), libc::SIGTERM);
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("stopped"), "{out}");
+    let stopped = learner_summary(&dir);
+    assert_nothing_left(&id);
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok && out.contains("finished: 5000 env steps"), "{out}");
+    let resumed = learner_summary(&dir);
+
+    let restored = log_of(&dir, "learner")
+        .lines()
+        .find(|l| l.contains("replay restored from its log"))
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["fields"].clone())
+        .expect("the replay was restored");
+    assert_eq!(
+        restored["transitions"], stopped["replay"],
+        "{restored} / {stopped}"
+    );
+    assert_eq!(restored["env_steps"], stopped["env_steps"]);
+    for s in [&uninterrupted, &resumed] {
+        assert_eq!(s["env_steps"], 5000, "{s}");
+        assert_eq!(s["replay"], 5000, "every transition once: {s}");
+        assert_eq!(
+            (s["lost"].as_u64(), s["taken_twice"].as_u64()),
+            (Some(0), Some(0)),
+            "{s}"
+        );
+    }
+    // Both made exactly the updates the ratio asks for: the learner ends the run, not SIGTERM.
+    assert_eq!(uninterrupted["updates"], due_updates(5000));
+    assert_eq!(resumed["updates"], due_updates(5000));
+}
+
+#[test]
+fn a_learner_killed_again_and_again_makes_every_update_its_ratio_asks_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 8000);
+    let id = unique_id("chaos");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    for round in 1..=4u64 {
+        wait_for(60, "learner progress", || {
+            reported_updates(&dir) >= 1000 * round
+        });
+        kill_and_await_restart(&dir, "learner", "learner");
+    }
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("4 restarts"), "{out}");
+    assert!(
+        out.contains("learner at") && out.contains("SIGKILL"),
+        "causes named: {out}"
+    );
+    let restarts = std::fs::read_to_string(dir.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.split(',').nth(1) == Some("restart"))
+        .count();
+    assert_eq!(restarts, 4, "metrics.csv has a row for every restart");
+    let s = learner_summary(&dir);
+    assert_eq!(s["env_steps"], 8000, "{s}");
+    assert_eq!(s["replay"], 8000, "no transition lost or taken twice: {s}");
+    assert_eq!(
+        (s["lost"].as_u64(), s["taken_twice"].as_u64()),
+        (Some(0), Some(0)),
+        "{s}"
+    );
+    assert_eq!(s["updates"], due_updates(8000), "{s}");
+    assert_nothing_left(&id);
+}
+
+#[test]
+fn a_finished_run_says_so_and_another_config_is_refused_by_its_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 1000);
+    let id = unique_id("again");
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok, "{out}");
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(
+        ok && out.contains("had already finished; nothing to do"),
+        "{out}"
+    );
+    assert!(out.contains("1000 env steps"), "{out}");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replace("batch_size = 64", "batch_size = 32")).unwrap();
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(!ok, "{out}");
+    assert!(
+        out.contains("`learner.batch_size` is 64") && out.contains("32"),
+        "{out}"
+    );
+    assert!(!out.contains("panicked"), "{out}");
+}
+
+#[test]
+fn the_children_die_with_a_killed_supervisor_and_the_run_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 4000);
+    let id = unique_id("orphan");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 300);
+    let children = all_pids(&dir);
+    assert_eq!(children.len(), 2, "learner and actor");
+    kill(child.id(), libc::SIGKILL);
+    let _ = finish(child);
+    wait_for(20, "the children to exit", || {
+        children.iter().all(|&p| gone(p))
+    });
+    assert!(
+        log_of(&dir, "learner").contains("checkpoint written"),
+        "a clean stop"
+    );
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok && out.contains("finished: 4000 env steps"), "{out}");
+    let s = learner_summary(&dir);
+    assert_eq!(
+        (s["replay"].as_u64(), s["lost"].as_u64()),
+        (Some(4000), Some(0)),
+        "{s}"
+    );
+    assert_nothing_left(&id);
+}
+
+#[test]
+fn a_hang_up_of_the_process_group_is_a_clean_stop() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 200_000);
+    let id = unique_id("hup");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor_in_own_group(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 200);
+    let pids = all_pids(&dir);
+    // The whole group, as when the terminal of a foreground run closes.
+    kill_group(child.id(), libc::SIGHUP);
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("stopped"), "{out}");
+    assert!(pids.iter().all(|&p| gone(p)));
+    assert!(
+        log_of(&dir, "learner").contains("checkpoint written"),
+        "final checkpoint"
+    );
+    assert_nothing_left(&id);
+}
+
+#[test]
+fn restarts_are_bounded_within_a_window_not_over_the_whole_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 200_000);
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text = text.replace(
+        "[supervisor]",
+        "[supervisor]\nmax_restarts = 1\nrestart_window_s = 3",
+    );
+    std::fs::write(&config, text).unwrap();
+    let id = unique_id("window");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 100);
+    kill_and_await_restart(&dir, "actor-0", "actor");
+    // Past the window the first restart is forgotten: a second one is allowed.
+    std::thread::sleep(Duration::from_secs(4));
+    kill_and_await_restart(&dir, "actor-0", "actor");
+    // A third within the window is one too many.
+    let actor = pid_of(&dir, "actor-0").unwrap();
+    kill(actor, libc::SIGKILL);
+    let (ok, out) = finish(child);
+    assert!(!ok, "{out}");
+    assert!(out.contains("supervisor.restart_window_s = 3"), "{out}");
+    assert_nothing_left(&id);
+}
+
+fn kill_group(pgid: u32, sig: i32) {
+    // SAFETY: kill(2) has no memory effects.
+    unsafe {
+        libc::kill(-(pgid as i32), sig);
+    }
 }

@@ -159,6 +159,21 @@ impl Algorithm {
         }
     }
 
+    /// LOOP: transitions stored since the ensemble's last retraining; 0 for the others.
+    pub(crate) fn retrain_clock(&self) -> u64 {
+        match self {
+            Self::Loop { loop_sac, .. } => loop_sac.since_retrain(),
+            Self::Sac { .. } | Self::Tdmpc { .. } => 0,
+        }
+    }
+
+    /// Sets what [`Self::retrain_clock`] reads (a resumed learner's, from its checkpoint).
+    pub(crate) fn set_retrain_clock(&mut self, transitions: u64) {
+        if let Self::Loop { loop_sac, .. } = self {
+            loop_sac.set_since_retrain(transitions);
+        }
+    }
+
     /// Appends the published parameters to `out`.
     pub(crate) fn export(&self, out: &mut Vec<f32>) -> cash_model::Result<()> {
         match self {

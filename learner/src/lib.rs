@@ -1,14 +1,17 @@
 //! The learner: drains the actors' transitions into a replay, trains SAC or TD-MPC, broadcasts
-//! the policy (SAC) or world model (TD-MPC) parameters every `learner.publish_every` updates, and checkpoints so that a restarted learner
-//! resumes where the last checkpoint left it.
+//! the policy (SAC) or world model (TD-MPC) parameters every `learner.publish_every` updates, and
+//! checkpoints so that a restarted learner resumes where the last checkpoint left it, with the
+//! replay rebuilt from its write-ahead log (`replay_log`): the same transitions in the same order.
 //!
 //! It also enforces the update-to-data ratio: each publication grants the actors an env-step
 //! budget, and the learner never sleeps without having granted every step it can train on.
 
 mod algorithm;
+mod intake;
 pub mod loop_sac;
 mod pace;
 pub mod replay;
+pub mod replay_log;
 pub mod sac;
 pub mod sequences;
 pub mod tdmpc;
@@ -20,8 +23,8 @@ use cash_model::checkpoint;
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsOut, Sizing, TransitionsIn};
 use cash_proto::{
-    check_finite, MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionHeader,
-    TransitionLayout, LAYOUT_VERSION,
+    check_finite, MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionLayout,
+    LAYOUT_VERSION,
 };
 use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
@@ -29,12 +32,16 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use algorithm::Algorithm;
+use intake::{StreamPosition, Verdict};
 use pace::Pace;
+use replay_log::{LogPosition, ReplayLog, SampleHead};
 use sac::UpdateStats;
 use sequences::Step;
 
 /// File stem of the learner's checkpoints in `<run>/checkpoints/`.
 pub const CHECKPOINT_STEM: &str = "learner";
+/// Directory of the replay log in the run directory.
+pub const REPLAY_DIR: &str = "replay";
 /// Longest sleep waiting for transitions before the learner checks for termination again.
 const IDLE_WAIT: Duration = Duration::from_millis(500);
 /// An idle learner republishes its parameters this often (see the idle branch of `run`).
@@ -54,6 +61,12 @@ pub struct Counters {
     pub optimizer_steps: Vec<u64>,
     /// Hash of the published parameter layout.
     pub layout_hash: u64,
+    /// Where the replay log stood (durably) when the checkpoint was written.
+    #[serde(default)]
+    pub replay_log: LogPosition,
+    /// LOOP: transitions stored since the ensemble was last retrained (0 for the others).
+    #[serde(default)]
+    pub retrain_clock: u64,
 }
 
 /// What the learner did, returned when it stops.
@@ -65,8 +78,15 @@ pub struct LearnerSummary {
     pub env_steps: u64,
     /// Transitions refused (non-finite values) and samples refused (mismatched header).
     pub refused: u64,
-    /// Env steps whose transitions never arrived (gaps in an actor's step counter).
+    /// Transitions that never arrived: gaps in an actor's stream that no resend filled.
     pub lost: u64,
+    /// Transitions taken twice: a restarted actor's sample that began before the learner's count
+    /// of that actor.
+    pub taken_twice: u64,
+    /// Samples dropped because they had been taken already (an actor's resends).
+    pub resends_dropped: u64,
+    /// Transitions in the replay at the end.
+    pub replay_len: usize,
     /// The checkpoint this learner resumed from, if any.
     pub resumed_from: Option<PathBuf>,
 }
@@ -74,8 +94,17 @@ pub struct LearnerSummary {
 /// Entry point of the `cash-learner` binary.
 pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
     let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
-    let summary = run(&config, &scope, &args.run_dir.join("checkpoints"))?;
-    tracing::info!(?summary, "learner finished");
+    let summary = run(&config, &scope, &args.run_dir)?;
+    tracing::info!(
+        updates = summary.updates,
+        env_steps = summary.env_steps,
+        replay = summary.replay_len,
+        refused = summary.refused,
+        lost = summary.lost,
+        taken_twice = summary.taken_twice,
+        resends_dropped = summary.resends_dropped,
+        "learner finished"
+    );
     Ok(())
 }
 
@@ -87,9 +116,14 @@ struct Learner<'a> {
     act_high: Vec<f32>,
     counters: Counters,
     pace: Pace,
-    rng: StdRng,
+    /// Since when each actor's stream has had a sample waiting past a gap (see `intake`).
+    gap_since: Vec<Option<Instant>>,
+    /// The replay's write-ahead log, open once the replay has been restored from it.
+    log: Option<ReplayLog>,
     refused: u64,
     lost: u64,
+    taken_twice: u64,
+    resends_dropped: u64,
     flat: Vec<f32>,
     /// Budget granted by the last publication.
     granted: u64,
@@ -98,48 +132,30 @@ struct Learner<'a> {
     last_publish: Instant,
 }
 
-/// Runs the learner of a run until SIGTERM/SIGINT, keeping checkpoints in `checkpoint_dir`.
-pub fn run(
-    config: &RunConfig,
-    scope: &RunScope,
-    checkpoint_dir: &Path,
-) -> anyhow::Result<LearnerSummary> {
+/// The generator of update number `updates` of a run seeded `seed`: a pure function of the two,
+/// so that a resumed learner draws exactly what an uninterrupted one would (StdRng's state
+/// cannot be saved; seeding ChaCha anew costs well under a microsecond against a whole update).
+fn update_rng(seed: u64, updates: u64) -> StdRng {
+    // SplitMix64's finaliser, so that neighbouring update counts give unrelated seeds.
+    let mut z = seed ^ updates.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// Runs the learner of a run until SIGTERM/SIGINT, keeping checkpoints in
+/// `<run_dir>/checkpoints` and the replay log in `<run_dir>/replay`.
+pub fn run(config: &RunConfig, scope: &RunScope, run_dir: &Path) -> anyhow::Result<LearnerSummary> {
+    let checkpoint_dir = &run_dir.join("checkpoints");
     std::fs::create_dir_all(checkpoint_dir).map_err(|e| {
         anyhow::anyhow!(
             "{}: cannot create checkpoint directory: {e}",
             checkpoint_dir.display()
         )
     })?;
-    let spec = cash_sim::make(config.env.id, config.env.action_repeat)
-        .map_err(anyhow::Error::msg)?
-        .spec()
-        .clone();
-    let algorithm = Algorithm::new(config, spec.obs_dim, spec.act_dim)?;
-    let layout_hash = algorithm.layout().hash();
-    let mut learner = Learner {
-        config,
-        algorithm,
-        layout: TransitionLayout {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-        },
-        act_low: spec.action_low.clone(),
-        act_high: spec.action_high.clone(),
-        counters: Counters {
-            actor_env_steps: vec![0; config.actor.count],
-            layout_hash,
-            ..Default::default()
-        },
-        pace: Pace::new(config),
-        rng: StdRng::seed_from_u64(config.run.seed),
-        refused: 0,
-        lost: 0,
-        flat: Vec::new(),
-        granted: 0,
-        confirmed: 0,
-        last_publish: Instant::now(),
-    };
+    let mut learner = Learner::new(config)?;
     let resumed_from = learner.resume(checkpoint_dir)?;
+    learner.restore_replay(&run_dir.join(REPLAY_DIR))?;
 
     let node = services::node(scope, "learner")?;
     let sizing = Sizing {
@@ -162,15 +178,28 @@ pub fn run(
             tracing::info!("termination requested");
             break;
         }
-        let mut refused_samples = 0;
+        let (mut refused_samples, mut failure) = (0, None);
         transitions.drain(
-            |header, records| learner.accept(header, records),
+            |header, records| {
+                let head = SampleHead {
+                    actor: header.actor,
+                    skipped: header.skipped,
+                    actor_env_steps: header.actor_env_steps,
+                };
+                if failure.is_none() {
+                    failure = learner.accept(head, records, Some(Instant::now())).err();
+                }
+            },
             |e| {
                 refused_samples += 1;
                 tracing::error!(error = %e, "transitions sample refused");
             },
         )?;
         learner.refused += refused_samples;
+        if let Some(e) = failure {
+            // Not taken, so not confirmed: the actors resend it to the next learner.
+            return Err(e.context("taking a transitions sample"));
+        }
         tracing::debug!(
             received = learner.received(),
             replay = learner.algorithm.replay_len(),
@@ -179,9 +208,10 @@ pub fn run(
             "loop"
         );
         let stats = if learner.can_train() {
+            let mut rng = update_rng(config.run.seed, learner.counters.updates);
             learner
                 .algorithm
-                .update(config.learner.batch_size, &mut learner.rng)?
+                .update(config.learner.batch_size, &mut rng)?
         } else {
             None
         };
@@ -198,6 +228,12 @@ pub fn run(
             if updates.is_multiple_of(config.learner.checkpoint_every) {
                 learner.checkpoint(checkpoint_dir)?;
             }
+        } else if learner.received() >= config.run.total_env_steps {
+            // Every env step of the run taken and every update it is due made: the run's
+            // learning is over. The last publication confirms the actors' final samples.
+            learner.publish(&params)?;
+            tracing::info!("all env steps taken and their updates made");
+            break;
         } else {
             // Republish when idle for a while too: a reader whose connection to this publisher
             // was not yet established (a learner restarted while actors waited) gets the
@@ -216,13 +252,56 @@ pub fn run(
         }
     }
     learner.checkpoint(checkpoint_dir)?;
+    // The exact counts at the end, for the supervisor's last line.
+    metrics.send(window.report(&learner));
     Ok(LearnerSummary {
         updates: learner.counters.updates,
         env_steps: learner.received(),
         refused: learner.refused,
         lost: learner.lost,
+        taken_twice: learner.taken_twice,
+        resends_dropped: learner.resends_dropped,
+        replay_len: learner.algorithm.replay_len(),
         resumed_from,
     })
+}
+
+impl<'a> Learner<'a> {
+    /// A learner with fresh networks and an empty replay, its log not opened yet.
+    fn new(config: &'a RunConfig) -> anyhow::Result<Self> {
+        let spec = cash_sim::make(config.env.id, config.env.action_repeat)
+            .map_err(anyhow::Error::msg)?
+            .spec()
+            .clone();
+        let algorithm = Algorithm::new(config, spec.obs_dim, spec.act_dim)?;
+        let layout_hash = algorithm.layout().hash();
+        Ok(Learner {
+            config,
+            algorithm,
+            layout: TransitionLayout {
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+            },
+            act_low: spec.action_low.clone(),
+            act_high: spec.action_high.clone(),
+            counters: Counters {
+                actor_env_steps: vec![0; config.actor.count],
+                layout_hash,
+                ..Default::default()
+            },
+            pace: Pace::new(config),
+            gap_since: vec![None; config.actor.count],
+            log: None,
+            refused: 0,
+            lost: 0,
+            taken_twice: 0,
+            resends_dropped: 0,
+            flat: Vec::new(),
+            granted: 0,
+            confirmed: 0,
+            last_publish: Instant::now(),
+        })
+    }
 }
 
 impl Learner<'_> {
@@ -246,24 +325,90 @@ impl Learner<'_> {
         )
     }
 
-    /// Takes one validated transitions sample into the replay, refusing non-finite records.
-    fn accept(&mut self, header: &TransitionHeader, records: &[f32]) {
-        if header.actor as usize >= self.counters.actor_env_steps.len() {
+    /// Takes one validated transitions sample into the replay, refusing non-finite records. A
+    /// sample arriving live (`now` is its arrival) is judged by `intake` and, when taken, written
+    /// to the replay log before anything else; one read back from the log (`now` is `None`) was
+    /// judged when it arrived and is taken again as it was.
+    fn accept(
+        &mut self,
+        head: SampleHead,
+        records: &[f32],
+        now: Option<Instant>,
+    ) -> anyhow::Result<()> {
+        let actor = head.actor as usize;
+        if actor >= self.counters.actor_env_steps.len() {
             self.refused += 1;
             tracing::error!(
-                actor = header.actor,
+                actor,
                 actors = self.config.actor.count,
                 "transitions from an actor index beyond actor.count refused"
             );
-            return;
+            return Ok(());
         }
         let layout = self.layout;
+        let count = (records.len() / layout.stride()) as u64;
+        let span = (count + u64::from(head.skipped)) * u64::from(self.config.env.action_repeat);
+        let Some(start) = head.actor_env_steps.checked_sub(span) else {
+            self.refused += 1;
+            tracing::error!(
+                actor,
+                ?head,
+                count,
+                "sample spans more env steps than its actor's counter; refused"
+            );
+            return Ok(());
+        };
+        let before = self.counters.actor_env_steps[actor];
+        let mut position = StreamPosition {
+            steps: before,
+            gap_since: self.gap_since[actor],
+        };
+        let verdict = intake::judge(&mut position, start, head.actor_env_steps, now);
+        self.gap_since[actor] = position.gap_since;
+        let (lost, overlap) = match verdict {
+            Verdict::Duplicate => {
+                self.resends_dropped += u64::from(count > 0);
+                return Ok(());
+            }
+            Verdict::Wait => {
+                tracing::debug!(
+                    actor,
+                    start,
+                    at = before,
+                    "sample past a gap waits for the resend"
+                );
+                return Ok(());
+            }
+            Verdict::Take { lost, overlap } => (lost, overlap),
+        };
+        if position.steps == before && count == 0 {
+            return Ok(());
+        }
+        if let (Some(log), Some(_)) = (&mut self.log, now) {
+            log.append(head, records)?;
+        }
+        self.counters.actor_env_steps[actor] = position.steps;
+        let (lost, overlap) = (
+            self.pace.transitions_in(lost),
+            self.pace.transitions_in(overlap),
+        );
+        if lost + overlap > 0 {
+            self.lost += lost;
+            self.taken_twice += overlap;
+            tracing::warn!(
+                actor,
+                lost,
+                overlap,
+                lost_total = self.lost,
+                "gap or overlap in the transitions stream"
+            );
+        }
         let (o, a) = (layout.obs_dim, layout.act_dim);
         let mut action = vec![0.0f32; a];
         for record in records.chunks_exact(layout.stride()) {
             if let Err(e) = check_finite("transitions", record) {
                 self.refused += 1;
-                tracing::warn!(error = %e, actor = header.actor, "transition refused");
+                tracing::warn!(error = %e, actor, "transition refused");
                 continue;
             }
             for (d, x) in action.iter_mut().enumerate() {
@@ -272,7 +417,7 @@ impl Learner<'_> {
                 *x = 2.0 * (env_action - lo) / (hi - lo) - 1.0;
             }
             self.algorithm.push(
-                (header.actor, record[layout.env()] as u32),
+                (head.actor, record[layout.env()] as u32),
                 Step {
                     obs: &record[..o],
                     action: &action,
@@ -283,25 +428,7 @@ impl Learner<'_> {
                 },
             );
         }
-        let actor = header.actor as usize;
-        let slot = &mut self.counters.actor_env_steps[actor];
-        // Each record is one agent step, `action_repeat` env steps, so a jump in the actor's
-        // counter larger than the records carried means transitions that never arrived (sent to
-        // a learner that died, or steps the actor refused). Counted and logged, never silent.
-        let advanced = self
-            .pace
-            .transitions_in(header.actor_env_steps.saturating_sub(*slot));
-        let missing = advanced.saturating_sub(u64::from(header.count));
-        if *slot > 0 && missing > 0 {
-            self.lost += missing;
-            tracing::warn!(
-                actor,
-                missing,
-                lost_total = self.lost,
-                "gap in the transitions stream"
-            );
-        }
-        *slot = (*slot).max(header.actor_env_steps);
+        Ok(())
     }
 
     fn publish(&mut self, params: &ParamsOut) -> anyhow::Result<()> {
@@ -341,6 +468,11 @@ impl Learner<'_> {
     }
 
     fn checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
+        // The log first: the checkpoint must never name a position the disk does not hold.
+        if let Some(log) = &mut self.log {
+            self.counters.replay_log = log.sync()?;
+        }
+        self.counters.retrain_clock = self.algorithm.retrain_clock();
         self.counters.optimizer_steps = self.algorithm.optimizer_steps();
         let path = checkpoint::path_of(dir, CHECKPOINT_STEM, self.counters.updates);
         checkpoint::save(
@@ -371,10 +503,66 @@ impl Learner<'_> {
             path.display()
         );
         self.algorithm.restore(&ckpt, &counters.optimizer_steps)?;
-        self.rng = StdRng::seed_from_u64(self.config.run.seed ^ counters.updates);
         tracing::info!(path = %path.display(), updates = counters.updates, "resumed from checkpoint");
         self.counters = counters;
         Ok(Some(path))
+    }
+
+    /// Rebuilds the replay from the log in `dir` by taking its samples again in order, then
+    /// reconciles the counters with the checkpoint's: the log may hold samples taken after the
+    /// checkpoint (they count), and holds fewer only when it was damaged (the difference is lost).
+    fn restore_replay(&mut self, dir: &Path) -> anyhow::Result<()> {
+        let at_checkpoint = std::mem::replace(
+            &mut self.counters.actor_env_steps,
+            vec![0; self.config.actor.count],
+        );
+        let durable = self.counters.replay_log;
+        let (mut index, mut after_checkpoint, mut failure) = (0u64, 0u64, None);
+        let stride = self.layout.stride();
+        let (log, recovery) = ReplayLog::open(dir, self.layout, |entry| {
+            if index >= durable.entries {
+                after_checkpoint += (entry.records.len() / stride) as u64;
+            }
+            index += 1;
+            if failure.is_none() {
+                failure = self.accept(entry.head, &entry.records, None).err();
+            }
+        })?;
+        if let Some(e) = failure {
+            return Err(e.context(format!("{}: restoring the replay", dir.display())));
+        }
+        if let Some(damage) = &recovery.damage {
+            tracing::error!(
+                damage,
+                "replay log damaged: cut at the last valid entry, the rest never loaded"
+            );
+        }
+        if recovery.entries < durable.entries {
+            tracing::error!(
+                read = recovery.entries,
+                checkpointed = durable.entries,
+                "the replay log holds fewer samples than the checkpoint made durable"
+            );
+        }
+        for (steps, &checkpointed) in self.counters.actor_env_steps.iter_mut().zip(&at_checkpoint) {
+            if checkpointed > *steps {
+                self.lost += self.pace.transitions_in(checkpointed - *steps);
+                *steps = checkpointed;
+            }
+        }
+        self.algorithm
+            .set_retrain_clock(self.counters.retrain_clock + after_checkpoint);
+        if recovery.entries > 0 {
+            tracing::info!(
+                samples = recovery.entries,
+                transitions = self.algorithm.replay_len(),
+                after_checkpoint,
+                env_steps = self.received(),
+                "replay restored from its log"
+            );
+        }
+        self.log = Some(log);
+        Ok(())
     }
 }
 
@@ -429,3 +617,6 @@ impl Window {
         record
     }
 }
+
+#[cfg(test)]
+mod resume_tests;

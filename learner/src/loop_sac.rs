@@ -241,6 +241,16 @@ impl LoopSac {
         self.since_retrain += 1;
     }
 
+    /// Transitions stored since the last retraining (part of a checkpoint's counters).
+    pub fn since_retrain(&self) -> u64 {
+        self.since_retrain
+    }
+
+    /// Restores [`Self::since_retrain`].
+    pub fn set_since_retrain(&mut self, transitions: u64) {
+        self.since_retrain = transitions;
+    }
+
     /// One SAC update on a batch of `replay`, after retraining the ensemble if it is due.
     pub fn update(
         &mut self,

@@ -1,7 +1,8 @@
 //! The real learner binary, fed by this test over the real transitions service: a sample with the
 //! wrong observation size, a record holding NaN and a sample from an unknown actor are refused with
-//! clear errors, a gap in an actor's step counter is reported, and SIGTERM stops the learner
-//! cleanly with a checkpoint.
+//! clear errors, a resend of a sample already taken is dropped, a gap in an actor's step counter
+//! that no resend fills is waited out and reported, and SIGTERM stops the learner cleanly with a
+//! checkpoint and the replay log it belongs to.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -56,7 +57,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         obs_dim: 5,
         act_dim: 1,
     };
-    let out = TransitionsOut::open(&node, sizing, wrong, 0, 4).unwrap();
+    let mut out = TransitionsOut::open(&node, sizing, wrong, 0, 4).unwrap();
     let mut records = Vec::new();
     wrong.push(
         &mut records,
@@ -75,7 +76,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         "a refusal",
         |log| log.contains("transitions sample refused"),
         || {
-            out.send(&records, 1).unwrap();
+            out.send(&records, 0, 1).unwrap();
         },
     );
     assert!(read_log().contains("obs_dim"), "{}", read_log());
@@ -85,7 +86,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         obs_dim: 3,
         act_dim: 1,
     };
-    let out = TransitionsOut::open(&node, sizing, right, 0, 4).unwrap();
+    let mut out = TransitionsOut::open(&node, sizing, right, 0, 4).unwrap();
     // One Pendulum-shaped record with the given reward.
     let push_record = |out: &mut Vec<f32>, reward: f32| {
         right.push(
@@ -102,7 +103,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
     let mut records = Vec::new();
     push_record(&mut records, -1.0);
     push_record(&mut records, f32::NAN);
-    out.send(&records, 2).unwrap();
+    out.send(&records, 0, 2).unwrap();
     wait_for_log(
         &read_log,
         10,
@@ -116,26 +117,34 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         read_log()
     );
 
-    // A jump in the actor's step counter beyond the records sent is reported as a gap.
+    // A jump in the actor's step counter beyond the records sent: the sample waits for the
+    // steps before it, and after intake's patience (10 s) the gap is taken as lost, reported.
     let mut one = Vec::new();
     push_record(&mut one, -1.0);
-    out.send(&one, 10).unwrap();
+    let sent = Instant::now();
     // An actor index beyond actor.count (1 here) is refused.
-    let stranger = TransitionsOut::open(&node, sizing, right, 5, 4).unwrap();
-    stranger.send(&one, 1).unwrap();
+    let mut stranger = TransitionsOut::open(&node, sizing, right, 5, 4).unwrap();
+    stranger.send(&one, 0, 1).unwrap();
     wait_for_log(
         &read_log,
-        10,
+        30,
         "the gap and the stranger",
-        |log| log.contains("gap in the transitions stream") && log.contains("beyond actor.count"),
-        || {},
+        |log| {
+            log.contains("gap or overlap in the transitions stream")
+                && log.contains("beyond actor.count")
+        },
+        || out.send(&one, 0, 10).unwrap(),
+    );
+    assert!(
+        sent.elapsed() >= Duration::from_secs(10),
+        "the gap was waited out"
     );
     let gap = read_log()
         .lines()
-        .find(|l| l.contains("gap in the transitions stream"))
+        .find(|l| l.contains("gap or overlap in the transitions stream"))
         .unwrap()
         .to_owned();
-    assert!(gap.contains("\"missing\":7"), "{gap}");
+    assert!(gap.contains("\"lost\":7"), "{gap}");
 
     // SAFETY: kill(2) has no memory effects.
     unsafe { libc::kill(learner.id() as i32, libc::SIGTERM) };
@@ -145,4 +154,16 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
     assert!(status.success(), "learner failed: {stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(read_log().contains("checkpoint written"));
+    // The good record and the one past the gap were logged (the NaN record too, refused again
+    // on a restore); the wrong-layout, stranger and resent samples were not.
+    let mut samples = Vec::new();
+    let layout = cash_proto::TransitionLayout {
+        obs_dim: 3,
+        act_dim: 1,
+    };
+    cash_learner::replay_log::ReplayLog::open(&tmp.path().join("replay"), layout, |e| {
+        samples.push((e.head.actor_env_steps, e.records.len() / layout.stride()))
+    })
+    .unwrap();
+    assert_eq!(samples, [(2, 2), (10, 1)]);
 }

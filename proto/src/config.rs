@@ -474,9 +474,14 @@ impl Default for CacheConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SupervisorConfig {
-    /// Restarts of one process after which the run is stopped as failed.
+    /// Restarts of one process within `restart_window_s` after which the run is stopped as
+    /// failed (Erlang/OTP's intensity and period, systemd's StartLimitBurst and interval).
     pub max_restarts: u32,
-    /// Wait before the first restart of a crashed process; doubled at each further restart.
+    /// The window over which `max_restarts` counts, in seconds: older restarts are forgotten,
+    /// and so is the backoff they built up once a process has run this long without one.
+    pub restart_window_s: u64,
+    /// Wait before the first restart of a crashed process; doubled at each further restart
+    /// within the window.
     pub restart_backoff_ms: u64,
     /// Upper bound of the restart wait.
     pub restart_backoff_max_ms: u64,
@@ -490,6 +495,7 @@ impl Default for SupervisorConfig {
     fn default() -> Self {
         Self {
             max_restarts: 5,
+            restart_window_s: 600,
             restart_backoff_ms: 250,
             restart_backoff_max_ms: 8000,
             stop_timeout_ms: 10_000,
@@ -545,6 +551,44 @@ impl RunConfig {
     /// The config as TOML (the resolved config a run directory keeps).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a run config always serialises")
+    }
+
+    /// The first field, in dotted form, whose value differs between `self` and `other`, with
+    /// both values; `[supervisor]` is left out (how processes are kept, not the experiment).
+    pub fn first_difference(&self, other: &RunConfig) -> Option<(String, String, String)> {
+        fn walk(path: &str, a: &toml::Value, b: &toml::Value) -> Option<(String, String, String)> {
+            match (a, b) {
+                (toml::Value::Table(x), toml::Value::Table(y)) => {
+                    let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                    keys.sort();
+                    keys.dedup();
+                    keys.into_iter().find_map(|k| {
+                        let field = if path.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{path}.{k}")
+                        };
+                        match (x.get(k), y.get(k)) {
+                            (Some(a), Some(b)) => walk(&field, a, b),
+                            (a, b) => Some((field, shown(a), shown(b))),
+                        }
+                    })
+                }
+                _ if a == b => None,
+                _ => Some((path.to_owned(), a.to_string(), b.to_string())),
+            }
+        }
+        fn shown(v: Option<&toml::Value>) -> String {
+            v.map_or_else(|| "(absent)".to_owned(), ToString::to_string)
+        }
+        let table = |c: &RunConfig| {
+            let mut v = toml::Value::try_from(c).expect("a run config always serialises");
+            if let toml::Value::Table(t) = &mut v {
+                t.remove("supervisor");
+            }
+            v
+        };
+        walk("", &table(self), &table(other))
     }
 
     /// Checks every value's range; the error names the dotted field and what is wrong.
@@ -733,6 +777,11 @@ impl RunConfig {
         self.cash.validate(c.max_candidates)?;
         let v = &self.supervisor;
         check(
+            v.restart_window_s >= 1,
+            "supervisor.restart_window_s",
+            "must be at least 1",
+        )?;
+        check(
             v.restart_backoff_ms <= v.restart_backoff_max_ms,
             "supervisor.restart_backoff_ms",
             "must be ≤ supervisor.restart_backoff_max_ms",
@@ -785,6 +834,27 @@ mod tests {
         config.validate().unwrap();
         let again = RunConfig::parse(&config.to_toml(), "resolved.toml").unwrap();
         assert_eq!(config, again);
+    }
+
+    #[test]
+    fn the_first_difference_is_named_by_its_dotted_field() {
+        let a = RunConfig::default();
+        let mut b = a.clone();
+        assert_eq!(a.first_difference(&b), None);
+        b.supervisor.max_restarts += 1;
+        assert_eq!(
+            a.first_difference(&b),
+            None,
+            "[supervisor] is not the experiment"
+        );
+        b.learner.batch_size = 7;
+        b.sac.gamma = 0.5;
+        let (field, ours, theirs) = a.first_difference(&b).unwrap();
+        assert_eq!(field, "learner.batch_size");
+        assert_eq!(
+            (ours, theirs),
+            (a.learner.batch_size.to_string(), "7".to_owned())
+        );
     }
 
     #[test]

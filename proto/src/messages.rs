@@ -7,7 +7,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every layout in this module; bump it whenever one of them changes.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Most actors a run may have (the params header counts env steps per actor).
 pub const MAX_ACTORS: usize = 32;
@@ -173,8 +173,10 @@ pub struct TransitionHeader {
     pub count: u32,
     /// Index of the actor that wrote the sample.
     pub actor: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Agent steps of this sample's span that carry no record (an environment whose physics
+    /// diverged): the sample spans `(count + skipped) × action_repeat` env steps ending at
+    /// `actor_env_steps`, which tells the learner where it starts.
+    pub skipped: u32,
     /// The actor's env-step counter after the last record of this sample.
     pub actor_env_steps: u64,
 }

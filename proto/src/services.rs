@@ -43,8 +43,13 @@ const READY: &str = "/ready";
 
 /// Samples a transitions subscriber can hold unread before the publisher has to wait.
 const TRANSITION_BUFFER: usize = 256;
-/// How long an actor retries a full transitions buffer before it drops that sample.
+/// How long an actor retries a full transitions buffer before it keeps that sample for later.
 const TRANSITION_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
+/// Publications an actor sees after delivering a sample before it takes the sample as lost in
+/// transport (in the buffer of a learner that was killed) and sends it again, with every later
+/// one. Two, because the learner drains its buffer before it publishes, but a sample may arrive
+/// between the drain and the publication that follows it.
+const RESEND_AFTER_PUBLICATIONS: u64 = 2;
 /// Unread metrics records a subscriber keeps (the newest win on overflow).
 const METRICS_BUFFER: usize = 1024;
 
@@ -179,13 +184,29 @@ impl WakeListener {
     }
 }
 
-/// Actor side of the transitions stream.
+/// Actor side of the transitions stream. It keeps every sample until the learner's parameters
+/// confirm it ([`Self::confirm`]): a sample that reached no learner (none running, or a full
+/// buffer) is delivered later, and one that a learner received but never took (it was killed) is
+/// sent again ([`Self::resend_stale`]). The learner drops what it has already taken, so no
+/// transition is lost or taken twice while the actor lives.
 pub struct TransitionsOut {
     service: TransitionsFactory,
     publisher: Publisher<Ipc, [f32], TransitionHeader>,
     wake: Wake,
     layout: TransitionLayout,
     actor: u32,
+    outbox: std::collections::VecDeque<Unconfirmed>,
+    /// Parameter publications this actor has seen (see [`Self::publication_seen`]).
+    publications: u64,
+}
+
+/// A sample the learner has not confirmed yet.
+struct Unconfirmed {
+    records: Vec<f32>,
+    header: TransitionHeader,
+    /// The publications seen when it was last delivered to a learner; `None` while it waits
+    /// for one.
+    delivered: Option<u64>,
 }
 
 /// Learner side of the transitions stream.
@@ -267,16 +288,21 @@ impl TransitionsOut {
             wake: Wake { notifier },
             layout,
             actor,
+            outbox: Default::default(),
+            publications: 0,
         })
     }
 
-    /// Sends `records` (a whole number of records) and wakes the learner.
-    ///
-    /// iceoryx2 0.10 occasionally accepts a sample and delivers it to no one while a flooded
-    /// subscriber's buffer is full (measured: 2-9 % of samples at 1-20 M transitions/s). `send`
-    /// reports the receivers reached, so a sample that reached none while a learner is connected
-    /// is sent again after a short sleep, until `TRANSITION_BACKPRESSURE_TIMEOUT`.
-    pub fn send(&self, records: &[f32], actor_env_steps: u64) -> Result<(), ServiceError> {
+    /// Sends `records` (a whole number of records; `skipped` agent steps of their span carry
+    /// none), ending at env step `actor_env_steps` of this actor, after every sample still
+    /// waiting for a learner, and wakes the learner. Without records it is a position report:
+    /// a restarted learner learns where this actor stands (never kept, never resent).
+    pub fn send(
+        &mut self,
+        records: &[f32],
+        skipped: u32,
+        actor_env_steps: u64,
+    ) -> Result<(), ServiceError> {
         let stride = self.layout.stride();
         debug_assert_eq!(records.len() % stride, 0);
         let header = TransitionHeader {
@@ -285,9 +311,90 @@ impl TransitionsOut {
             act_dim: self.layout.act_dim as u32,
             count: (records.len() / stride) as u32,
             actor: self.actor,
-            reserved: 0,
+            skipped,
             actor_env_steps,
         };
+        if records.is_empty() && skipped == 0 {
+            if self.deliver_waiting()? {
+                self.deliver(&header, records)?;
+            }
+            return Ok(());
+        }
+        self.outbox.push_back(Unconfirmed {
+            records: records.to_vec(),
+            header,
+            delivered: None,
+        });
+        self.deliver_waiting()?;
+        Ok(())
+    }
+
+    /// Counts one more parameter publication seen (from any learner, a restarted one included).
+    pub fn publication_seen(&mut self) {
+        self.publications += 1;
+    }
+
+    /// Forgets the samples that the learner's count of this actor's env steps covers.
+    pub fn confirm(&mut self, learner_env_steps: u64) {
+        while self
+            .outbox
+            .front()
+            .is_some_and(|u| u.header.actor_env_steps <= learner_env_steps)
+        {
+            self.outbox.pop_front();
+        }
+    }
+
+    /// Samples not yet confirmed.
+    pub fn unconfirmed(&self) -> usize {
+        self.outbox.len()
+    }
+
+    /// Sends every unconfirmed sample again, in order, when the oldest was delivered
+    /// `RESEND_AFTER_PUBLICATIONS` publications ago and is still unconfirmed; returns how many
+    /// were sent.
+    pub fn resend_stale(&mut self) -> Result<usize, ServiceError> {
+        let seen = self.publications;
+        let stale = self
+            .outbox
+            .front()
+            .and_then(|u| u.delivered)
+            .is_some_and(|at| seen >= at + RESEND_AFTER_PUBLICATIONS);
+        if !stale {
+            return Ok(0);
+        }
+        tracing::info!(
+            samples = self.outbox.len(),
+            "the learner did not confirm these transitions; sending them again"
+        );
+        self.outbox.iter_mut().for_each(|u| u.delivered = None);
+        self.deliver_waiting()?;
+        Ok(self.outbox.len())
+    }
+
+    /// Delivers the samples that wait for a learner, oldest first; true when none is left.
+    fn deliver_waiting(&mut self) -> Result<bool, ServiceError> {
+        for i in 0..self.outbox.len() {
+            if self.outbox[i].delivered.is_some() {
+                continue;
+            }
+            let u = &self.outbox[i];
+            if !self.deliver(&u.header, &u.records)? {
+                return Ok(false);
+            }
+            self.outbox[i].delivered = Some(self.publications);
+        }
+        Ok(true)
+    }
+
+    /// Hands one sample to the learners and wakes them; false when it reached none.
+    ///
+    /// iceoryx2 0.10 occasionally accepts a sample and delivers it to no one while a flooded
+    /// subscriber's buffer is full (measured: 2-9 % of samples at 1-20 M transitions/s). `send`
+    /// reports the receivers reached, so a sample that reached none while a learner is connected
+    /// is sent again after a short sleep, until `TRANSITION_BACKPRESSURE_TIMEOUT`.
+    fn deliver(&self, header: &TransitionHeader, records: &[f32]) -> Result<bool, ServiceError> {
+        let header = *header;
         let started = std::time::Instant::now();
         let mut pause = Duration::from_micros(20);
         loop {
@@ -302,15 +409,18 @@ impl TransitionsOut {
                 .map_err(ctx("sending transitions"))?;
             self.wake.notify();
             let learners = self.service.dynamic_config().number_of_subscribers();
-            if reached > 0 || learners == 0 {
-                return Ok(());
+            if reached > 0 {
+                return Ok(true);
+            }
+            if learners == 0 {
+                return Ok(false);
             }
             if started.elapsed() > TRANSITION_BACKPRESSURE_TIMEOUT {
-                tracing::error!(
+                tracing::warn!(
                     records = header.count,
-                    "transitions reached no learner; sample dropped"
+                    "transitions reached no learner; kept for the next send"
                 );
-                return Ok(());
+                return Ok(false);
             }
             std::thread::sleep(pause);
             pause = (pause * 2).min(Duration::from_millis(1));

@@ -1,0 +1,461 @@
+//! The replay's write-ahead log: every transitions sample the learner takes is appended to a
+//! segment file before it enters the replay, so that a restarted learner rebuilds the same replay
+//! (and TD-MPC's same sub-trajectory streams) by taking the same samples again in the same order.
+//!
+//! Why a log and not a snapshot of the replay: a checkpoint then costs one `fsync` of what was
+//! appended since the last one (O(new data)), not a rewrite of the whole replay (O(replay));
+//! Reverb's table checkpoints are the snapshot shape. Each sample is one `write(2)` of a whole
+//! entry, unbuffered, so a learner killed with SIGKILL loses nothing that it had logged (the page
+//! cache outlives the process); the fsync on the checkpoint cadence is for the machine going down.
+//!
+//! Layout of `segment-NNNNNN.log`: a 24-byte header (magic, record stride, observation and action
+//! lengths), then entries `[payload bytes: u32][CRC-32 of payload: u32][payload]`, the payload
+//! being `actor: u32, skipped: u32, actor_env_steps: u64` and the sample's records as
+//! little-endian f32. Reading stops at the first entry that is torn or fails its checksum: the
+//! segment is cut there (the damage reported with file and offset, never loaded as data) and any
+//! later segments are set aside as `*.after-damage`, since a gap would join unrelated transitions.
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use cash_proto::TransitionLayout;
+use serde::{Deserialize, Serialize};
+
+const MAGIC: &[u8; 8] = b"CASHRPL1";
+const HEADER_BYTES: u64 = 24;
+const ENTRY_HEAD: usize = 8;
+const PAYLOAD_HEAD: usize = 16;
+/// A segment is closed and a new one started past this size, so that no file grows without
+/// bound and a damaged one costs only its own tail.
+const SEGMENT_BYTES: u64 = 64 << 20;
+
+/// What a transitions sample says besides its records.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleHead {
+    /// The actor that sent it.
+    pub actor: u32,
+    /// Agent steps inside the sample's span that carry no record (diverged physics).
+    pub skipped: u32,
+    /// The actor's env-step counter after the sample.
+    pub actor_env_steps: u64,
+}
+
+/// One logged transitions sample, as the actor sent it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Entry {
+    /// Who sent it and where its stream stands.
+    pub head: SampleHead,
+    /// The records, `stride` floats each.
+    pub records: Vec<f32>,
+}
+
+/// Where the log ends: the segment being written and how many entries the log holds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LogPosition {
+    /// Index of the segment being appended to.
+    pub segment: u32,
+    /// Bytes of that segment, header included.
+    pub offset: u64,
+    /// Entries in the whole log.
+    pub entries: u64,
+}
+
+/// What reading the log back found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Recovery {
+    /// Entries read.
+    pub entries: u64,
+    /// Records in them.
+    pub records: u64,
+    /// The damage found, if any: file, offset and what was wrong (the log was cut there).
+    pub damage: Option<String>,
+}
+
+/// The append side of the log; see the module documentation.
+pub struct ReplayLog {
+    dir: PathBuf,
+    layout: TransitionLayout,
+    file: File,
+    position: LogPosition,
+    buf: Vec<u8>,
+}
+
+fn segment_path(dir: &Path, index: u32) -> PathBuf {
+    dir.join(format!("segment-{index:06}.log"))
+}
+
+fn io_err(path: &Path, what: &str, e: std::io::Error) -> anyhow::Error {
+    anyhow::anyhow!("{}: {what}: {e}", path.display())
+}
+
+fn header_bytes(layout: TransitionLayout) -> [u8; HEADER_BYTES as usize] {
+    let mut h = [0u8; HEADER_BYTES as usize];
+    h[..8].copy_from_slice(MAGIC);
+    h[8..12].copy_from_slice(&(layout.stride() as u32).to_le_bytes());
+    h[12..16].copy_from_slice(&(layout.obs_dim as u32).to_le_bytes());
+    h[16..20].copy_from_slice(&(layout.act_dim as u32).to_le_bytes());
+    h
+}
+
+/// The segment indices in `dir`, in order.
+fn segments(dir: &Path) -> anyhow::Result<Vec<u32>> {
+    let mut found = Vec::new();
+    let listing = std::fs::read_dir(dir).map_err(|e| io_err(dir, "cannot list", e))?;
+    for entry in listing.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if let Some(index) = name
+            .strip_prefix("segment-")
+            .and_then(|s| s.strip_suffix(".log"))
+            .and_then(|s| s.parse().ok())
+        {
+            found.push(index);
+        }
+    }
+    found.sort_unstable();
+    Ok(found)
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().expect("four bytes"))
+}
+
+/// Reads one segment's entries into `each`; returns the length of its valid prefix and the
+/// damage past it, if any.
+fn read_segment(
+    path: &Path,
+    layout: TransitionLayout,
+    each: &mut dyn FnMut(Entry),
+    recovery: &mut Recovery,
+) -> anyhow::Result<(u64, Option<String>)> {
+    let mut bytes = Vec::new();
+    File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .map_err(|e| io_err(path, "cannot read replay segment", e))?;
+    let damage =
+        |offset: usize, what: &str| Some(format!("{}: offset {offset}: {what}", path.display()));
+    if bytes.len() < HEADER_BYTES as usize {
+        // A header torn by a kill right after the segment was created: no entry yet.
+        return Ok((0, damage(0, "torn segment header")));
+    }
+    anyhow::ensure!(
+        bytes[..HEADER_BYTES as usize] == header_bytes(layout),
+        "{}: not a replay segment of this run's transition layout (observation {}, action {}); \
+         left as it is",
+        path.display(),
+        layout.obs_dim,
+        layout.act_dim
+    );
+    let stride_bytes = layout.stride() * 4;
+    let mut at = HEADER_BYTES as usize;
+    while at < bytes.len() {
+        if bytes.len() - at < ENTRY_HEAD {
+            return Ok((at as u64, damage(at, "torn entry header")));
+        }
+        let len = u32_at(&bytes, at) as usize;
+        let crc = u32_at(&bytes, at + 4);
+        let body = at + ENTRY_HEAD;
+        if len < PAYLOAD_HEAD || !(len - PAYLOAD_HEAD).is_multiple_of(stride_bytes) {
+            return Ok((
+                at as u64,
+                damage(
+                    at,
+                    &format!("entry length {len} is not a whole number of records"),
+                ),
+            ));
+        }
+        if bytes.len() - body < len {
+            return Ok((at as u64, damage(at, "torn entry")));
+        }
+        let payload = &bytes[body..body + len];
+        if crc32fast::hash(payload) != crc {
+            return Ok((at as u64, damage(at, "checksum mismatch")));
+        }
+        let records = payload[PAYLOAD_HEAD..]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("four bytes")))
+            .collect::<Vec<_>>();
+        recovery.entries += 1;
+        recovery.records += (records.len() / layout.stride()) as u64;
+        each(Entry {
+            head: SampleHead {
+                actor: u32_at(payload, 0),
+                skipped: u32_at(payload, 4),
+                actor_env_steps: u64::from_le_bytes(
+                    payload[8..16].try_into().expect("eight bytes"),
+                ),
+            },
+            records,
+        });
+        at = body + len;
+    }
+    Ok((at as u64, None))
+}
+
+impl ReplayLog {
+    /// Opens the log in `dir` (created if missing), hands every valid entry to `each` in the
+    /// order it was written, cuts the log at the first damage, and returns the log ready to
+    /// append after the last valid entry.
+    pub fn open(
+        dir: &Path,
+        layout: TransitionLayout,
+        mut each: impl FnMut(Entry),
+    ) -> anyhow::Result<(Self, Recovery)> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| io_err(dir, "cannot create replay directory", e))?;
+        let mut recovery = Recovery::default();
+        let indices = segments(dir)?;
+        let mut last = (0u32, 0u64);
+        for (n, &index) in indices.iter().enumerate() {
+            let path = segment_path(dir, index);
+            let (valid, damage) = read_segment(&path, layout, &mut each, &mut recovery)?;
+            last = (index, valid);
+            if let Some(what) = damage {
+                set_aside(dir, &indices[n + 1..])?;
+                let valid = if valid < HEADER_BYTES { 0 } else { valid };
+                cut(&path, valid)?;
+                last = (index, valid);
+                recovery.damage = Some(what);
+                break;
+            }
+        }
+        let (segment, offset) = last;
+        let path = segment_path(dir, segment);
+        let mut file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| io_err(&path, "cannot open replay segment", e))?;
+        if offset == 0 {
+            file.write_all(&header_bytes(layout))
+                .map_err(|e| io_err(&path, "cannot write replay segment header", e))?;
+            sync_dir(dir)?;
+        }
+        let log = Self {
+            dir: dir.to_owned(),
+            layout,
+            file,
+            position: LogPosition {
+                segment,
+                offset: offset.max(HEADER_BYTES),
+                entries: recovery.entries,
+            },
+            buf: Vec::new(),
+        };
+        Ok((log, recovery))
+    }
+
+    /// Where the log ends now.
+    pub fn position(&self) -> LogPosition {
+        self.position
+    }
+
+    /// Appends one sample in one write (see the module documentation for why unbuffered).
+    pub fn append(&mut self, head: SampleHead, records: &[f32]) -> anyhow::Result<()> {
+        debug_assert_eq!(records.len() % self.layout.stride(), 0);
+        if self.position.offset >= SEGMENT_BYTES {
+            self.roll()?;
+        }
+        let len = PAYLOAD_HEAD + 4 * records.len();
+        self.buf.clear();
+        self.buf.reserve(ENTRY_HEAD + len);
+        self.buf.extend_from_slice(&(len as u32).to_le_bytes());
+        self.buf.extend_from_slice(&[0; 4]);
+        self.buf.extend_from_slice(&head.actor.to_le_bytes());
+        self.buf.extend_from_slice(&head.skipped.to_le_bytes());
+        self.buf
+            .extend_from_slice(&head.actor_env_steps.to_le_bytes());
+        for x in records {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+        let crc = crc32fast::hash(&self.buf[ENTRY_HEAD..]);
+        self.buf[4..8].copy_from_slice(&crc.to_le_bytes());
+        self.file
+            .write_all(&self.buf)
+            .map_err(|e| io_err(&self.current(), "cannot append to replay segment", e))?;
+        self.position.offset += self.buf.len() as u64;
+        self.position.entries += 1;
+        Ok(())
+    }
+
+    /// Makes everything appended so far durable and returns the position it reaches.
+    pub fn sync(&mut self) -> anyhow::Result<LogPosition> {
+        self.file
+            .sync_data()
+            .map_err(|e| io_err(&self.current(), "cannot fsync replay segment", e))?;
+        Ok(self.position)
+    }
+
+    fn current(&self) -> PathBuf {
+        segment_path(&self.dir, self.position.segment)
+    }
+
+    /// Closes the full segment (durably) and starts the next.
+    fn roll(&mut self) -> anyhow::Result<()> {
+        self.sync()?;
+        self.position.segment += 1;
+        let path = self.current();
+        self.file = OpenOptions::new()
+            .create_new(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| io_err(&path, "cannot create replay segment", e))?;
+        self.file
+            .write_all(&header_bytes(self.layout))
+            .map_err(|e| io_err(&path, "cannot write replay segment header", e))?;
+        self.position.offset = HEADER_BYTES;
+        sync_dir(&self.dir)
+    }
+}
+
+fn cut(path: &Path, len: u64) -> anyhow::Result<()> {
+    let file = OpenOptions::new()
+        .write(true)
+        .open(path)
+        .map_err(|e| io_err(path, "cannot open damaged replay segment", e))?;
+    file.set_len(len)
+        .and_then(|()| file.sync_all())
+        .map_err(|e| io_err(path, "cannot cut damaged replay segment", e))
+}
+
+/// Renames segments that follow a damaged one out of the log's way, keeping their bytes.
+fn set_aside(dir: &Path, indices: &[u32]) -> anyhow::Result<()> {
+    for &index in indices {
+        let path = segment_path(dir, index);
+        let aside = path.with_extension("log.after-damage");
+        std::fs::rename(&path, &aside).map_err(|e| io_err(&path, "cannot set segment aside", e))?;
+    }
+    Ok(())
+}
+
+fn sync_dir(dir: &Path) -> anyhow::Result<()> {
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| io_err(dir, "cannot fsync replay directory", e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LAYOUT: TransitionLayout = TransitionLayout {
+        obs_dim: 2,
+        act_dim: 1,
+    };
+
+    fn entry(i: u32, records: usize) -> Entry {
+        Entry {
+            head: SampleHead {
+                actor: i % 2,
+                skipped: i % 3,
+                actor_env_steps: u64::from(i) * 10,
+            },
+            records: (0..records * LAYOUT.stride())
+                .map(|k| i as f32 + k as f32 / 100.0)
+                .collect(),
+        }
+    }
+
+    fn append(log: &mut ReplayLog, e: &Entry) {
+        log.append(e.head, &e.records).unwrap();
+    }
+
+    fn read_all(dir: &Path) -> (Vec<Entry>, Recovery, LogPosition) {
+        let mut got = Vec::new();
+        let (log, recovery) = ReplayLog::open(dir, LAYOUT, |e| got.push(e)).unwrap();
+        (got, recovery, log.position())
+    }
+
+    #[test]
+    fn entries_come_back_in_order_across_reopenings() {
+        let tmp = tempfile::tempdir().unwrap();
+        let written: Vec<Entry> = (0..20).map(|i| entry(i, 1 + i as usize % 4)).collect();
+        for chunk in written.chunks(7) {
+            let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+            for e in chunk {
+                append(&mut log, e);
+            }
+            log.sync().unwrap();
+        }
+        let (got, recovery, position) = read_all(tmp.path());
+        assert_eq!(got, written);
+        assert_eq!(recovery.damage, None);
+        assert_eq!(position.entries, 20);
+        assert_eq!(
+            recovery.records,
+            written
+                .iter()
+                .map(|e| e.records.len() / LAYOUT.stride())
+                .sum::<usize>() as u64
+        );
+    }
+
+    #[test]
+    fn a_torn_tail_is_cut_at_the_last_whole_entry() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        for i in 0..5 {
+            append(&mut log, &entry(i, 2));
+        }
+        let path = segment_path(tmp.path(), 0);
+        let len = std::fs::metadata(&path).unwrap().len();
+        // A kill in the middle of the last write.
+        cut(&path, len - 7).unwrap();
+        let (got, recovery, _) = read_all(tmp.path());
+        assert_eq!(got.len(), 4);
+        assert!(recovery.damage.unwrap().contains("torn entry"));
+        // Appending continues after the cut, and the next reading is clean.
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        append(&mut log, &entry(9, 1));
+        let (got, recovery, _) = read_all(tmp.path());
+        assert_eq!(got.last().unwrap(), &entry(9, 1));
+        assert_eq!((got.len(), recovery.damage), (5, None));
+    }
+
+    #[test]
+    fn a_flipped_byte_is_never_loaded_and_later_segments_are_set_aside() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        for i in 0..6 {
+            append(&mut log, &entry(i, 3));
+        }
+        log.roll().unwrap();
+        append(&mut log, &entry(6, 1));
+        let path = segment_path(tmp.path(), 0);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let third =
+            HEADER_BYTES as usize + 2 * (ENTRY_HEAD + PAYLOAD_HEAD + 3 * 4 * LAYOUT.stride());
+        bytes[third + ENTRY_HEAD + PAYLOAD_HEAD + 5] ^= 0x40;
+        std::fs::write(&path, bytes).unwrap();
+        let (got, recovery, position) = read_all(tmp.path());
+        assert_eq!(got, (0..2).map(|i| entry(i, 3)).collect::<Vec<_>>());
+        let damage = recovery.damage.unwrap();
+        assert!(
+            damage.contains("segment-000000.log") && damage.contains("checksum"),
+            "{damage}"
+        );
+        assert_eq!((position.segment, position.entries), (0, 2));
+        assert!(segment_path(tmp.path(), 1)
+            .with_extension("log.after-damage")
+            .is_file());
+    }
+
+    #[test]
+    fn a_segment_of_another_layout_is_refused_and_kept() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        append(&mut log, &entry(0, 1));
+        drop(log);
+        let other = TransitionLayout {
+            obs_dim: 3,
+            act_dim: 1,
+        };
+        let Err(e) = ReplayLog::open(tmp.path(), other, |_| {}) else {
+            panic!("a segment of another layout was opened");
+        };
+        assert!(e.to_string().contains("transition layout"), "{e}");
+        // Nothing was cut: the run's own layout still reads the entry.
+        assert_eq!(read_all(tmp.path()).0, [entry(0, 1)]);
+    }
+}

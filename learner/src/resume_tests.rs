@@ -1,0 +1,161 @@
+//! A learner rebuilt from its replay log holds the same replay, record for record, as the one
+//! that wrote the log: tested by feeding one learner samples as the services would (resends,
+//! a gap, a non-finite record among them), restoring a second from the log alone, and drawing
+//! the same batches and updates from both.
+
+use std::time::Instant;
+
+use cash_proto::config::Algorithm as AlgorithmId;
+use cash_proto::RunConfig;
+
+use super::*;
+
+fn config(algorithm: AlgorithmId) -> RunConfig {
+    let mut c = RunConfig::default();
+    c.env.id = cash_proto::config::EnvId::PendulumV1;
+    c.actor.count = 2;
+    c.actor.envs = 2;
+    c.learner.algorithm = algorithm;
+    c.learner.batch_size = 16;
+    c.sac.hidden = vec![16];
+    c.tdmpc.latent_dim = 8;
+    c.tdmpc.enc_dim = 16;
+    c.tdmpc.mlp_dim = 16;
+    c.tdmpc.bins = 11;
+    c.tdmpc.horizon = 3;
+    c.validate().unwrap();
+    c
+}
+
+/// `n` records of `envs` interleaved Pendulum streams starting at agent step `t0`; every
+/// fifth episode step ends an episode (terminated) so that sequences have boundaries.
+fn records(layout: TransitionLayout, t0: u64, n: u64, envs: u64, nan_at: Option<u64>) -> Vec<f32> {
+    let mut out = Vec::new();
+    for k in t0..t0 + n {
+        let (t, env) = (k / envs, k % envs);
+        let obs = [t as f32, env as f32, 0.5];
+        let next = [(t + 1) as f32, env as f32, 0.5];
+        let reward = if nan_at == Some(k) {
+            f32::NAN
+        } else {
+            -(t as f32)
+        };
+        layout.push(
+            &mut out,
+            &obs,
+            &[0.25],
+            reward,
+            &next,
+            (t + 1) % 5 == 0,
+            false,
+            env as usize,
+        );
+    }
+    out
+}
+
+fn head(actor: u32, actor_env_steps: u64) -> SampleHead {
+    SampleHead {
+        actor,
+        skipped: 0,
+        actor_env_steps,
+    }
+}
+
+fn one_update(learner: &mut Learner<'_>) -> UpdateStats {
+    let mut rng = update_rng(learner.config.run.seed, 0);
+    learner
+        .algorithm
+        .update(learner.config.learner.batch_size, &mut rng)
+        .unwrap()
+        .expect("a batch")
+}
+
+fn same_replay_after_restore(algorithm: AlgorithmId) {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = config(algorithm);
+    let mut live = Learner::new(&config).unwrap();
+    live.restore_replay(tmp.path()).unwrap();
+    let layout = live.layout;
+    let now = Some(Instant::now());
+    for actor in 0..2u32 {
+        let mut at = 0;
+        for batch in 0..12 {
+            let nan = (actor == 1 && batch == 3).then_some(at + 2);
+            let r = records(layout, at, 8, 2, nan);
+            at += 8;
+            live.accept(head(actor, at), &r, now).unwrap();
+            // Every other sample is resent: dropped, not taken twice.
+            if batch % 2 == 0 {
+                live.accept(head(actor, at), &r, now).unwrap();
+            }
+        }
+        // A sample past a gap waits (and is not logged), a position report at the count is a
+        // no-op.
+        live.accept(
+            head(actor, at + 16),
+            &records(layout, at + 8, 8, 2, None),
+            now,
+        )
+        .unwrap();
+        live.accept(head(actor, at), &[], now).unwrap();
+    }
+    assert_eq!(live.counters.actor_env_steps, [96, 96]);
+    assert_eq!((live.resends_dropped, live.refused, live.lost), (12, 1, 0));
+    let held = live.algorithm.replay_len();
+    assert_eq!(held, 2 * 96 - 1, "every record once, the NaN one refused");
+    let checkpoints = tmp.path().join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    live.checkpoint(&checkpoints).unwrap();
+
+    let mut restored = Learner::new(&config).unwrap();
+    restored.restore_replay(tmp.path()).unwrap();
+    assert_eq!(
+        restored.counters.actor_env_steps,
+        live.counters.actor_env_steps
+    );
+    assert_eq!(restored.algorithm.replay_len(), held);
+    assert_eq!(restored.refused, live.refused);
+    // Same networks (same seed), same replay, same generator: the same update, bit for bit.
+    let (a, b) = (one_update(&mut live), one_update(&mut restored));
+    assert_eq!(
+        (a.q_loss.to_bits(), a.policy_loss.to_bits()),
+        (b.q_loss.to_bits(), b.policy_loss.to_bits())
+    );
+}
+
+#[test]
+fn a_sac_replay_is_restored_record_for_record() {
+    same_replay_after_restore(AlgorithmId::Sac);
+}
+
+#[test]
+fn a_tdmpc_replay_and_its_streams_are_restored_record_for_record() {
+    same_replay_after_restore(AlgorithmId::Tdmpc);
+}
+
+#[test]
+fn a_checkpoint_names_a_durable_log_position() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = config(AlgorithmId::Sac);
+    let mut live = Learner::new(&config).unwrap();
+    live.restore_replay(tmp.path()).unwrap();
+    let r = records(live.layout, 0, 8, 2, None);
+    live.accept(head(0, 8), &r, Some(Instant::now())).unwrap();
+    let dir = tmp.path().join("checkpoints");
+    std::fs::create_dir_all(&dir).unwrap();
+    live.checkpoint(&dir).unwrap();
+    assert_eq!(live.counters.replay_log.entries, 1);
+    // Taken after the checkpoint, before a kill: counted on the restore, not lost.
+    live.accept(
+        head(0, 16),
+        &records(live.layout, 8, 8, 2, None),
+        Some(Instant::now()),
+    )
+    .unwrap();
+    let mut restored = Learner::new(&config).unwrap();
+    restored.resume(&dir).unwrap().expect("a checkpoint");
+    restored.restore_replay(tmp.path()).unwrap();
+    assert_eq!(restored.counters.actor_env_steps, [16, 0]);
+    assert_eq!((restored.algorithm.replay_len(), restored.lost), (16, 0));
+}
