@@ -171,7 +171,6 @@ pub fn run(
     let mut unit = vec![0.0f32; n_envs * spec.act_dim];
 
     let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
-    let mut rng = StdRng::seed_from_u64(base_seed);
     let my_total = share(config.run.total_env_steps, config.actor.count, index);
     let my_seed_steps = share(config.actor.seed_steps, config.actor.count, index);
 
@@ -192,6 +191,10 @@ pub fn run(
     if summary.env_steps > 0 {
         tracing::info!(env_steps = summary.env_steps, "resuming after a restart");
     }
+    // A resumed actor's generator is seeded by where it resumes too, so that it does not draw
+    // again what its predecessor drew from the start (a fresh actor: the seed alone, as before).
+    let mut rng =
+        StdRng::seed_from_u64(base_seed ^ summary.env_steps.wrapping_mul(0x9e37_79b9_7f4a_7c15));
 
     batch.obs.resize(n_envs * spec.obs_dim, 0.0);
     batch.next_obs.resize(n_envs * spec.obs_dim, 0.0);

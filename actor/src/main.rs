@@ -15,7 +15,7 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    cash_proto::process::process_main("cash-actor", cli.process.log.as_deref(), || {
+    cash_proto::process::process_main("cash-actor", &cli.process, || {
         cash_actor::run_process(&cli.process, cli.index)
     })
 }

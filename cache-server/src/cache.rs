@@ -5,6 +5,7 @@ use crate::policy::{CachedPolicy, NetworkKind};
 use crate::query::{self, Answer, Checked, Query, QueryError, ONLINE_ID};
 use crate::store::{Store, StoreError};
 use crate::CacheConfig;
+use cash_proto::ParamsHeader;
 
 /// The store and the online policy of one run.
 #[derive(Debug)]
@@ -17,6 +18,9 @@ pub struct Cache {
     pub kind: NetworkKind,
     /// Version of the online parameters (0: none yet).
     pub params_version: u64,
+    /// Whether the online policy holds parameters: until it does, its Q is an untrained
+    /// network's, and it is left out of every ranking (see [`Self::load_online`]).
+    pub online_loaded: bool,
     config: CacheConfig,
     scratch: MergeScratch,
 }
@@ -30,6 +34,7 @@ impl Cache {
             online: CachedPolicy::untrained(&kind)?,
             kind,
             params_version: 0,
+            online_loaded: false,
             config,
             scratch: MergeScratch::default(),
         })
@@ -40,8 +45,16 @@ impl Cache {
         self.store.reopen_if_changed()
     }
 
-    /// Answers a query: validated, then the online policy and every comparable stored policy
-    /// ranked.
+    /// Loads the online policy's published parameters; from now on it ranks.
+    pub fn load_online(&mut self, header: &ParamsHeader, values: &[f32]) -> Result<(), String> {
+        self.online.load_published(header, values)?;
+        self.params_version = header.version;
+        self.online_loaded = true;
+        Ok(())
+    }
+
+    /// Answers a query: validated, then the online policy (once it has parameters) and every
+    /// comparable stored policy ranked.
     pub fn query(&mut self, q: &Query) -> Result<Answer, QueryError> {
         let checked = q.check(&self.kind, self.config.max_candidates)?;
         self.rank(&checked)
@@ -55,7 +68,14 @@ impl Cache {
             .iter()
             .filter(|(e, _)| self.kind.comparable(&e.kind))
             .map(|(e, p)| (e.id, e.name.as_str(), p));
-        let all = std::iter::once((ONLINE_ID, "online", &self.online)).chain(stored);
-        query::rank(all, checked, self.config.tie_penalty, &mut self.scratch)
+        let online = self
+            .online_loaded
+            .then_some((ONLINE_ID, "online", &self.online));
+        query::rank(
+            online.into_iter().chain(stored),
+            checked,
+            self.config.tie_penalty,
+            &mut self.scratch,
+        )
     }
 }

@@ -50,6 +50,10 @@ pub struct Answer {
     pub chosen: u64,
     /// Runner-up's distance minus the chosen one's (0 when only one policy ranks).
     pub gap: f64,
+    /// Whether the online policy ranked: false until its first parameters arrived (its Q would
+    /// be an untrained network's); `chosen` is then the best stored policy, or the online one
+    /// when nothing ranked.
+    pub online_ranked: bool,
 }
 
 /// What is wrong with a query; every message names the field.
@@ -272,10 +276,12 @@ pub fn rank<'p>(
         [first, second, ..] => second.distance - first.distance,
         _ => 0.0,
     };
+    let online_ranked = ranking.iter().any(|r| r.id == ONLINE_ID);
     Ok(Answer {
         ranking,
         chosen,
         gap,
+        online_ranked,
     })
 }
 

@@ -106,8 +106,8 @@ pub fn serve_ipc(config: &RunConfig, scope: &RunScope, shared: &SharedCache) -> 
         {
             let mut cache = lock(shared);
             let cache = &mut *cache;
-            match params.latest(|h, p| cache.online.load_published(h, p).map(|()| h.version))? {
-                Some(Ok(version)) => cache.params_version = version,
+            match params.latest(|h, p| cache.load_online(h, p))? {
+                Some(Ok(())) => {}
                 Some(Err(e)) => {
                     tracing::error!(error = %e, "parameters refused; ranking with the previous ones")
                 }

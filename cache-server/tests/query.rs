@@ -40,7 +40,7 @@ fn set_online(cache: &mut Cache, values: [f32; STATES * ACTIONS]) {
         len: values.len() as u32,
         ..Default::default()
     };
-    cache.online.load_published(&header, &values).unwrap();
+    cache.load_online(&header, &values).unwrap();
 }
 
 fn all_actions_at(state: f32, estimates: Vec<f64>) -> Query {

@@ -41,8 +41,33 @@ http_max_body = 4096
 
 struct Server(Child);
 
+impl Server {
+    /// Starts `cash-cache-server` as the supervisor does.
+    fn start(config: &Path, run_id: &str, run_dir: &Path, log: &Path) -> Self {
+        Self(
+            Command::new(env!("CARGO_BIN_EXE_cash-cache-server"))
+                .arg("--config")
+                .arg(config)
+                .args(["--run-id", run_id, "--run-dir"])
+                .arg(run_dir)
+                .arg("--log")
+                .arg(log)
+                .spawn()
+                .unwrap(),
+        )
+    }
+
+    /// Stops the server as a user would, with SIGTERM; true when it exited cleanly.
+    fn stop(mut self) -> bool {
+        // SAFETY: kill(2) has no memory effects.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        self.0.wait().is_ok_and(|s| s.success())
+    }
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
+        // A test that failed midway: SIGKILL, and wait so that no orphan is left.
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
@@ -143,20 +168,7 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     // 2. The server, as the supervisor starts it.
     let run_id = format!("tcache{}", std::process::id());
     let log = tmp.path().join("cache.jsonl");
-    let _server = Server(
-        Command::new(env!("CARGO_BIN_EXE_cash-cache-server"))
-            .args([
-                "--config",
-                config_path.to_str().unwrap(),
-                "--run-id",
-                &run_id,
-            ])
-            .args(["--run-dir", run_dir.to_str().unwrap()])
-            .arg("--log")
-            .arg(&log)
-            .spawn()
-            .unwrap(),
-    );
+    let server = Server::start(&config_path, &run_id, &run_dir, &log);
     let scope = RunScope::new(&run_id).unwrap();
     let node = services::node(&scope, "test-actor").unwrap();
     let sizing = Sizing { actors: 1 };
@@ -180,12 +192,13 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     assert_eq!(answer.chosen, id, "{answer:?}");
     assert_eq!(
         answer.ranking.len(),
-        2,
-        "the stored policy and the online one"
+        1,
+        "the stored policy only: the online one has no parameters yet (params_version 0) and \
+         an untrained network's Q is not ranked"
     );
     assert_eq!(answer.ranking[0].distance, 0.0);
     assert_eq!(answer.params_version, 0);
-    assert!(answer.gap > 0.0);
+    assert_eq!(answer.gap, 0.0, "no runner-up");
 
     // 3. The online policy arrives on the params service; equal to the stored one, it wins
     //    the tie (a cache that adds nothing never displaces it).
@@ -268,7 +281,16 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     let (status, body) = http("POST", &format!("{base}/v1/query"), &query);
     assert_eq!(status, 200, "{body}");
     assert_eq!(body["chosen"], 0);
+    assert_eq!(body["online_ranked"], true);
     assert_eq!(body["ranking"][1]["name"], "swing-up");
+    // Candidate actions outside the networks' [-1, 1] are refused by field, over HTTP too.
+    let outside = query.replacen(&format!("[{}]", candidates[1]), "[5.0]", 1);
+    let (status, body) = http("POST", &format!("{base}/v1/query"), &outside);
+    assert_eq!(status, 400, "{body}");
+    assert!(
+        body["error"].as_str().unwrap().contains("outside [-1, 1]"),
+        "{body}"
+    );
     for (bad, expected) in [
         (
             r#"{"state": [0.3, -0.8, 0.1], "candidates": [[0.1]], "estimates": [1.0]}"#,
@@ -346,4 +368,65 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
             .any(|l| l.contains("cache query refused") && l.contains("estimates")),
         "{lines:?}"
     );
+
+    // SIGTERM stops the server cleanly; once this test's own ports are gone too, nothing of
+    // the run is left in /dev/shm or the iceoryx2 root.
+    assert!(
+        server.stop(),
+        "the cache-server did not exit cleanly on SIGTERM"
+    );
+    drop((client, params, node));
+    // This test's process is the run's last: it removes what is left, as each of ours does.
+    assert!(services::remove_run_files_if_last(&scope).unwrap() > 0);
+    let left = scope.leftovers();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
+}
+
+#[test]
+fn a_lone_cache_server_serves_a_store_for_tools_and_leaves_nothing_on_sigterm() {
+    // The server binary with a minimal config, no training run: the store serves other tools.
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let config_path = tmp.path().join("serve.toml");
+    let store = tmp.path().join("store");
+    let text = config(&tmp.path().join("runs"), port).replace(
+        "[cache]",
+        &format!("[cache]\ndir = \"{}\"", store.display()),
+    );
+    std::fs::write(&config_path, text).unwrap();
+    let run_id = format!("tlone{}", std::process::id());
+    let server = Server::start(
+        &config_path,
+        &run_id,
+        tmp.path(),
+        &tmp.path().join("cache.jsonl"),
+    );
+    let base = format!("http://127.0.0.1:{port}");
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the server never listened"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (status, health) = http("GET", &format!("{base}/v1/health"), "");
+    assert_eq!(
+        (status, health["params_version"].as_u64()),
+        (200, Some(0)),
+        "{health}"
+    );
+    // No run publishes parameters: the online policy is left out, and the answer says so.
+    let query =
+        r#"{"state": [0.3, -0.8, 0.1], "candidates": [[0.1], [0.2]], "estimates": [1.0, 2.0]}"#;
+    let (status, body) = http("POST", &format!("{base}/v1/query"), query);
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["online_ranked"], false, "{body}");
+    assert_eq!(body["ranking"].as_array().map(Vec::len), Some(0), "{body}");
+    assert!(
+        server.stop(),
+        "the cache-server did not exit cleanly on SIGTERM"
+    );
+    let left = RunScope::new(&run_id).unwrap().leftovers();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }

@@ -8,6 +8,10 @@ use std::time::{Duration, Instant};
 
 use cash_proto::RunScope;
 
+#[path = "common/procs.rs"]
+mod procs;
+use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, wait_for};
+
 /// A small, fast run: 64-wide networks, short seed phase, frequent checkpoints.
 fn small_config(dir: &Path, total_env_steps: u64) -> PathBuf {
     let text = format!(
@@ -65,39 +69,6 @@ fn supervisor_in_own_group(config: &Path, run_id: &str) -> Child {
         .unwrap()
 }
 
-/// The numeric fields of the learner's last "learner finished" line.
-fn learner_summary(dir: &Path) -> serde_json::Value {
-    let log = log_of(dir, "learner");
-    let line = log
-        .lines()
-        .rfind(|l| l.contains("learner finished"))
-        .unwrap_or_else(|| panic!("no learner summary in {log}"));
-    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
-}
-
-/// Whether `pid` is gone (or a zombie waiting for a reaper that is not its parent).
-fn gone(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Err(_) => true,
-        Ok(stat) => stat
-            .rsplit(')')
-            .next()
-            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
-    }
-}
-
-/// Every pid in the run's process table.
-fn all_pids(dir: &Path) -> Vec<u32> {
-    let text = std::fs::read_to_string(dir.join("processes.json")).unwrap();
-    let table: serde_json::Value = serde_json::from_str(&text).unwrap();
-    table
-        .as_object()
-        .unwrap()
-        .values()
-        .filter_map(|v| v.as_u64().map(|p| p as u32))
-        .collect()
-}
-
 /// [`supervisor`] with more arguments of `cash-supervisor run`.
 fn supervisor_with(config: &Path, run_id: &str, extra: &[&str]) -> Child {
     let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
@@ -121,28 +92,6 @@ fn supervisor_with(config: &Path, run_id: &str, extra: &[&str]) -> Child {
 
 fn run_dir(config_dir: &Path, run_id: &str) -> PathBuf {
     config_dir.join("runs").join(run_id)
-}
-
-/// Waits until `f` holds, failing the test after `secs` seconds with `what`.
-fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-fn pid_of(dir: &Path, process: &str) -> Option<u32> {
-    let text = std::fs::read_to_string(dir.join("processes.json")).ok()?;
-    let table: serde_json::Value = serde_json::from_str(&text).ok()?;
-    table.get(process)?.as_u64().map(|p| p as u32)
-}
-
-fn kill(pid: u32, sig: i32) {
-    // SAFETY: kill(2) has no memory effects.
-    unsafe {
-        libc::kill(pid as i32, sig);
-    }
 }
 
 /// Updates the learner reported so far (from metrics.csv train rows).
@@ -183,10 +132,6 @@ fn kill_and_await_restart(dir: &Path, process: &str, what: &str) {
     wait_for(30, &format!("a restarted {what}"), || {
         pid_of(dir, process).is_some_and(|p| p != first)
     });
-}
-
-fn log_of(dir: &Path, process: &str) -> String {
-    std::fs::read_to_string(dir.join("logs").join(format!("{process}.jsonl"))).unwrap_or_default()
 }
 
 #[test]

@@ -8,66 +8,17 @@
 //! planner. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
 //! docs/results.md.
 
-use std::path::Path;
-
 use cash_cache_server::store::Store;
 
 mod common;
-
-/// The smoke run's config, in `mode` with `extra` sections, its runs under `tmp`/runs.
-fn smoke_config(tmp: &Path, mode: &str, extra: &str) -> std::path::PathBuf {
-    let config = tmp.join(format!("tdmpc-{mode}.toml"));
-    std::fs::write(
-        &config,
-        format!(
-            r#"
-[run]
-name = "tdmpc-smoke"
-seed = 2
-total_env_steps = 800
-runs_dir = "{}"
-[env]
-id = "pendulum-v1"
-[actor]
-count = 2
-envs = 2
-seed_steps = 300
-publish_batch = 8
-eval_every = 400
-eval_episodes = 3
-mode = "{mode}"
-[learner]
-algorithm = "tdmpc"
-batch_size = 32
-publish_every = 20
-checkpoint_every = 100
-metrics_every = 20
-[tdmpc]
-latent_dim = 16
-enc_dim = 32
-mlp_dim = 32
-bins = 21
-[planner]
-samples = 32
-iterations = 2
-horizon = 3
-elites = 8
-policy_trajectories = 4
-[cache]
-serve = true
-http_addr = "127.0.0.1:0"
-{extra}"#,
-            tmp.join("runs").display()
-        ),
-    )
-    .unwrap();
-    config
-}
+#[path = "common/smoke.rs"]
+mod smoke;
+use smoke::smoke_config;
 
 #[test]
 fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = smoke_config(tmp.path(), "planner", "");
+    let config = smoke_config(tmp.path(), "planner", 800, "");
     let run_id = format!("ttdmpc{}", std::process::id());
     let stdout = common::run_to_end(&config, &run_id);
     let run = tmp.path().join("runs").join(&run_id);
@@ -118,7 +69,7 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         "dir = \"{}\"\n[cash]\ncandidates = 4\nrollout_steps = 3\ntrust_steps = 5\n",
         store.display()
     );
-    let config = smoke_config(tmp.path(), "cash", &extra);
+    let config = smoke_config(tmp.path(), "cash", 800, &extra);
     let cash_id = format!("tcash{}", std::process::id());
     let stdout = common::run_to_end(&config, &cash_id);
     assert!(stdout.contains("0 restarts"), "{stdout}");

@@ -57,7 +57,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         obs_dim: 5,
         act_dim: 1,
     };
-    let mut out = TransitionsOut::open(&node, sizing, wrong, 0, 4).unwrap();
+    let mut wrong_out = TransitionsOut::open(&node, sizing, wrong, 0, 4).unwrap();
     let mut records = Vec::new();
     wrong.push(
         &mut records,
@@ -76,7 +76,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         "a refusal",
         |log| log.contains("transitions sample refused"),
         || {
-            out.send(&records, 0, 1).unwrap();
+            wrong_out.send(&records, 0, 1).unwrap();
         },
     );
     assert!(read_log().contains("obs_dim"), "{}", read_log());
@@ -166,4 +166,9 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
     })
     .unwrap();
     assert_eq!(samples, [(2, 2), (10, 1)]);
+    // The learner has gone; this test's process is the run's last and removes what is left.
+    drop((wrong_out, out, stranger, node));
+    services::remove_run_files_if_last(&scope).unwrap();
+    let left = scope.leftovers();
+    assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }

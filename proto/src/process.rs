@@ -115,22 +115,35 @@ pub fn run_binary<E: std::fmt::Display>(
         Ok(args) => args,
         Err(e) => e.exit(),
     };
-    process_main(name, args.log.as_deref(), || body(&args))
+    process_main(name, &args, || body(&args))
 }
 
-/// The body of every process's `main`: starts logging to `log`, runs `body`, and reports its
-/// error (with its causes) to the log and to stderr, prefixed with the process name.
+/// The body of every process's `main`: starts logging to `args.log`, runs `body`, reports its
+/// error (with its causes) to the log and to stderr, prefixed with the process name, and, if
+/// this process was the last of its run (a lone cache-server stopped by SIGTERM), removes the
+/// run's iceoryx2 files.
 pub fn process_main<E: std::fmt::Display>(
     name: &str,
-    log: Option<&std::path::Path>,
+    args: &ProcessArgs,
     body: impl FnOnce() -> Result<(), E>,
 ) -> std::process::ExitCode {
     retain_freed_memory();
-    if let Err(e) = init_tracing(log) {
+    if let Err(e) = init_tracing(args.log.as_deref()) {
         eprintln!("{name}: {e}");
         return std::process::ExitCode::FAILURE;
     }
-    match body() {
+    let outcome = body();
+    if let Ok(scope) = RunScope::new(&args.run_id) {
+        match crate::services::remove_run_files_if_last(&scope) {
+            Ok(0) => {}
+            Ok(removed) => tracing::info!(
+                removed,
+                "last process of the run: its iceoryx2 files removed"
+            ),
+            Err(e) => tracing::warn!(error = %e, "iceoryx2 files of the run not removed"),
+        }
+    }
+    match outcome {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!(error = format!("{e:#}"), "{name} failed");

@@ -116,6 +116,32 @@ pub fn node(scope: &RunScope, name: &str) -> Result<Node<Ipc>, ServiceError> {
         )))
 }
 
+/// Removes the run's iceoryx2 files ([`RunScope::remove_resources`]) when no node of the run is
+/// alive, or being made, any more: what iceoryx2 leaves after its last node is gone (the run's
+/// global management files, a killed node's segments). Call after this process's own node is
+/// dropped; returns the files removed (0 while any other node lives).
+pub fn remove_run_files_if_last(scope: &RunScope) -> Result<usize, ServiceError> {
+    let config = scope.iceoryx_config().map_err(|e| ServiceError::Iceoryx {
+        what: "iceoryx2 config".into(),
+        detail: e,
+    })?;
+    let mut others = 0;
+    Node::<Ipc>::list(&config, |state| {
+        if !matches!(state, NodeState::Dead(_)) {
+            others += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ctx(format!("listing the nodes of run {}", scope.run_id())))?;
+    if others > 0 {
+        return Ok(0);
+    }
+    scope.remove_resources().map_err(|e| ServiceError::Iceoryx {
+        what: format!("removing the iceoryx2 files of run {}", scope.run_id()),
+        detail: e.to_string(),
+    })
+}
+
 fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
     ServiceName::new(name).map_err(ctx(format!("service name {name:?}")))
 }

@@ -1,0 +1,67 @@
+//! What the whole-run tests read of a run's processes: its process table, its logs, the
+//! learner's final counts, and whether a pid is still alive.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Waits until `f` holds, failing the test after `secs` seconds with `what`.
+pub(crate) fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The pid of `process` in the run's process table, if listed.
+pub(crate) fn pid_of(dir: &Path, process: &str) -> Option<u32> {
+    let text = std::fs::read_to_string(dir.join("processes.json")).ok()?;
+    let table: serde_json::Value = serde_json::from_str(&text).ok()?;
+    table.get(process)?.as_u64().map(|p| p as u32)
+}
+
+/// Sends `sig` to `pid`.
+pub(crate) fn kill(pid: u32, sig: i32) {
+    // SAFETY: kill(2) has no memory effects.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// Whether `pid` is gone (or a zombie waiting for a reaper that is not its parent).
+pub(crate) fn gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+    }
+}
+
+/// Every pid in the run's process table.
+pub(crate) fn all_pids(dir: &Path) -> Vec<u32> {
+    let text = std::fs::read_to_string(dir.join("processes.json")).unwrap();
+    let table: serde_json::Value = serde_json::from_str(&text).unwrap();
+    table
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(|v| v.as_u64().map(|p| p as u32))
+        .collect()
+}
+
+/// The JSON-lines log of `process` so far (empty if none yet).
+pub(crate) fn log_of(dir: &Path, process: &str) -> String {
+    std::fs::read_to_string(dir.join("logs").join(format!("{process}.jsonl"))).unwrap_or_default()
+}
+
+/// The numeric fields of the learner's last "learner finished" line.
+pub(crate) fn learner_summary(dir: &Path) -> serde_json::Value {
+    let log = log_of(dir, "learner");
+    let line = log
+        .lines()
+        .rfind(|l| l.contains("learner finished"))
+        .unwrap_or_else(|| panic!("no learner summary in {log}"));
+    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
+}
