@@ -122,9 +122,12 @@ impl RunStats {
             MetricKind::Train => {
                 self.updates = r.updates;
                 self.learner_env_steps = self.learner_env_steps.max(r.env_steps);
-                self.updates_per_s = f64::from(r.values[4]);
-                self.losses
-                    .push((r.updates, f64::from(r.values[0]), f64::from(r.values[1])));
+                // NaN means "none": a report at exit with no update since the last one.
+                if r.values[0].is_finite() {
+                    self.updates_per_s = f64::from(r.values[4]);
+                    self.losses
+                        .push((r.updates, f64::from(r.values[0]), f64::from(r.values[1])));
+                }
             }
         }
         Some(kind)
@@ -150,7 +153,9 @@ impl RunStats {
                 Some("restart") => {}
                 Some("train") => {
                     stats.updates = num(4)? as u64;
-                    stats.losses.push((stats.updates, num(7)?, num(8)?));
+                    if f.get(7).is_some_and(|v| !v.is_empty()) {
+                        stats.losses.push((stats.updates, num(7)?, num(8)?));
+                    }
                 }
                 _ => return Err(bad()),
             }
@@ -217,7 +222,14 @@ impl CsvWriter {
                 )
             }
             MetricKind::Train => {
-                let v = r.values;
+                // An empty field where the learner had nothing to report (NaN).
+                let v = r.values.map(|x| {
+                    if x.is_finite() {
+                        x.to_string()
+                    } else {
+                        String::new()
+                    }
+                });
                 writeln!(
                     self.file,
                     ",,{},{},{},{},{},{},",
@@ -282,5 +294,39 @@ mod tests {
         bad.kind = MetricKind::Eval as u32;
         bad.layout_version = 0;
         assert_eq!(s.add(&bad), None);
+    }
+
+    #[test]
+    fn the_learners_exit_report_gives_counts_and_no_losses_and_restarts_are_rows() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.csv");
+        let mut csv = CsvWriter::open(&path).unwrap();
+        let mut stats = RunStats::new(1);
+        let mut train = record(MetricKind::Train, 0, 900, 0.0);
+        train.updates = 500;
+        train.values = [0.5, -1.0, 0.1, 0.2, 40.0, 900.0];
+        ingest(&mut stats, &mut csv, &train).unwrap();
+        csv.write_restart("learner", "signal: 9 (SIGKILL)", 900, 500)
+            .unwrap();
+        // At exit: every count exact, nothing else to report.
+        let mut last = record(MetricKind::Train, 0, 1000, 0.0);
+        last.updates = 600;
+        last.values = [f32::NAN, f32::NAN, f32::NAN, f32::NAN, f32::NAN, 1000.0];
+        ingest(&mut stats, &mut csv, &last).unwrap();
+        csv.flush().unwrap();
+        assert_eq!((stats.env_steps(), stats.updates), (1000, 600));
+        assert_eq!(
+            stats.losses,
+            [(500, 0.5, -1.0)],
+            "no loss of 0 drawn at the end"
+        );
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.lines().all(|l| !l.contains("NaN")), "{text}");
+        assert!(
+            text.contains(",restart,learner,900,500,,,,,,,,,signal: 9 (SIGKILL)"),
+            "{text}"
+        );
+        let again = RunStats::from_csv(&path).unwrap();
+        assert_eq!((again.updates, again.losses), (600, vec![(500, 0.5, -1.0)]));
     }
 }

@@ -592,8 +592,11 @@ impl Window {
         self.n += 1;
     }
 
+    /// The interval's means; with no update in it (the report at exit right after a regular
+    /// one) the losses and the rate are NaN, "none", so that only the counts are read.
     fn report(&mut self, learner: &Learner<'_>) -> MetricsSample {
-        let n = self.n.max(1) as f32;
+        let n = self.n as f32;
+        let some = |x: f32| if self.n == 0 { f32::NAN } else { x };
         let elapsed = self.started.elapsed().as_secs_f32().max(1e-6);
         let rate = (learner.counters.updates - self.start_updates) as f32 / elapsed;
         let record = MetricsSample {
@@ -605,11 +608,11 @@ impl Window {
             updates: learner.counters.updates,
             episode_return: 0.0,
             values: [
-                self.sum.q_loss / n,
-                self.sum.policy_loss / n,
-                self.sum.alpha,
-                self.sum.entropy / n,
-                rate,
+                some(self.sum.q_loss / n),
+                some(self.sum.policy_loss / n),
+                some(self.sum.alpha),
+                some(self.sum.entropy / n),
+                some(rate),
                 learner.algorithm.replay_len() as f32,
             ],
         };

@@ -50,6 +50,8 @@ const TRANSITION_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
 /// one. Two, because the learner drains its buffer before it publishes, but a sample may arrive
 /// between the drain and the publication that follows it.
 const RESEND_AFTER_PUBLICATIONS: u64 = 2;
+/// Confirmed sample buffers an actor keeps for reuse.
+const SPARE_BUFFERS: usize = 64;
 /// Unread metrics records a subscriber keeps (the newest win on overflow).
 const METRICS_BUFFER: usize = 1024;
 
@@ -224,6 +226,9 @@ pub struct TransitionsOut {
     outbox: std::collections::VecDeque<Unconfirmed>,
     /// Parameter publications this actor has seen (see [`Self::publication_seen`]).
     publications: u64,
+    /// Buffers of confirmed samples, reused for the next ones: keeping a copy of every sample
+    /// then costs one memcpy, no allocation.
+    spare: Vec<Vec<f32>>,
 }
 
 /// A sample the learner has not confirmed yet.
@@ -316,6 +321,7 @@ impl TransitionsOut {
             actor,
             outbox: Default::default(),
             publications: 0,
+            spare: Vec::new(),
         })
     }
 
@@ -346,8 +352,11 @@ impl TransitionsOut {
             }
             return Ok(());
         }
+        let mut copy = self.spare.pop().unwrap_or_default();
+        copy.clear();
+        copy.extend_from_slice(records);
         self.outbox.push_back(Unconfirmed {
-            records: records.to_vec(),
+            records: copy,
             header,
             delivered: None,
         });
@@ -367,7 +376,11 @@ impl TransitionsOut {
             .front()
             .is_some_and(|u| u.header.actor_env_steps <= learner_env_steps)
         {
-            self.outbox.pop_front();
+            if let Some(done) = self.outbox.pop_front() {
+                if self.spare.len() < SPARE_BUFFERS {
+                    self.spare.push(done.records);
+                }
+            }
         }
     }
 
