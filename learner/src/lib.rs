@@ -497,11 +497,38 @@ impl Learner<'_> {
         let counters: Counters = serde_json::from_value(ckpt.counters.clone())
             .map_err(|e| anyhow::anyhow!("{}: counters: {e}", path.display()))?;
         anyhow::ensure!(
-            counters.layout_hash == self.counters.layout_hash
-                && counters.actor_env_steps.len() == self.config.actor.count,
-            "{}: written for another network layout or actor count than this config's",
-            path.display()
+            counters.actor_env_steps.len() == self.config.actor.count,
+            "{}: written for {} actors, this config has actor.count = {}",
+            path.display(),
+            counters.actor_env_steps.len(),
+            self.config.actor.count
         );
+        if counters.layout_hash != self.counters.layout_hash {
+            // Name what differs: a model from before a change of shape (TD-MPC's termination
+            // head, say) is refused by the tensors it lacks, not misread.
+            let ours: std::collections::BTreeSet<String> = self
+                .algorithm
+                .state_tensors()?
+                .into_iter()
+                .map(|(n, _)| n)
+                .collect();
+            let lacks: Vec<&String> = ours
+                .iter()
+                .filter(|n| !ckpt.tensors.contains_key(*n))
+                .take(3)
+                .collect();
+            let extra: Vec<&String> = ckpt
+                .tensors
+                .keys()
+                .filter(|n| !ours.contains(*n))
+                .take(3)
+                .collect();
+            anyhow::bail!(
+                "{}: written for another network layout than this config's (it lacks {lacks:?}, \
+                 has {extra:?} beyond it); start a new run id for this config",
+                path.display()
+            );
+        }
         self.algorithm.restore(&ckpt, &counters.optimizer_steps)?;
         tracing::info!(path = %path.display(), updates = counters.updates, "resumed from checkpoint");
         self.counters = counters;

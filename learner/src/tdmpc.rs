@@ -42,6 +42,8 @@ pub struct TdmpcStats {
     pub value: f32,
     /// Policy loss.
     pub policy: f32,
+    /// Termination loss (episodic mode; 0 otherwise).
+    pub termination: f32,
     /// Global gradient norm of the model before clipping.
     pub grad_norm: f32,
 }
@@ -176,9 +178,20 @@ impl Tdmpc {
             value_loss.push(weighted(h.loss(&q, &td_target)?)?);
         }
         let value_loss = Tensor::stack(&value_loss, 0)?.mean_all()?;
-        let total = ((&consistency * c.consistency_coef)?
+        let mut total = ((&consistency * c.consistency_coef)?
             + (&reward_loss * c.reward_coef)?
             + (&value_loss * c.value_coef)?)?;
+        // Episodic mode, as TD-MPC2: the head on the predicted next latents z_1..z_H learns each
+        // step's flag by binary cross-entropy, a plain mean over steps (not ρ-weighted).
+        let mut termination_loss = 0.0;
+        if self.model.episodic() {
+            let next_latents = Tensor::stack(&latents[1..], 0)?;
+            if let Some(logits) = self.model.termination_logit(&next_latents)? {
+                let loss = bce_with_logits(&logits, &batch.terminated)?;
+                total = (total + (&loss * c.termination_coef)?)?;
+                termination_loss = scalar(&loss)?;
+            }
+        }
         let mut grads = total.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &self.model_vars, c.grad_clip_norm)?;
         self.encoder_opt.step(&grads)?;
@@ -198,6 +211,7 @@ impl Tdmpc {
             reward: scalar(&reward_loss)?,
             value: scalar(&value_loss)?,
             policy: scalar(&policy_loss)?,
+            termination: termination_loss,
             grad_norm: grad_norm as f32,
         })
     }
@@ -288,6 +302,13 @@ impl Tdmpc {
     }
 }
 
+/// Mean binary cross-entropy of `logits` against 0/1 `targets`, in the stable form
+/// `max(x, 0) − x·y + ln(1 + e^−|x|)`.
+fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> cash_model::Result<Tensor> {
+    let softplus = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    Ok(((logits.relu()? - (logits * targets)?)? + softplus)?.mean_all()?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -340,6 +361,99 @@ mod tests {
             rewards: Tensor::from_vec(rewards, (horizon, b, 1), d).unwrap(),
             terminated: Tensor::zeros((horizon, b, 1), cash_model::DType::F32, d).unwrap(),
         }
+    }
+
+    fn episodic(shape: &TdmpcShape) -> TdmpcShape {
+        let mut s = shape.clone();
+        s.config.episodic = Some(true);
+        s
+    }
+
+    /// [`batch`] where step t terminates exactly when s_{t+1}'s first value exceeds 0.3: a rule of
+    /// the next state, which the head sees through the predicted next latent.
+    fn terminating_batch(rng: &mut StdRng, horizon: usize, b: usize) -> SubTrajectories {
+        let mut data = batch(rng, horizon, b);
+        let first = data
+            .obs
+            .narrow(0, 1, horizon)
+            .unwrap()
+            .narrow(2, 0, 1)
+            .unwrap();
+        data.terminated = first
+            .gt(0.3)
+            .unwrap()
+            .to_dtype(cash_model::DType::F32)
+            .unwrap();
+        data
+    }
+
+    #[test]
+    fn the_termination_head_learns_a_known_rule_from_data() {
+        let mut rng = StdRng::seed_from_u64(4);
+        let shape = episodic(&shape(TdmpcFormulation::TdMpc2));
+        let model = WorldModel::new(&shape, 5, &Device::Cpu).unwrap();
+        let mut learner = Tdmpc::new(model, &shape.config).unwrap();
+        let mut first_loss = None;
+        for _ in 0..400 {
+            let data = terminating_batch(&mut rng, 3, 64);
+            let stats = learner.update(&data, &mut rng).unwrap();
+            first_loss.get_or_insert(stats.termination);
+        }
+        // Fresh data: the head's calls on the encoded next states against the rule.
+        let data = terminating_batch(&mut rng, 3, 256);
+        let z = learner
+            .model
+            .encode(&data.obs.narrow(0, 1, 3).unwrap())
+            .unwrap();
+        let logits = learner.model.termination_logit(&z).unwrap().unwrap();
+        let called = logits
+            .gt(0.0)
+            .unwrap()
+            .to_dtype(cash_model::DType::F32)
+            .unwrap();
+        let wrong = (called - &data.terminated)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let rate = data
+            .terminated
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((0.15..0.5).contains(&rate), "both classes present: {rate}");
+        assert!(wrong < 0.05, "{:.1} % of calls wrong", wrong * 100.0);
+        assert!(first_loss.unwrap() > 0.5, "it started untrained");
+    }
+
+    #[test]
+    fn a_checkpoint_from_before_the_head_is_refused_by_name() {
+        let base = shape(TdmpcFormulation::TdMpc2);
+        let old = Tdmpc::new(
+            WorldModel::new(&base, 1, &Device::Cpu).unwrap(),
+            &base.config,
+        )
+        .unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("old.safetensors");
+        cash_model::checkpoint::save(&path, &old.state_tensors().unwrap(), &serde_json::json!({}))
+            .unwrap();
+        let ckpt = cash_model::checkpoint::load(&path).unwrap();
+        let new_shape = episodic(&base);
+        let mut new = Tdmpc::new(
+            WorldModel::new(&new_shape, 1, &Device::Cpu).unwrap(),
+            &new_shape.config,
+        )
+        .unwrap();
+        let e = new
+            .restore(&ckpt, old.optimizer_steps())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("termination"), "{e}");
     }
 
     #[test]

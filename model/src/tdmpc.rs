@@ -5,6 +5,10 @@
 //!   two-hot symlog regressions over `bins`, dropout on the Qs' first layer, zero-initialised heads;
 //! - **TD-MPC**: ELU hidden layers without normalisation, unnormalised latents, scalar reward and Q
 //!   heads trained by squared error (`bins = 1`).
+//!
+//! In episodic mode (`tdmpc.episodic`, TD-MPC2's `episodic`) a termination head T(z') gives the
+//! logit that the episode ends at latent z'; as in TD-MPC2 it is an MLP on the latent alone (two
+//! hidden layers of `mlp_dim`), not zero-initialised.
 
 use candle_core::{Device, Tensor, Var, D};
 use rand::SeedableRng;
@@ -49,6 +53,7 @@ pub struct WorldModel {
     policy: Net,
     qs: Vec<Net>,
     target_qs: Vec<Net>,
+    termination: Option<Net>,
 }
 
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
@@ -100,6 +105,11 @@ impl WorldModel {
         let target_qs = (0..s.num_q)
             .map(|i| net(&format!("target_q{i}"), &two(za, out), q_style))
             .collect::<Result<Vec<_>>>()?;
+        // Drawn last, so that the other networks start the same with and without it.
+        let termination = match s.episodic {
+            Some(true) => Some(net("termination", &two(s.latent_dim, 1), hidden)?),
+            _ => None,
+        };
         let model = Self {
             shape: shape.clone(),
             encoder,
@@ -108,6 +118,7 @@ impl WorldModel {
             policy,
             qs,
             target_qs,
+            termination,
         };
         model.update_targets(1.0)?;
         Ok(model)
@@ -141,6 +152,20 @@ impl WorldModel {
     /// Reward logits R(z, a) (`[..., bins]`; decode with [`WorldModel::two_hot`]).
     pub fn reward_logits(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
         self.reward.forward(&Tensor::cat(&[z, a], D::Minus1)?, None)
+    }
+
+    /// Whether the model has a termination head (episodic mode).
+    pub fn episodic(&self) -> bool {
+        self.termination.is_some()
+    }
+
+    /// The termination logit T(z) `[..., 1]` (the episode ends at z when it is > 0, i.e. the
+    /// probability > ½); `None` outside episodic mode.
+    pub fn termination_logit(&self, z: &Tensor) -> Result<Option<Tensor>> {
+        self.termination
+            .as_ref()
+            .map(|net| net.forward(z, None))
+            .transpose()
     }
 
     /// Logits of every Q (or every target Q) at (z, a); `dropout` (training) supplies the
@@ -234,13 +259,13 @@ impl WorldModel {
     }
 
     /// Every trained parameter with its name, in layout order: encoder, dynamics, reward, policy,
-    /// Qs (the target Qs are not trained; see [`WorldModel::named_target_vars`]).
+    /// Qs, then the termination head in episodic mode (the target Qs are not trained).
     pub fn named_vars(&self) -> Vec<(String, &Var)> {
         let mut v = Vec::new();
         for net in [&self.encoder, &self.dynamics, &self.reward, &self.policy] {
             v.extend(net.named_vars());
         }
-        for q in &self.qs {
+        for q in self.qs.iter().chain(&self.termination) {
             v.extend(q.named_vars());
         }
         v
@@ -251,10 +276,15 @@ impl WorldModel {
         vars_of([&self.encoder])
     }
 
-    /// The dynamics', reward's and Qs' parameters (trained at the full learning rate), in
-    /// [`WorldModel::named_vars`] order.
+    /// The dynamics', reward's, Qs' and termination head's parameters (trained at the full
+    /// learning rate), in [`WorldModel::named_vars`] order.
     pub fn dynamics_reward_q_vars(&self) -> Vec<Var> {
-        vars_of([&self.dynamics, &self.reward].into_iter().chain(&self.qs))
+        vars_of(
+            [&self.dynamics, &self.reward]
+                .into_iter()
+                .chain(&self.qs)
+                .chain(&self.termination),
+        )
     }
 
     /// The policy's parameters (trained by their own optimiser on the policy loss).

@@ -214,8 +214,10 @@ pub fn plan(
 const VALUE_ROWS: usize = 1024;
 
 /// `Σ_t γ^t R(z_t, a_t) + γ^H · ½(Q_i + Q_j)(z_H, π(z_H))` for every row of `z0`, actions
-/// `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows.
-fn estimate_value(
+/// `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows. In episodic mode, as TD-MPC2 plans, a
+/// row whose latent the termination head calls terminal (logit > 0) adds no reward or value after
+/// it: a 0/1 mask multiplies every later term, so no row takes a branch of its own.
+pub fn estimate_value(
     model: &WorldModel,
     z0: &Tensor,
     actions: &[f32],
@@ -232,18 +234,28 @@ fn estimate_value(
         let mut z = z0.narrow(0, start, len)?;
         let mut total = Tensor::zeros((len, 1), cash_model::DType::F32, &Device::Cpu)?;
         let mut weight = 1.0;
+        // 1 while a row's trajectory has not terminated (episodic mode only).
+        let mut alive: Option<Tensor> = None;
+        let masked = |x: Tensor, alive: &Option<Tensor>| match alive {
+            Some(m) => x * m,
+            None => Ok(x),
+        };
         for t in 0..horizon {
             let rows_t = &actions[(t * n + start) * a..(t * n + start + len) * a];
             let act = tensor(rows_t.to_vec(), len, a)?;
             let reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
-            total = (total + (reward * weight)?)?;
+            total = (total + (masked(reward, &alive)? * weight)?)?;
             z = model.next(&z, &act)?;
+            if let Some(logit) = model.termination_logit(&z)? {
+                let goes_on = logit.le(0.0)?.to_dtype(cash_model::DType::F32)?;
+                alive = Some(masked(goes_on, &alive)?);
+            }
             weight *= discount;
         }
         let zeros = Tensor::zeros((len, a), cash_model::DType::F32, &Device::Cpu)?;
         let pi = model.pi(&z, &zeros)?.action;
         let [q1, q2] = model.q_values(&z, &pi, false, pair)?;
-        let q = ((q1 + q2)? * 0.5)?;
+        let q = masked(((q1 + q2)? * 0.5)?, &alive)?;
         out.extend(rows(&(total + (q * weight)?)?)?);
     }
     Ok(out)

@@ -1,10 +1,11 @@
-//! The batched MPPI planner: batching does not change a plan, the warm start is the shifted mean,
-//! a reset forgets it, and planning beats the policy's own actions on a model trained to know the
-//! best action.
+//! The batched MPPI planner: batching does not change a plan (episodic mode included), the warm
+//! start is the shifted mean, a reset forgets it, a trajectory that the termination head ends
+//! scores nothing after it, and planning beats the policy's own actions on a model trained to know
+//! the best action.
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{standard_normal, Device, Tensor};
-use cash_planner::mppi::{plan, PlanStep, WarmStart};
+use cash_planner::mppi::{estimate_value, plan, PlanStep, WarmStart};
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -12,7 +13,16 @@ use rand::SeedableRng;
 const H: usize = 3;
 
 fn model(seed: u64) -> WorldModel {
-    let model = fresh_model(seed);
+    model_of(fresh_model(seed, false), seed)
+}
+
+/// [`model`] in episodic mode: its termination head (randomly initialised, logits around 0) ends
+/// some of the imagined trajectories and not others.
+fn episodic_model(seed: u64) -> WorldModel {
+    model_of(fresh_model(seed, true), seed)
+}
+
+fn model_of(model: WorldModel, seed: u64) -> WorldModel {
     // TD-MPC2's heads start at zero, which would make every sequence score the same: give the
     // reward and Q heads weights so that the scores differ — from a seeded generator, so that
     // every run tests the same model (candle's `randn` is unseeded).
@@ -28,7 +38,7 @@ fn model(seed: u64) -> WorldModel {
 }
 
 /// A freshly initialised model (reward and Q heads zero).
-fn fresh_model(seed: u64) -> WorldModel {
+fn fresh_model(seed: u64, episodic: bool) -> WorldModel {
     let shape = TdmpcShape {
         obs_dim: 4,
         act_dim: 2,
@@ -37,6 +47,7 @@ fn fresh_model(seed: u64) -> WorldModel {
             enc_dim: 32,
             mlp_dim: 32,
             bins: 21,
+            episodic: Some(episodic),
             ..TdmpcConfig::cpu()
         },
     };
@@ -71,7 +82,15 @@ const STEP: PlanStep = PlanStep {
 
 #[test]
 fn a_plan_does_not_depend_on_the_batch_it_is_in() {
-    let m = model(1);
+    batching_never_changes_a_plan(&model(1));
+}
+
+#[test]
+fn an_episodic_plan_does_not_depend_on_the_batch_it_is_in() {
+    batching_never_changes_a_plan(&episodic_model(1));
+}
+
+fn batching_never_changes_a_plan(m: &WorldModel) {
     let states = [
         [0.1, -0.2, 0.3, 0.0],
         [1.0, 0.5, -0.5, 0.2],
@@ -79,7 +98,7 @@ fn a_plan_does_not_depend_on_the_batch_it_is_in() {
     ];
     let mut together: Vec<WarmStart> = (0..3).map(|e| WarmStart::new(H, 2, 100 + e)).collect();
     let (batched, batched_mean) = plan(
-        &m,
+        m,
         &obs(&states),
         &mut together,
         &config(),
@@ -90,7 +109,7 @@ fn a_plan_does_not_depend_on_the_batch_it_is_in() {
     for (e, state) in states.iter().enumerate() {
         let mut alone = [WarmStart::new(H, 2, 100 + e as u64)];
         let (single, mean) = plan(
-            &m,
+            m,
             &obs(&[*state]),
             &mut alone,
             &config(),
@@ -130,7 +149,7 @@ fn the_warm_start_is_the_shifted_mean_and_a_reset_forgets_it() {
 fn planning_finds_the_action_the_model_rewards() {
     // A model whose reward is high only for actions near (0.6, −0.4): fit its reward head on
     // random latents and actions (its Qs stay zero), then plan without exploration.
-    let m = fresh_model(4);
+    let m = fresh_model(4, false);
     let target = [0.6f32, -0.4];
     let reward_vars: Vec<_> = m
         .named_vars()
@@ -185,5 +204,59 @@ fn planning_finds_the_action_the_model_rewards() {
     assert!(
         err < 0.15,
         "planned {action:?}, the reward peaks at {target:?}"
+    );
+}
+
+/// [`episodic_model`] with the termination head's output bias set to `bias` (+100: it fires at
+/// every latent, −100: never).
+fn with_termination_bias(bias: f32) -> WorldModel {
+    let m = episodic_model(3);
+    for (name, var) in m.named_vars() {
+        if name == "termination.2.bias" {
+            var.set(&Tensor::new(&[bias], &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
+    m
+}
+
+#[test]
+fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
+    const ROWS: usize = 5;
+    let mut rng = StdRng::seed_from_u64(5);
+    let observations = standard_normal(&mut rng, &[ROWS, 4]).unwrap();
+    let actions: Vec<f32> = standard_normal(&mut rng, &[H * ROWS, 2])
+        .unwrap()
+        .tanh()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let value = |m: &WorldModel| {
+        let z0 = m.encode(&observations).unwrap();
+        estimate_value(m, &z0, &actions, H, 0.99, [0, 1]).unwrap()
+    };
+    let fires = with_termination_bias(100.0);
+    let z0 = fires.encode(&observations).unwrap();
+    let first = Tensor::from_vec(actions[..ROWS * 2].to_vec(), (ROWS, 2), &Device::Cpu).unwrap();
+    let r0: Vec<f32> = fires
+        .two_hot()
+        .decode(&fires.reward_logits(&z0, &first).unwrap())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let got = value(&fires);
+    for (g, r) in got.iter().zip(&r0) {
+        assert!((g - r).abs() < 1e-5, "{got:?} vs the first rewards {r0:?}");
+    }
+    // A head that never fires changes nothing: the same networks without one score the same.
+    let never = value(&with_termination_bias(-100.0));
+    assert_eq!(never, value(&model(3)));
+    assert!(
+        never.iter().zip(&got).any(|(x, y)| (x - y).abs() > 1e-3),
+        "the later terms matter"
     );
 }

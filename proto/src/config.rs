@@ -135,6 +135,11 @@ pub enum EnvId {
 }
 
 impl EnvId {
+    /// Whether an episode can end before its time limit (Gymnasium's health rules: a fall).
+    pub fn terminates(self) -> bool {
+        matches!(self, EnvId::Walker2dV5 | EnvId::HumanoidV5)
+    }
+
     /// Every environment, in the order the docs list them.
     pub const ALL: [EnvId; 6] = [
         EnvId::PendulumV1,
@@ -521,7 +526,7 @@ impl RunConfig {
         // first (text that does not parse fails below, with its position).
         let presets = preset::Presets::of(text);
         let parsed = preset::with_defaults(presets, || toml::from_str::<Self>(text));
-        let config: Self = parsed.map_err(|e| {
+        let mut config: Self = parsed.map_err(|e| {
             let offset = e.span().map_or(0, |s| s.start);
             let (line, column) = line_column(text, offset);
             // toml names an unknown field but not an ill-typed one: quote the offending line.
@@ -537,6 +542,8 @@ impl RunConfig {
                 message: format!("{} (in `{quoted}`)", e.message().trim()),
             }
         })?;
+        // TD-MPC's episodic mode follows the task unless the file says otherwise.
+        config.tdmpc.episodic = Some(config.tdmpc.episodic.unwrap_or(config.env.id.terminates()));
         config
             .validate()
             .map_err(|(field, message)| ConfigError::Invalid {
@@ -830,10 +837,23 @@ mod tests {
 
     #[test]
     fn defaults_are_valid_and_round_trip() {
-        let config = RunConfig::default();
+        let mut config = RunConfig::default();
+        // What parsing resolves from the task.
+        config.tdmpc.episodic = Some(config.env.id.terminates());
         config.validate().unwrap();
         let again = RunConfig::parse(&config.to_toml(), "resolved.toml").unwrap();
         assert_eq!(config, again);
+    }
+
+    #[test]
+    fn tdmpc_is_episodic_by_default_exactly_where_episodes_end_at_a_fall() {
+        let episodic = |text: &str| RunConfig::parse(text, "t.toml").unwrap().tdmpc.episodic;
+        assert_eq!(episodic("[env]\nid = \"walker2d-v5\"\n"), Some(true));
+        assert_eq!(episodic("[env]\nid = \"humanoid-v5\"\n"), Some(true));
+        assert_eq!(episodic("[env]\nid = \"dmc-walker-walk\"\n"), Some(false));
+        assert_eq!(episodic("[env]\nid = \"pendulum-v1\"\n"), Some(false));
+        let off = "[env]\nid = \"walker2d-v5\"\n[tdmpc]\nepisodic = false\n";
+        assert_eq!(episodic(off), Some(false), "the file decides when it says");
     }
 
     #[test]
@@ -964,8 +984,14 @@ mod tests {
                 ..LoopConfig::paper()
             }
         );
-        // Each section reads its own preset.
-        assert_eq!(config.tdmpc, TdmpcConfig::cpu());
+        // Each section reads its own preset (episodic mode resolved from the task).
+        assert_eq!(
+            config.tdmpc,
+            TdmpcConfig {
+                episodic: Some(false),
+                ..TdmpcConfig::cpu()
+            }
+        );
         assert_eq!(RunConfig::default().loop_sac, LoopConfig::cpu());
         let bad = "[loop]\nelites = 9\n";
         let e = RunConfig::parse(bad, "c.toml").unwrap_err().to_string();
@@ -989,12 +1015,16 @@ mod tests {
             config.tdmpc,
             TdmpcConfig {
                 mlp_dim: 384,
+                episodic: Some(false),
                 ..TdmpcConfig::paper()
             }
         );
         assert_eq!(
             RunConfig::parse("", "empty.toml").unwrap().tdmpc,
-            TdmpcConfig::cpu()
+            TdmpcConfig {
+                episodic: Some(false),
+                ..TdmpcConfig::cpu()
+            }
         );
         // The resolved config reads back to the same values.
         let again = RunConfig::parse(&config.to_toml(), "resolved.toml").unwrap();

@@ -72,6 +72,13 @@ pub struct TdmpcConfig {
     pub value_coef: f64,
     /// Weight of the policy's entropy bonus.
     pub entropy_coef: f64,
+    /// Episodic mode, TD-MPC2's `episodic`: a termination head predicts from z' whether the
+    /// episode ends there (trained by binary cross-entropy), and planning adds no reward or value
+    /// past a predicted termination. Unset in a file: on for tasks whose episodes end at a fall
+    /// (Walker2d-v5, Humanoid-v5), off for the others; the resolved config records the value.
+    pub episodic: Option<bool>,
+    /// Weight of the termination loss (TD-MPC2: 1); read only in episodic mode.
+    pub termination_coef: f64,
 }
 
 impl TdmpcConfig {
@@ -104,6 +111,8 @@ impl TdmpcConfig {
             reward_coef: 0.1,
             value_coef: 0.1,
             entropy_coef: 1e-4,
+            episodic: None,
+            termination_coef: 1.0,
         }
     }
 
@@ -178,6 +187,7 @@ impl TdmpcConfig {
             ("reward_coef", self.reward_coef),
             ("value_coef", self.value_coef),
             ("entropy_coef", self.entropy_coef),
+            ("termination_coef", self.termination_coef),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return fail(field, "must be a non-negative number");
