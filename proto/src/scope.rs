@@ -41,14 +41,29 @@ impl RunScope {
         &self.run_id
     }
 
+    /// The run's short name in iceoryx2's files: the id's first 8 characters and 8 hex digits
+    /// of its FNV-1a hash. Why not the whole id: iceoryx2 makes each event listener a Unix socket
+    /// at `<root><prefix><listener id><suffix>`, and a socket path holds at most 108 bytes; with
+    /// the id in both the root and the prefix, every process of a run whose id had more than 23
+    /// characters (the default `<name>-<time>` ids among them) failed to open its listeners.
+    fn key(&self) -> String {
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        for b in self.run_id.bytes() {
+            hash ^= u64::from(b);
+            hash = hash.wrapping_mul(0x0100_0000_01b3);
+        }
+        let head: String = self.run_id.chars().take(8).collect();
+        format!("{head}-{:08x}", hash as u32 ^ (hash >> 32) as u32)
+    }
+
     /// File-name prefix of every shared-memory segment of this run.
     pub fn prefix(&self) -> String {
-        format!("cash_{}_", self.run_id)
+        format!("cash_{}_", self.key())
     }
 
     /// Root directory of this run's iceoryx2 service and node metadata.
     pub fn root(&self) -> PathBuf {
-        Path::new(ROOT_BASE).join(&self.run_id)
+        Path::new(ROOT_BASE).join(self.key())
     }
 
     /// The iceoryx2 configuration of this run.
@@ -127,10 +142,32 @@ mod tests {
 
     #[test]
     fn scopes_of_two_runs_do_not_overlap() {
-        let a = RunScope::new("a").unwrap();
-        let b = RunScope::new("ab").unwrap();
-        assert_ne!(a.root(), b.root());
-        assert!(!b.prefix().starts_with(&a.prefix()));
-        assert!(a.iceoryx_config().is_ok());
+        for (a, b) in [("a", "ab"), ("tdmpc-walker2d-1", "tdmpc-walker2d-2")] {
+            let (a, b) = (RunScope::new(a).unwrap(), RunScope::new(b).unwrap());
+            assert_ne!(a.root(), b.root());
+            assert!(!b.prefix().starts_with(&a.prefix()));
+            assert!(!a.prefix().starts_with(&b.prefix()));
+            assert!(a.iceoryx_config().is_ok());
+        }
+    }
+
+    #[test]
+    fn a_run_id_of_the_longest_length_opens_its_services() {
+        use crate::services::{self, Sizing, TransitionsIn};
+        // 64 characters, the longest id allowed (the default `<name>-<time>` ids run to 51).
+        let scope = RunScope::new(&format!("tlong{}-{}", std::process::id(), "x".repeat(64))[..64])
+            .unwrap();
+        let node = services::node(&scope, "test").unwrap();
+        let layout = crate::TransitionLayout {
+            obs_dim: 3,
+            act_dim: 1,
+        };
+        // A subscriber and the event listener beside it: the listener is a Unix socket, whose
+        // path is what a long id used to overflow.
+        let opened = TransitionsIn::open(&node, Sizing { actors: 1 }, layout);
+        assert!(opened.is_ok(), "{:?}", opened.err());
+        drop((opened, node));
+        scope.remove_resources().unwrap();
+        assert!(scope.leftovers().is_empty());
     }
 }
