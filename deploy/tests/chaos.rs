@@ -7,7 +7,7 @@
 
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::Duration;
 
 use cash_cache_server::store::Store;
@@ -19,7 +19,7 @@ mod common;
 mod procs;
 #[path = "common/smoke.rs"]
 mod smoke;
-use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, wait_for};
+use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for};
 use smoke::smoke_config;
 
 const TOTAL: u64 = 12_000;
@@ -30,14 +30,7 @@ const SUPERVISOR_AT: usize = 25;
 const KINDS: [&str; 5] = ["learner", "planner", "cache-server", "actor-0", "actor-1"];
 
 fn supervisor(config: &Path, run_id: &str) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_cash-supervisor"))
-        .args(["run", "--config"])
-        .arg(config)
-        .args(["--run-id", run_id])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    supervisor_command(config, run_id).spawn().unwrap()
 }
 
 /// The env steps the learner has reported (metrics.csv train rows).

@@ -3,14 +3,14 @@
 //! SIGTERM, run two runs side by side, and check what is left in /dev/shm and the iceoryx2 root.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use cash_proto::RunScope;
 
 #[path = "common/procs.rs"]
 mod procs;
-use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, wait_for};
+use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for};
 
 /// A small, fast run: 64-wide networks, short seed phase, frequent checkpoints.
 fn small_config(dir: &Path, total_env_steps: u64) -> PathBuf {
@@ -58,34 +58,16 @@ fn supervisor(config: &Path, run_id: &str) -> Child {
 /// [`supervisor`] leading a process group of its own, as a shell's foreground job does.
 fn supervisor_in_own_group(config: &Path, run_id: &str) -> Child {
     use std::os::unix::process::CommandExt;
-    Command::new(env!("CARGO_BIN_EXE_cash-supervisor"))
-        .args(["run", "--config"])
-        .arg(config)
-        .args(["--run-id", run_id])
+    supervisor_command(config, run_id)
         .process_group(0)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
         .spawn()
         .unwrap()
 }
 
 /// [`supervisor`] with more arguments of `cash-supervisor run`.
 fn supervisor_with(config: &Path, run_id: &str, extra: &[&str]) -> Child {
-    let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
-    for sibling in ["cash-actor", "cash-learner"] {
-        assert!(
-            bin.with_file_name(sibling).is_file(),
-            "{sibling} not built next to {}: run `cargo build --release --workspace --bins` first (deploy/cash test does)",
-            bin.display()
-        );
-    }
-    Command::new(bin)
-        .args(["run", "--config"])
-        .arg(config)
-        .args(["--run-id", run_id])
+    supervisor_command(config, run_id)
         .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
         .spawn()
         .unwrap()
 }

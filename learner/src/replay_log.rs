@@ -209,14 +209,18 @@ impl ReplayLog {
         let mut last = (0u32, 0u64);
         for (n, &index) in indices.iter().enumerate() {
             let path = segment_path(dir, index);
-            let (valid, damage) = read_segment(&path, layout, &mut each, &mut recovery)?;
-            last = (index, valid);
+            let (mut valid, damage) = read_segment(&path, layout, &mut each, &mut recovery)?;
             if let Some(what) = damage {
                 set_aside(dir, &indices[n + 1..])?;
-                let valid = if valid < HEADER_BYTES { 0 } else { valid };
+                // A torn header holds no entry: the segment starts over.
+                if valid < HEADER_BYTES {
+                    valid = 0;
+                }
                 cut(&path, valid)?;
-                last = (index, valid);
                 recovery.damage = Some(what);
+            }
+            last = (index, valid);
+            if recovery.damage.is_some() {
                 break;
             }
         }

@@ -1,8 +1,30 @@
 //! What the whole-run tests read of a run's processes: its process table, its logs, the
 //! learner's final counts, and whether a pid is still alive.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+/// `cash-supervisor run --config CONFIG --run-id RUN_ID`, its output piped, ready to spawn; the
+/// process binaries it starts must be built beside it.
+pub(crate) fn supervisor_command(config: &Path, run_id: &str) -> Command {
+    let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
+    for sibling in ["cash-actor", "cash-learner"] {
+        assert!(
+            bin.with_file_name(sibling).is_file(),
+            "{sibling} not built next to {}: run `cargo build --release --workspace --bins` first (deploy/cash test does)",
+            bin.display()
+        );
+    }
+    let mut command = Command::new(bin);
+    command
+        .args(["run", "--config"])
+        .arg(config)
+        .args(["--run-id", run_id])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    command
+}
 
 /// Waits until `f` holds, failing the test after `secs` seconds with `what`.
 pub(crate) fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
