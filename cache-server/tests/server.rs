@@ -430,3 +430,37 @@ fn a_lone_cache_server_serves_a_store_for_tools_and_leaves_nothing_on_sigterm() 
     let left = RunScope::new(&run_id).unwrap().leftovers();
     assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
 }
+
+#[test]
+fn a_sigterm_at_any_point_after_start_stops_the_server_cleanly() {
+    // The supervisor may stop a process that is still starting. The stop must be clean
+    // whenever it comes: SIGTERM is captured before the process does anything (its first log
+    // line comes after), not only once its wait set exists. Each round signals at the first
+    // log line, so at a different point of the start-up.
+    for round in 0..8 {
+        let tmp = tempfile::tempdir().unwrap();
+        let config_path = tmp.path().join("serve.toml");
+        let config = config(&tmp.path().join("runs"), free_port());
+        std::fs::write(&config_path, config).unwrap();
+        let log = tmp.path().join("cache.jsonl");
+        let run_id = format!("tstop{}r{round}", std::process::id());
+        let server = Server::start(&config_path, &run_id, tmp.path(), &log);
+        let started = Instant::now();
+        while std::fs::metadata(&log).map_or(true, |m| m.len() == 0) {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "the server never logged"
+            );
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        assert!(
+            server.stop(),
+            "round {round}: the cache-server did not exit cleanly on a SIGTERM at start-up"
+        );
+        let left = RunScope::new(&run_id).unwrap().leftovers();
+        assert!(
+            left.is_empty(),
+            "round {round}: iceoryx2 files left: {left:?}"
+        );
+    }
+}

@@ -99,6 +99,17 @@ pub fn retain_freed_memory() {
     }
 }
 
+/// Captures SIGTERM and SIGINT as stop requests from here on; true if one came already.
+///
+/// Why this runs first: iceoryx2 installs its signal capture when a process first asks about
+/// signals (its first node or wait set). Until then a SIGTERM kills with the default action,
+/// so a process the supervisor stopped while it was still starting (opening the replay, the
+/// store, the HTTP listener) died by the signal instead of stopping cleanly. Captured here, a
+/// stop that arrives during start-up is taken by the first wait on the wait set.
+pub fn capture_stop_signals() -> bool {
+    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+}
+
 /// `main` of a process binary that takes only the common [`ProcessArgs`]: parses them (with
 /// `about` as the help text), then runs `body` under [`process_main`].
 pub fn run_binary<E: std::fmt::Display>(
@@ -127,6 +138,9 @@ pub fn process_main<E: std::fmt::Display>(
     args: &ProcessArgs,
     body: impl FnOnce() -> Result<(), E>,
 ) -> std::process::ExitCode {
+    if capture_stop_signals() {
+        return std::process::ExitCode::SUCCESS;
+    }
     retain_freed_memory();
     if let Err(e) = init_tracing(args.log.as_deref()) {
         eprintln!("{name}: {e}");
