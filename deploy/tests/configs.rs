@@ -22,6 +22,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
         [
             "cash-dmc-walker-run",
             "cash-pendulum",
+            "crossq-walker2d",
             "loop-dmc-walker-walk",
             "loop-pendulum",
             "loop-walker2d",

@@ -599,6 +599,9 @@ struct Window {
     start_updates: u64,
     sum: UpdateStats,
     n: u32,
+    /// Updates that stepped the policy (SAC with a policy delay steps it in some only; the
+    /// others report its loss and entropy as NaN).
+    n_policy: u32,
 }
 
 impl Window {
@@ -608,13 +611,17 @@ impl Window {
             start_updates: updates,
             sum: UpdateStats::default(),
             n: 0,
+            n_policy: 0,
         }
     }
 
     fn add(&mut self, s: UpdateStats) {
         self.sum.q_loss += s.q_loss;
-        self.sum.policy_loss += s.policy_loss;
-        self.sum.entropy += s.entropy;
+        if s.policy_loss.is_finite() {
+            self.sum.policy_loss += s.policy_loss;
+            self.sum.entropy += s.entropy;
+            self.n_policy += 1;
+        }
         self.sum.alpha = s.alpha;
         self.n += 1;
     }
@@ -624,6 +631,13 @@ impl Window {
     fn report(&mut self, learner: &Learner<'_>) -> MetricsSample {
         let n = self.n as f32;
         let some = |x: f32| if self.n == 0 { f32::NAN } else { x };
+        let policy_mean = |sum: f32| {
+            if self.n_policy == 0 {
+                f32::NAN
+            } else {
+                sum / self.n_policy as f32
+            }
+        };
         let elapsed = self.started.elapsed().as_secs_f32().max(1e-6);
         let rate = (learner.counters.updates - self.start_updates) as f32 / elapsed;
         let record = MetricsSample {
@@ -636,9 +650,9 @@ impl Window {
             episode_return: 0.0,
             values: [
                 some(self.sum.q_loss / n),
-                some(self.sum.policy_loss / n),
+                policy_mean(self.sum.policy_loss),
                 some(self.sum.alpha),
-                some(self.sum.entropy / n),
+                policy_mean(self.sum.entropy),
                 some(rate),
                 learner.algorithm.replay_len() as f32,
             ],

@@ -281,12 +281,16 @@ impl LoopSac {
 
     /// The published layout: policy, Q₁, ensemble.
     pub fn layout(&self) -> FlatLayout {
-        FlatLayout::of(published(&self.sac.policy, self.sac.q1(), &self.ensemble))
+        FlatLayout::of(published(
+            &self.sac.policy,
+            self.sac.q1_layout(),
+            &self.ensemble,
+        ))
     }
 
     /// Appends the published parameters to `out`.
     pub fn export(&self, out: &mut Vec<f32>) -> cash_model::Result<()> {
-        let vars = published(&self.sac.policy, self.sac.q1(), &self.ensemble);
+        let vars = published(&self.sac.policy, self.sac.q1()?, &self.ensemble);
         flat::export(vars.into_iter().map(|(_, v)| v).collect::<Vec<_>>(), out)
     }
 

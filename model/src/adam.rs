@@ -46,6 +46,12 @@ impl Adam {
         })
     }
 
+    /// The same optimiser with β₁ = `beta1` (CrossQ: 0.5).
+    pub fn with_beta1(mut self, beta1: f64) -> Self {
+        self.beta1 = beta1;
+        self
+    }
+
     /// Steps taken so far.
     pub fn steps(&self) -> u64 {
         self.step

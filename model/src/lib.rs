@@ -3,6 +3,7 @@
 //! load), Adam with inspectable state, and atomic checkpoints.
 
 pub mod adam;
+pub mod batch_renorm;
 pub mod blas;
 pub mod checkpoint;
 pub mod ensemble;

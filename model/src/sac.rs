@@ -3,6 +3,7 @@
 
 use candle_core::{Device, Tensor, Var};
 
+use crate::batch_renorm::{RenormMlp, RenormSettings};
 use crate::flat::FlatLayout;
 use crate::mlp::{FrozenMlp, Mlp};
 use crate::Result;
@@ -14,8 +15,10 @@ pub struct SacShape {
     pub obs_dim: usize,
     /// Action length.
     pub act_dim: usize,
-    /// Hidden widths of the policy and of each Q network.
+    /// Hidden widths of the policy.
     pub hidden: Vec<usize>,
+    /// Hidden widths of each Q network.
+    pub critic_hidden: Vec<usize>,
     /// Lower bound of the policy's log standard deviation.
     pub log_std_min: f64,
     /// Upper bound of the policy's log standard deviation.
@@ -33,6 +36,7 @@ impl SacShape {
             obs_dim,
             act_dim,
             hidden: config.hidden.clone(),
+            critic_hidden: config.critic_widths().to_vec(),
             log_std_min: config.log_std_min,
             log_std_max: config.log_std_max,
         }
@@ -49,8 +53,11 @@ fn widths(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
 /// One Q network `Q(s, a)` of `shape` named `name` (`q1`, `q2`, their targets): the input is
 /// the observation and the action side by side.
 pub fn q_network(name: &str, shape: &SacShape, seed: u64, device: &Device) -> Result<Mlp> {
-    let w = widths(shape.obs_dim + shape.act_dim, &shape.hidden, 1);
-    Mlp::new(name, &w, seed, device)
+    Mlp::new(name, &q_widths(shape), seed, device)
+}
+
+fn q_widths(shape: &SacShape) -> Vec<usize> {
+    widths(shape.obs_dim + shape.act_dim, &shape.critic_hidden, 1)
 }
 
 /// The tanh-Gaussian policy π(a|s): an MLP giving the mean and a bounded log standard deviation
@@ -183,7 +190,8 @@ impl TwinQ {
         q.forward(&Self::input(obs, action)?)
     }
 
-    fn input(obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+    /// The critics' input: observation and action side by side.
+    pub fn input(obs: &Tensor, action: &Tensor) -> Result<Tensor> {
         Ok(Tensor::cat(&[obs, action], 1)?)
     }
 
@@ -225,6 +233,90 @@ impl TwinQ {
     }
 }
 
+/// CrossQ's twin critics: Batch-Renormalized MLPs and no target copies. A target is the
+/// critics' own value of (s′, a′), taken in the same training-mode pass as (s, a) so that both
+/// halves share the batch statistics (CrossQ's point: s′ with the policy's a′ is another
+/// distribution than the replay's (s, a), and normalising them apart breaks the bootstrap).
+#[derive(Debug)]
+pub struct RenormTwinQ {
+    /// The two critics.
+    pub nets: [RenormMlp; 2],
+    /// Q₁ in inference mode as a plain MLP named as [`q_network`]'s (see [`RenormTwinQ::q1`]).
+    q1_folded: Mlp,
+}
+
+impl RenormTwinQ {
+    /// Fresh critics (the linear layers initialised as [`TwinQ`]'s).
+    pub fn new(
+        shape: &SacShape,
+        settings: RenormSettings,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let w = q_widths(shape);
+        let q1 = RenormMlp::new("q1", &w, settings, seed.wrapping_add(1), device)?;
+        let q2 = RenormMlp::new("q2", &w, settings, seed.wrapping_add(2), device)?;
+        let q1_folded = q_network("q1", shape, 0, device)?;
+        Ok(Self {
+            nets: [q1, q2],
+            q1_folded,
+        })
+    }
+
+    /// One training-mode pass of each critic over `(s, a)` stacked on `(s′, a′)`: the online
+    /// values `[batch, 1]` of both, and the smaller of their values of `(s′, a′)`, detached.
+    pub fn joint(
+        &self,
+        current: (&Tensor, &Tensor),
+        next: (&Tensor, &Tensor),
+        step: u64,
+    ) -> Result<((Tensor, Tensor), Tensor)> {
+        let n = current.0.dims()[0];
+        let x = Tensor::cat(
+            &[
+                &TwinQ::input(current.0, current.1)?,
+                &TwinQ::input(next.0, &next.1.detach())?,
+            ],
+            0,
+        )?;
+        let q1 = self.nets[0].forward_train(&x, step)?;
+        let q2 = self.nets[1].forward_train(&x, step)?;
+        let next_min = q1.narrow(0, n, n)?.minimum(&q2.narrow(0, n, n)?)?.detach();
+        Ok(((q1.narrow(0, 0, n)?, q2.narrow(0, 0, n)?), next_min))
+    }
+
+    /// Both values `[batch, 1]` in inference mode (the policy's loss reads them so).
+    pub fn eval(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = TwinQ::input(obs, action)?;
+        Ok((
+            self.nets[0].forward_eval(&x)?,
+            self.nets[1].forward_eval(&x)?,
+        ))
+    }
+
+    /// Q₁ in inference mode, folded into a plain MLP (LOOP's planner reads its terminal value
+    /// from it as from SAC's Q₁).
+    pub fn q1(&self) -> Result<&Mlp> {
+        self.nets[0].fold_into(&self.q1_folded)?;
+        Ok(&self.q1_folded)
+    }
+
+    /// The plain MLP Q₁ is folded into, for its names and shapes.
+    pub fn q1_layout(&self) -> &Mlp {
+        &self.q1_folded
+    }
+
+    /// Trainable parameters of both critics.
+    pub fn vars(&self) -> Vec<Var> {
+        self.nets.iter().flat_map(RenormMlp::vars).collect()
+    }
+
+    /// Every tensor of both critics with its name, running statistics included.
+    pub fn named_vars(&self) -> impl Iterator<Item = (&str, &Var)> {
+        self.nets.iter().flat_map(RenormMlp::named_vars)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -234,6 +326,7 @@ mod tests {
             obs_dim: 3,
             act_dim: 2,
             hidden: vec![16, 16],
+            critic_hidden: vec![16, 16],
             log_std_min: -5.0,
             log_std_max: 2.0,
         }

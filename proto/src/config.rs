@@ -356,6 +356,41 @@ pub struct SacConfig {
     pub log_std_min: f64,
     /// Upper bound of the policy's log standard deviation.
     pub log_std_max: f64,
+    /// How the critics are made and their targets taken: `"target_network"` (default, SAC:
+    /// MLPs with Polyak-averaged copies, `tau`) or `"batch_renorm"` (CrossQ: Batch
+    /// Renormalization before every linear layer, no target copies; the targets come from one
+    /// training-mode pass over (s, a) and (s′, a′) together, so both share batch statistics).
+    pub critic: SacCritic,
+    /// Hidden widths of each Q network; omitted: `hidden` (CrossQ widens them to 2048).
+    pub critic_hidden: Option<Vec<usize>>,
+    /// β₁ of every Adam of SAC (CrossQ: 0.5; the usual 0.9 by default).
+    pub adam_beta1: f64,
+    /// The policy and α are updated once per this many critic updates (CrossQ: 3).
+    pub policy_delay: u64,
+    /// `batch_renorm` critics: rate at which the running statistics follow the batch's.
+    pub renorm_momentum: f64,
+    /// `batch_renorm` critics: added to the variance before its square root.
+    pub renorm_eps: f64,
+    /// `batch_renorm` critics: critic updates of plain batch normalisation before the
+    /// renormalisation's corrections start (CrossQ: 100 000).
+    pub renorm_warmup: u64,
+}
+
+/// The critic of SAC (see [`SacConfig::critic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SacCritic {
+    /// Twin MLPs with Polyak-averaged target copies (SAC).
+    TargetNetwork,
+    /// Twin Batch-Renormalized MLPs without target copies (CrossQ).
+    BatchRenorm,
+}
+
+impl SacConfig {
+    /// Hidden widths of each Q network.
+    pub fn critic_widths(&self) -> &[usize] {
+        self.critic_hidden.as_deref().unwrap_or(&self.hidden)
+    }
 }
 
 impl Default for SacConfig {
@@ -371,6 +406,13 @@ impl Default for SacConfig {
             target_entropy: None,
             log_std_min: -5.0,
             log_std_max: 2.0,
+            critic: SacCritic::TargetNetwork,
+            critic_hidden: None,
+            adam_beta1: 0.9,
+            policy_delay: 1,
+            renorm_momentum: 0.01,
+            renorm_eps: 1e-3,
+            renorm_warmup: 100_000,
         }
     }
 }
@@ -715,6 +757,29 @@ impl RunConfig {
             "sac.log_std_min",
             "must be finite and below sac.log_std_max",
         )?;
+        check(
+            s.critic_hidden
+                .as_ref()
+                .is_none_or(|h| !h.is_empty() && h.iter().all(|&w| w >= 1)),
+            "sac.critic_hidden",
+            "must list at least one width, each ≥ 1",
+        )?;
+        check(
+            (0.0..1.0).contains(&s.adam_beta1),
+            "sac.adam_beta1",
+            "must lie in [0, 1)",
+        )?;
+        check(s.policy_delay >= 1, "sac.policy_delay", "must be ≥ 1")?;
+        check(
+            s.renorm_momentum > 0.0 && s.renorm_momentum <= 1.0,
+            "sac.renorm_momentum",
+            "must lie in (0, 1]",
+        )?;
+        check(
+            s.renorm_eps.is_finite() && s.renorm_eps > 0.0,
+            "sac.renorm_eps",
+            "must be a positive number",
+        )?;
         self.tdmpc.validate()?;
         self.loop_sac.validate()?;
         let p = &self.planner;
@@ -875,6 +940,35 @@ mod tests {
             (ours, theirs),
             (a.learner.batch_size.to_string(), "7".to_owned())
         );
+    }
+
+    #[test]
+    fn crossq_fields_are_checked_by_name() {
+        let ok = "[sac]\ncritic = \"batch_renorm\"\ncritic_hidden = [64]\npolicy_delay = 3\n";
+        let config = RunConfig::parse(ok, "ok.toml").unwrap();
+        assert_eq!(
+            (config.sac.critic, config.sac.critic_widths()),
+            (SacCritic::BatchRenorm, &[64][..])
+        );
+        for (text, want) in [
+            (
+                "[sac]\npolicy_delay = 0\n",
+                "bad.toml:2: `sac.policy_delay`",
+            ),
+            ("[sac]\nadam_beta1 = 1.0\n", "bad.toml:2: `sac.adam_beta1`"),
+            (
+                "[sac]\ncritic_hidden = []\n",
+                "bad.toml:2: `sac.critic_hidden`",
+            ),
+            (
+                "[sac]\nrenorm_momentum = 0.0\n",
+                "bad.toml:2: `sac.renorm_momentum`",
+            ),
+            ("[sac]\ncritic = \"layer_norm\"\n", "bad.toml:2:"),
+        ] {
+            let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+            assert!(err.starts_with(want), "{text}: {err}");
+        }
     }
 
     #[test]
