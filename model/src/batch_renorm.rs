@@ -60,34 +60,47 @@ impl BatchRenorm {
     /// statistics toward them.
     pub fn forward_train(&self, x: &Tensor, step: u64) -> Result<Tensor> {
         let n = x.dims()[0];
-        let mean = x.mean_keepdim(0)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(0)?;
-        let std = var.affine(1.0, self.settings.eps)?.sqrt()?;
-        let mut normed = centred.broadcast_div(&std)?;
+        let (mean, var) = crate::fused::column_moments(x)?;
+        let device = x.device();
+        let (mut scale, mut shift) = (
+            self.scale.as_tensor().clone(),
+            self.shift.as_tensor().clone(),
+        );
         if step >= self.settings.warmup {
-            let running_std = self.running_std()?;
-            let r = std
-                .detach()
-                .broadcast_div(&running_std)?
-                .clamp(1.0 / R_MAX, R_MAX)?;
-            let d = (mean
-                .detach()
-                .broadcast_sub(&self.running_mean.as_tensor().unsqueeze(0)?))?
-            .broadcast_div(&running_std)?
-            .clamp(-D_MAX, D_MAX)?;
-            normed = normed.broadcast_mul(&r)?.broadcast_add(&d)?;
+            // x̂·r + d, then γ and β: the same as x̂ under the scale γ·r and the shift β + γ·d
+            // (r and d carry no gradient).
+            let running_mean = self.running_mean.as_tensor().to_vec1::<f32>()?;
+            let running_var = self.running_var.as_tensor().to_vec1::<f32>()?;
+            let eps = self.settings.eps as f32;
+            let (mut r, mut d) = (
+                Vec::with_capacity(mean.len()),
+                Vec::with_capacity(mean.len()),
+            );
+            for i in 0..mean.len() {
+                let running_std = (running_var[i] + eps).sqrt();
+                let std = (var[i] + eps).sqrt();
+                r.push((std / running_std).clamp(1.0 / R_MAX as f32, R_MAX as f32));
+                d.push(
+                    ((mean[i] - running_mean[i]) / running_std).clamp(-D_MAX as f32, D_MAX as f32),
+                );
+            }
+            let (r, d) = (Tensor::new(r, device)?, Tensor::new(d, device)?);
+            shift = (shift + (&scale * d)?)?;
+            scale = (scale * r)?;
         }
+        let y = crate::fused::batch_norm(x, &scale, &shift, self.settings.eps)?;
         // The running variance is the unbiased one, as PyTorch's and CrossQ's layers keep it.
-        let unbiased = var.detach().squeeze(0)? * (n as f64 / (n.max(2) - 1) as f64);
+        let unbias = n as f32 / (n.max(2) - 1) as f32;
+        let unbiased: Vec<f32> = var.iter().map(|v| v * unbias).collect();
         let m = self.settings.momentum;
-        let follow = |running: &Var, batch: &Tensor| -> Result<()> {
+        let follow = |running: &Var, batch: Vec<f32>| -> Result<()> {
+            let batch = Tensor::new(batch, device)?;
             running.set(&((running.as_tensor() * (1.0 - m))? + (batch * m)?)?)?;
             Ok(())
         };
-        follow(&self.running_mean, &mean.detach().squeeze(0)?)?;
-        follow(&self.running_var, &unbiased?)?;
-        self.affine(&normed)
+        follow(&self.running_mean, mean)?;
+        follow(&self.running_var, unbiased)?;
+        Ok(y)
     }
 
     /// Inference mode: normalises by the running statistics.

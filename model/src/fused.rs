@@ -1,6 +1,6 @@
 //! Fused CPU kernels, each with its own backward pass, for the elementwise parts of TD-MPC's
 //! networks: the linear layer (its products through OpenBLAS), Mish, LayerNorm, SimNorm, the two-hot cross-entropy and the two-hot
-//! expectation.
+//! expectation; and CrossQ's batch normalisation (over the rows, per column).
 //!
 //! Why hand-written: candle composes each of these from 6–12 elementwise ops, every one a pass
 //! over memory with its own allocation (and glibc's `tanhf` behind Mish), and its own fused
@@ -366,6 +366,132 @@ pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor) -> CResult<Tensor> 
     x.apply_op3(gamma, beta, LayerNormOp)
 }
 
+/// Per-column mean and biased variance of a `[rows, columns]` tensor (no gradient): one pass
+/// for the means, one for the variances, both along rows so that the columns vectorise.
+pub fn column_moments(x: &Tensor) -> CResult<(Vec<f32>, Vec<f32>)> {
+    let width = row_width(x.shape());
+    with_values(x, "column_moments", |v| Ok(moments_by_column(v, width)))
+}
+
+fn moments_by_column(v: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (v.len() / width).max(1) as f32;
+    let mut mean = vec![0.0f32; width];
+    for row in v.chunks_exact(width) {
+        for (m, &x) in mean.iter_mut().zip(row) {
+            *m += x;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= n);
+    let mut var = vec![0.0f32; width];
+    for row in v.chunks_exact(width) {
+        for ((s, &x), &m) in var.iter_mut().zip(row).zip(&mean) {
+            *s += (x - m) * (x - m);
+        }
+    }
+    var.iter_mut().for_each(|s| *s /= n);
+    (mean, var)
+}
+
+struct BatchNormOp {
+    eps: f32,
+}
+
+impl BatchNormOp {
+    /// The batch's mean and 1/σ per column.
+    fn stats(&self, x: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+        let (mean, var) = moments_by_column(x, width);
+        let rstd = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
+        (mean, rstd)
+    }
+}
+
+impl CustomOp3 for BatchNormOp {
+    fn name(&self) -> &'static str {
+        "batch_norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = values(xs, xl, "batch_norm")?;
+        let (gamma, beta) = (values(gs, gl, "batch_norm")?, values(bs, bl, "batch_norm")?);
+        let width = row_width(xl.shape());
+        if gamma.len() != width || beta.len() != width {
+            bail!("batch_norm: scale and shift must have the row's {width} values");
+        }
+        let (mean, rstd) = self.stats(x, width);
+        // Per column, y = x·a + c with a = γ/σ and c = β − μ·a.
+        let a: Vec<f32> = rstd.iter().zip(gamma).map(|(r, g)| r * g).collect();
+        let c: Vec<f32> = beta
+            .iter()
+            .zip(&mean)
+            .zip(&a)
+            .map(|((b, m), a)| b - m * a)
+            .collect();
+        let mut y = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(width) {
+            y.extend(row.iter().zip(&a).zip(&c).map(|((v, a), c)| v * a + c));
+        }
+        Ok((CpuStorage::F32(y), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let width = row_width(x.shape());
+        let (dx, dgamma, dbeta) = with_values(x, "batch_norm", |x| {
+            with_values(gamma, "batch_norm", |gamma| {
+                with_values(grad, "batch_norm", |grad| {
+                    let (mean, rstd) = self.stats(x, width);
+                    let n = (x.len() / width).max(1) as f32;
+                    // Column sums of g and g·x̂ give dβ and dγ; dx = γ/σ·(g − mean g − x̂·mean(g·x̂)).
+                    let (mut dgamma, mut dbeta) = (vec![0.0f32; width], vec![0.0f32; width]);
+                    for (row, g) in x.chunks_exact(width).zip(grad.chunks_exact(width)) {
+                        for i in 0..width {
+                            let xhat = (row[i] - mean[i]) * rstd[i];
+                            dgamma[i] += g[i] * xhat;
+                            dbeta[i] += g[i];
+                        }
+                    }
+                    let mut dx = Vec::with_capacity(x.len());
+                    for (row, g) in x.chunks_exact(width).zip(grad.chunks_exact(width)) {
+                        dx.extend((0..width).map(|i| {
+                            let xhat = (row[i] - mean[i]) * rstd[i];
+                            gamma[i] * rstd[i] * (g[i] - (dbeta[i] + xhat * dgamma[i]) / n)
+                        }));
+                    }
+                    Ok((dx, dgamma, dbeta))
+                })
+            })
+        })?;
+        let device = x.device();
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), device)?),
+            Some(Tensor::from_vec(dgamma, gamma.shape(), device)?),
+            Some(Tensor::from_vec(dbeta, beta.shape(), device)?),
+        ))
+    }
+}
+
+/// `(x − μ_B) / sqrt(σ²_B + ε) · γ + β` per column of a `[rows, columns]` input, μ_B and σ²_B
+/// the batch's (biased) moments over the rows, fused with its backward pass (the gradient flows
+/// through the moments, as batch normalisation's does).
+pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> CResult<Tensor> {
+    x.contiguous()?
+        .apply_op3(gamma, beta, BatchNormOp { eps: eps as f32 })
+}
+
 /// Softmax of one group in place (max subtracted first).
 #[inline]
 fn softmax_in_place(v: &mut [f32]) {
@@ -717,6 +843,49 @@ mod tests {
                 1e-4,
             );
         }
+    }
+
+    #[test]
+    fn batch_norm_matches_its_definition_with_every_gradient() {
+        let x = input(&[24, 9], 3.0);
+        let gamma = input(&[9], 1.0);
+        let beta = input(&[9], 0.5);
+        let eps = 1e-3;
+        let composed = |x: &Tensor| {
+            let mean = x.mean_keepdim(0).unwrap();
+            let c = x.broadcast_sub(&mean).unwrap();
+            let var = c.sqr().unwrap().mean_keepdim(0).unwrap();
+            c.broadcast_div(&(var + eps).unwrap().sqrt().unwrap())
+                .unwrap()
+                .broadcast_mul(gamma.as_tensor())
+                .unwrap()
+                .broadcast_add(beta.as_tensor())
+                .unwrap()
+        };
+        let fused = |x: &Tensor| batch_norm(x, gamma.as_tensor(), beta.as_tensor(), eps).unwrap();
+        check(&x, fused, composed, 1e-4);
+        let w = input(&[24, 9], 1.0).as_tensor().cos().unwrap();
+        let grads = |y: Tensor| (y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let (gf, gc) = (grads(fused(x.as_tensor())), grads(composed(x.as_tensor())));
+        for p in [&gamma, &beta] {
+            close(
+                gf.get(p.as_tensor()).unwrap(),
+                gc.get(p.as_tensor()).unwrap(),
+                1e-4,
+            );
+        }
+        let (mean, var) = column_moments(x.as_tensor()).unwrap();
+        let want_mean = x.as_tensor().mean(0).unwrap();
+        close(&Tensor::new(mean, &Device::Cpu).unwrap(), &want_mean, 1e-5);
+        let want_var = x
+            .as_tensor()
+            .broadcast_sub(&x.as_tensor().mean_keepdim(0).unwrap())
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean(0)
+            .unwrap();
+        close(&Tensor::new(var, &Device::Cpu).unwrap(), &want_var, 1e-5);
     }
 
     #[test]
