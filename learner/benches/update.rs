@@ -4,17 +4,22 @@
 //! presets on dm_control walker's dimensions (obs 24, act 6), batch 256, horizon 3.
 //!
 //! The two sides alternate over `ROUNDS` rounds and the best round of each counts (this machine
-//! is shared and noisy).
+//! is shared and noisy). Each preset also gets a `…_fraction_of_peak` line: the matrix-product
+//! work of one update (counted by `cash_model::blas`), the GFLOP/s our update achieves on it,
+//! and the same core's sgemm rate at 2048 × 2048 measured beside each round (the best kept).
 
 use std::time::Instant;
 
+#[path = "common/peak.rs"]
+mod peak;
 #[path = "common/pytorch.rs"]
 mod pytorch;
+use peak::print_fraction_of_peak;
 use pytorch::pytorch_reference;
 
 use cash_learner::tdmpc::{SubTrajectories, Tdmpc};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
-use cash_model::{DType, Device, Tensor};
+use cash_model::{blas, DType, Device, Tensor};
 use cash_proto::config::TdmpcConfig;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -41,8 +46,9 @@ fn batch(rng: &mut StdRng, horizon: usize) -> SubTrajectories {
     }
 }
 
-/// Updates/s of our learner over `seconds` (after two warm-up updates).
-fn ours(config: &TdmpcConfig, seconds: f64) -> f64 {
+/// Updates/s of our learner over `seconds` (after two warm-up updates) and the product
+/// FLOPs of one update.
+fn ours(config: &TdmpcConfig, seconds: f64) -> (f64, f64) {
     let shape = TdmpcShape {
         obs_dim: OBS,
         act_dim: ACT,
@@ -55,12 +61,13 @@ fn ours(config: &TdmpcConfig, seconds: f64) -> f64 {
     for _ in 0..2 {
         learner.update(&data, &mut rng).unwrap();
     }
-    let (start, mut n) = (Instant::now(), 0u32);
+    let (start, flops, mut n) = (Instant::now(), blas::product_flops(), 0u32);
     while start.elapsed().as_secs_f64() < seconds {
         learner.update(&data, &mut rng).unwrap();
         n += 1;
     }
-    f64::from(n) / start.elapsed().as_secs_f64()
+    let rate = f64::from(n) / start.elapsed().as_secs_f64();
+    (rate, (blas::product_flops() - flops) as f64 / f64::from(n))
 }
 
 fn main() {
@@ -70,10 +77,15 @@ fn main() {
     // As the planner and learner processes run.
     cash_proto::process::retain_freed_memory();
     let only_ours = std::env::var_os("CASH_BENCH_OURS_ONLY").is_some();
+    // The peak is measured beside every round, and the best kept, as the figures are.
+    let mut peak = 0.0f64;
     for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
-        let (mut best_ours, mut best_ref) = (0.0f64, 0.0f64);
+        let (mut best_ours, mut best_ref, mut work) = (0.0f64, 0.0f64, 0.0f64);
         for _ in 0..ROUNDS {
-            best_ours = best_ours.max(ours(&config, SECONDS));
+            let (rate, flops) = ours(&config, SECONDS);
+            best_ours = best_ours.max(rate);
+            work = flops;
+            peak = peak.max(blas::measured_peak_gflops(2048, 2));
             if !only_ours {
                 best_ref = best_ref.max(pytorch_reference(&["update", name, &SECONDS.to_string()]));
             }
@@ -83,5 +95,6 @@ fn main() {
             "BENCH learner_update_{name}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=updates/s",
             best_ours / best_ref
         );
+        print_fraction_of_peak(&format!("learner_update_{name}"), work, best_ours, peak);
     }
 }

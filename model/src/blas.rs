@@ -7,6 +7,7 @@
 //! 106–135 GFLOP/s with OpenBLAS's AVX-512 kernels (the same library NumPy ships).
 
 use std::os::raw::c_int;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Once;
 
 const ROW_MAJOR: c_int = 101;
@@ -34,6 +35,37 @@ unsafe extern "C" {
 }
 
 static THREADS: Once = Once::new();
+
+/// Floating-point operations of the products made so far (see [`product_flops`]).
+static FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// Floating-point operations of every product this process made so far, 2·m·n·k each: the
+/// arithmetic the benches hold against the core's peak. Elementwise work (activations,
+/// normalisations, losses) is O(rows·width) against a product's O(rows·width·fan-in) and is
+/// not counted, so a fraction of peak computed from this is of the products' work.
+pub fn product_flops() -> u64 {
+    FLOPS.load(Ordering::Relaxed)
+}
+
+/// The single-precision product rate this core reaches, GFLOP/s: the best of `reps` products
+/// of two `n × n` matrices through the same library and thread count as every product here.
+pub fn measured_peak_gflops(n: usize, reps: usize) -> f64 {
+    let a: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 97) as f32 - 48.0) / 97.0)
+        .collect();
+    let b: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 89) as f32 - 44.0) / 89.0)
+        .collect();
+    let mut c = vec![0.0f32; n * n];
+    let flops = 2.0 * (n as f64).powi(3);
+    let mut best = 0.0f64;
+    for _ in 0..reps.max(1) {
+        let start = std::time::Instant::now();
+        sgemm(Op::Plain, Op::Plain, (n, n, n), &a, &b, 0.0, &mut c);
+        best = best.max(flops / start.elapsed().as_secs_f64() / 1e9);
+    }
+    best
+}
 
 /// How a row-major operand enters the product.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -65,6 +97,7 @@ pub fn sgemm(
     if m == 0 || n == 0 {
         return;
     }
+    FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     // Threads as candle counts them (RAYON_NUM_THREADS, which the supervisor sets per process).
     THREADS.call_once(|| {
         let threads = candle_core::utils::get_num_threads().max(1) as c_int;
@@ -106,6 +139,25 @@ pub fn sgemm(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn products_count_their_work_and_the_peak_is_measured() {
+        let before = product_flops();
+        let mut c = vec![0.0f32; 6];
+        sgemm(
+            Op::Plain,
+            Op::Plain,
+            (2, 3, 4),
+            &[1.0; 8],
+            &[1.0; 12],
+            0.0,
+            &mut c,
+        );
+        // Other tests may multiply at the same time: at least this product's 2·2·3·4.
+        assert!(product_flops() - before >= 48);
+        assert_eq!(c, [4.0; 6]);
+        assert!(measured_peak_gflops(64, 2) > 0.1);
+    }
 
     #[test]
     fn products_in_every_orientation_match_the_definition() {

@@ -2,16 +2,20 @@
 //! `scripts/bench_arc_reference.py plan` (PyTorch, the same computation), for both `[loop]`
 //! presets and batches of 1 and 16 environments, on dm_control walker's dimensions (obs 24,
 //! act 6) with SAC's networks 2 × 256. Figures are environment plans per second (a batch of 16
-//! counts 16).
+//! counts 16). Each preset and batch also gets a `…_fraction_of_peak` line (see
+//! `learner/benches/common/peak.rs`).
 
 use std::time::Instant;
 
+#[path = "../../learner/benches/common/peak.rs"]
+mod peak;
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
+use peak::print_fraction_of_peak;
 use pytorch::script_values;
 
 use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
-use cash_model::{Device, Tensor};
+use cash_model::{blas, Device, Tensor};
 use cash_planner::arc::{plan, ArcStep};
 use cash_planner::mppi::WarmStart;
 use cash_proto::config::{LoopConfig, SacConfig};
@@ -50,8 +54,9 @@ fn nets(config: &LoopConfig) -> LoopNetworks {
     nets
 }
 
-/// Environment plans/s of `arc::plan` for `batch` environments.
-fn ours(nets: &FrozenLoop, config: &LoopConfig, batch: usize, seconds: f64) -> f64 {
+/// Environment plans/s of `arc::plan` for `batch` environments, and the product FLOPs of one
+/// environment's plan.
+fn ours(nets: &FrozenLoop, config: &LoopConfig, batch: usize, seconds: f64) -> (f64, f64) {
     let mut rng = StdRng::seed_from_u64(2);
     let obs: Vec<f32> = (0..batch * OBS)
         .map(|_| rng.random_range(-1.0..1.0))
@@ -70,12 +75,14 @@ fn ours(nets: &FrozenLoop, config: &LoopConfig, batch: usize, seconds: f64) -> f
     for _ in 0..2 {
         run();
     }
-    let (start, mut n) = (Instant::now(), 0usize);
+    let (start, flops, mut n) = (Instant::now(), blas::product_flops(), 0usize);
     while start.elapsed().as_secs_f64() < seconds {
         run();
         n += 1;
     }
-    (n * batch) as f64 / start.elapsed().as_secs_f64()
+    let plans = (n * batch) as f64;
+    let work = (blas::product_flops() - flops) as f64 / plans;
+    (plans / start.elapsed().as_secs_f64(), work)
 }
 
 fn main() {
@@ -85,12 +92,17 @@ fn main() {
     // As the planner process runs.
     cash_proto::process::retain_freed_memory();
     let only_ours = std::env::var_os("CASH_BENCH_OURS_ONLY").is_some();
+    // The peak is measured beside every round, and the best kept, as the figures are.
+    let mut peak = 0.0f64;
     for (name, config) in [("cpu", LoopConfig::cpu()), ("paper", LoopConfig::paper())] {
         let n = nets(&config).frozen().unwrap();
         for batch in [1, 16] {
-            let (mut best_ours, mut best_ref) = (0.0f64, 0.0f64);
+            let (mut best_ours, mut best_ref, mut work) = (0.0f64, 0.0f64, 0.0f64);
             for _ in 0..ROUNDS {
-                best_ours = best_ours.max(ours(&n, &config, batch, SECONDS));
+                let (rate, flops) = ours(&n, &config, batch, SECONDS);
+                best_ours = best_ours.max(rate);
+                work = flops;
+                peak = peak.max(blas::measured_peak_gflops(2048, 2));
                 if !only_ours {
                     let args = ["plan", name, &batch.to_string(), &SECONDS.to_string()];
                     best_ref = best_ref.max(script_values("bench_arc_reference.py", &args, 1)[0]);
@@ -100,6 +112,7 @@ fn main() {
                 "BENCH arc_{name}_batch{batch}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=env_plans/s",
                 best_ours / best_ref
             );
+            print_fraction_of_peak(&format!("arc_{name}_batch{batch}"), work, best_ours, peak);
         }
     }
 }

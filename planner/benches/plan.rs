@@ -13,12 +13,15 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+#[path = "../../learner/benches/common/peak.rs"]
+mod peak;
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
+use peak::print_fraction_of_peak;
 use pytorch::pytorch_reference;
 
-use cash_model::flat;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{blas, flat};
 use cash_model::{Device, Tensor};
 use cash_planner::mppi::{plan, PlanStep, WarmStart};
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
@@ -58,8 +61,9 @@ fn model(config: &TdmpcConfig) -> WorldModel {
     m
 }
 
-/// Environment plans/s of `mppi::plan` for `batch` environments.
-fn ours(m: &WorldModel, batch: usize, seconds: f64) -> f64 {
+/// Environment plans/s of `mppi::plan` for `batch` environments, and the product FLOPs of one
+/// environment's plan.
+fn ours(m: &WorldModel, batch: usize, seconds: f64) -> (f64, f64) {
     let config = PlannerConfig::default();
     let mut rng = StdRng::seed_from_u64(2);
     let obs: Vec<f32> = (0..batch * OBS)
@@ -81,12 +85,14 @@ fn ours(m: &WorldModel, batch: usize, seconds: f64) -> f64 {
     for _ in 0..2 {
         run(&mut warm, &mut rng);
     }
-    let (start, mut n) = (Instant::now(), 0usize);
+    let (start, flops, mut n) = (Instant::now(), blas::product_flops(), 0usize);
     while start.elapsed().as_secs_f64() < seconds {
         run(&mut warm, &mut rng);
         n += 1;
     }
-    (n * batch) as f64 / start.elapsed().as_secs_f64()
+    let plans = (n * batch) as f64;
+    let work = (blas::product_flops() - flops) as f64 / plans;
+    (plans / start.elapsed().as_secs_f64(), work)
 }
 
 /// One actor process of the service figure: plan requests for its 8 environments back to back
@@ -213,12 +219,17 @@ fn main() {
     cash_proto::process::retain_freed_memory();
     let only_ours = std::env::var_os("CASH_BENCH_OURS_ONLY").is_some();
     let mut cpu_batch16 = 0.0;
+    // The peak is measured beside every round, and the best kept, as the figures are.
+    let mut peak = 0.0f64;
     for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
         let m = model(&config);
         for batch in [1, 16] {
-            let (mut best_ours, mut best_ref) = (0.0f64, 0.0f64);
+            let (mut best_ours, mut best_ref, mut work) = (0.0f64, 0.0f64, 0.0f64);
             for _ in 0..ROUNDS {
-                best_ours = best_ours.max(ours(&m, batch, SECONDS));
+                let (rate, flops) = ours(&m, batch, SECONDS);
+                best_ours = best_ours.max(rate);
+                work = flops;
+                peak = peak.max(blas::measured_peak_gflops(2048, 2));
                 if !only_ours {
                     best_ref = best_ref.max(pytorch_reference(&[
                         "plan",
@@ -232,6 +243,7 @@ fn main() {
                 "BENCH plan_{name}_batch{batch}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=env_plans/s",
                 best_ours / best_ref
             );
+            print_fraction_of_peak(&format!("plan_{name}_batch{batch}"), work, best_ours, peak);
             if (name, batch) == ("cpu", 16) {
                 cpu_batch16 = best_ours;
             }
