@@ -194,7 +194,11 @@ class Learner:
         # policy on detached latents
         zs = torch.stack([z.detach() for z in zs])
         action, log_prob = m.pi(zs, torch.randn(H + 1, BATCH, ACT))
+        # The Qs' parameters as constants, as TD-MPC2 does (track_q_grad(False)) and our
+        # learner does: the gradient reaches the actions only.
+        m.qs.requires_grad_(False)
         q = m.two_q(zs, action, False, False)
+        m.qs.requires_grad_(True)
         first = torch.sort(q[0].flatten().detach()).values
         at = lambda p: first[round((first.numel() - 1) * p)].item()
         rng = max(at(0.95) - at(0.05), 1.0)

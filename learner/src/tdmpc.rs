@@ -70,6 +70,15 @@ impl RunningScale {
     }
 }
 
+/// Which Qs [`Tdmpc::two_q`] evaluates, and how.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum QsFor {
+    /// The TD target: the minimum of two target Qs (no gradient at all).
+    TdTarget,
+    /// The policy's loss: the mean of two online Qs with their parameters as constants.
+    PolicyLoss,
+}
+
 /// The learning state of TD-MPC.
 pub struct Tdmpc {
     /// The world model (published to the planner and actors).
@@ -115,14 +124,16 @@ impl Tdmpc {
         &self,
         z: &Tensor,
         a: &Tensor,
-        target: bool,
-        min: bool,
+        qs: QsFor,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let pair = sample(rng, self.model.shape.config.num_q, 2);
-        let [q1, q2] = self
-            .model
-            .q_values(z, a, target, [pair.index(0), pair.index(1)])?;
+        let which = [pair.index(0), pair.index(1)];
+        let [q1, q2] = match qs {
+            QsFor::TdTarget => self.model.q_values(z, a, true, which)?,
+            QsFor::PolicyLoss => self.model.q_values_constant(z, a, which)?,
+        };
+        let min = qs == QsFor::TdTarget;
         Ok(if min {
             q1.minimum(&q2)?
         } else {
@@ -149,7 +160,7 @@ impl Tdmpc {
         let next_pi = self
             .model
             .pi(&next_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
-        let next_q = self.two_q(&next_z, &next_pi.action.detach(), true, true, rng)?;
+        let next_q = self.two_q(&next_z, &next_pi.action.detach(), QsFor::TdTarget, rng)?;
         let not_done = (1.0 - &batch.terminated)?;
         let td_target = (&batch.rewards + (not_done * next_q)?.affine(c.discount, 0.0)?)?.detach();
 
@@ -286,7 +297,7 @@ impl Tdmpc {
             &zs,
             &standard_normal(rng, &[dims[0], dims[1], self.model.shape.act_dim])?,
         )?;
-        let q = self.two_q(&zs, &pi.action, false, false, rng)?;
+        let q = self.two_q(&zs, &pi.action, QsFor::PolicyLoss, rng)?;
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
         let scale = self.scale.update(&first);
         let per_step = ((pi.log_prob * entropy_coef)? - (q / scale)?)?.mean((1, 2))?;

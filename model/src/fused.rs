@@ -224,44 +224,41 @@ impl CustomOp3 for LinearOp {
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (rows, fan_in) = x.dims2()?;
         let fan_out = w.dims2()?.0;
+        // Only what the graph needs: a layer evaluated with constant weights (a policy loss
+        // through the Qs, as TD-MPC2 detaches them) skips dW and db, an input that is data
+        // (observations) skips dx. Each skipped product is a third of the layer's backward work.
+        let (need_x, need_w) = (x.track_op(), w.track_op() || bias.track_op());
         let (dx, dw, db) = with_values(x, "linear", |x| {
             with_values(w, "linear", |w| {
                 with_values(grad, "linear", |g| {
                     // dx = g·W, dW = gᵀ·x, db = column sums of g (accumulated row by row).
-                    let mut dx = vec![0.0f32; rows * fan_in];
-                    blas::sgemm(
-                        Op::Plain,
-                        Op::Plain,
-                        (rows, fan_in, fan_out),
-                        g,
-                        w,
-                        0.0,
-                        &mut dx,
-                    );
-                    let mut dw = vec![0.0f32; fan_out * fan_in];
-                    blas::sgemm(
-                        Op::Transposed,
-                        Op::Plain,
-                        (fan_out, fan_in, rows),
-                        g,
-                        x,
-                        0.0,
-                        &mut dw,
-                    );
-                    let mut db = vec![0.0f32; fan_out];
-                    for row in g.chunks_exact(fan_out) {
-                        db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
-                    }
+                    let dx = need_x.then(|| {
+                        let mut dx = vec![0.0f32; rows * fan_in];
+                        let shape = (rows, fan_in, fan_out);
+                        blas::sgemm(Op::Plain, Op::Plain, shape, g, w, 0.0, &mut dx);
+                        dx
+                    });
+                    let dw_db = need_w.then(|| {
+                        let mut dw = vec![0.0f32; fan_out * fan_in];
+                        let shape = (fan_out, fan_in, rows);
+                        blas::sgemm(Op::Transposed, Op::Plain, shape, g, x, 0.0, &mut dw);
+                        let mut db = vec![0.0f32; fan_out];
+                        for row in g.chunks_exact(fan_out) {
+                            db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
+                        }
+                        (dw, db)
+                    });
+                    let (dw, db) = dw_db.unzip();
                     Ok((dx, dw, db))
                 })
             })
         })?;
         let device = x.device();
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), device)?),
-            Some(Tensor::from_vec(dw, w.shape(), device)?),
-            Some(Tensor::from_vec(db, bias.shape(), device)?),
-        ))
+        let tensor = |v: Option<Vec<f32>>, like: &Tensor| {
+            v.map(|v| Tensor::from_vec(v, like.shape(), device))
+                .transpose()
+        };
+        Ok((tensor(dx, x)?, tensor(dw, w)?, tensor(db, bias)?))
     }
 }
 

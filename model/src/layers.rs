@@ -31,6 +31,25 @@ impl Activation {
     }
 }
 
+/// Whether a forward pass differentiates the parameters (see [`Net::forward_constant`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Params {
+    /// Gradients reach the parameters.
+    Trained,
+    /// The parameters enter as constants.
+    Constant,
+}
+
+impl Params {
+    fn of(self, var: &Var) -> Tensor {
+        match self {
+            Params::Trained => var.as_tensor().clone(),
+            // A detached view shares the storage: no copy.
+            Params::Constant => var.as_tensor().detach(),
+        }
+    }
+}
+
 /// `x·Wᵀ + b`.
 #[derive(Debug)]
 pub struct Linear {
@@ -74,12 +93,16 @@ impl Linear {
     /// instead of a broadcast batch of them (whose backward pass would also have to sum the
     /// weight's gradient back over the broadcast).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, Params::Trained)
+    }
+
+    fn forward_with(&self, x: &Tensor, params: Params) -> Result<Tensor> {
         let dims = x.dims();
         let (fan_in, rows) = (dims[dims.len() - 1], x.elem_count() / dims[dims.len() - 1]);
         let y = fused::linear(
             &x.reshape((rows, fan_in))?,
-            self.weight.as_tensor(),
-            self.bias.as_tensor(),
+            &params.of(&self.weight),
+            &params.of(&self.bias),
         )?;
         let mut out = dims.to_vec();
         *out.last_mut().expect("an input with a feature dimension") = y.dims()[1];
@@ -107,10 +130,14 @@ impl LayerNorm {
 
     /// `(x − mean) / sqrt(var + ε) · γ + β` over the last dimension (ε = PyTorch's 1e-5).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, Params::Trained)
+    }
+
+    fn forward_with(&self, x: &Tensor, params: Params) -> Result<Tensor> {
         Ok(fused::layer_norm(
             x,
-            self.gamma.as_tensor(),
-            self.beta.as_tensor(),
+            &params.of(&self.gamma),
+            &params.of(&self.beta),
         )?)
     }
 }
@@ -134,7 +161,16 @@ impl Block {
     /// Forward pass; with `dropout` (training) the block's dropout draws its mask from that
     /// generator, so that a seeded run is reproducible (candle's own dropout is not seedable).
     pub fn forward(&self, x: &Tensor, dropout: Option<&mut rand::rngs::StdRng>) -> Result<Tensor> {
-        let mut h = self.linear.forward(x)?;
+        self.forward_with(x, dropout, Params::Trained)
+    }
+
+    fn forward_with(
+        &self,
+        x: &Tensor,
+        dropout: Option<&mut rand::rngs::StdRng>,
+        params: Params,
+    ) -> Result<Tensor> {
+        let mut h = self.linear.forward_with(x, params)?;
         if let (Some(rng), true) = (dropout, self.dropout > 0.0) {
             let keep = 1.0 - self.dropout;
             // The mask's bits come from a fast generator seeded by the caller's, so the run stays
@@ -154,7 +190,7 @@ impl Block {
             h = (h * mask)?;
         }
         if let Some(norm) = &self.norm {
-            h = norm.forward(&h)?;
+            h = norm.forward_with(&h, params)?;
         }
         match self.activation {
             Some(a) => a.apply(&h),
@@ -232,7 +268,18 @@ impl Net {
     ) -> Result<Tensor> {
         let mut h = x.clone();
         for block in &self.blocks {
-            h = block.forward(&h, dropout.as_deref_mut())?;
+            h = block.forward_with(&h, dropout.as_deref_mut(), Params::Trained)?;
+        }
+        Ok(h)
+    }
+
+    /// Forward pass with the parameters as constants: gradients reach the input only (a
+    /// policy's loss through the Qs, whose parameter gradients it would discard; TD-MPC2
+    /// detaches them the same way). No dropout: it is an evaluation.
+    pub fn forward_constant(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for block in &self.blocks {
+            h = block.forward_with(&h, None, Params::Constant)?;
         }
         Ok(h)
     }
@@ -250,5 +297,48 @@ impl Net {
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_parameters_give_the_same_values_and_input_gradients_and_no_others() {
+        let d = Device::Cpu;
+        let style = NetStyle {
+            hidden_norm: true,
+            hidden: Activation::Mish,
+            output: None,
+            zero_output: false,
+            dropout: 0.0,
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let net = Net::new("q", &[5, 16, 16, 3], style, &mut rng, &d).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (7, 5), &d).unwrap()).unwrap();
+        let weights = Tensor::randn(0f32, 1.0, (7, 3), &d).unwrap();
+        let run = |y: Tensor| {
+            let grads = (&y * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (y, grads)
+        };
+        let (y_trained, g_trained) = run(net.forward(x.as_tensor(), None).unwrap());
+        let (y_const, g_const) = run(net.forward_constant(x.as_tensor()).unwrap());
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        assert_eq!(bits(&y_trained), bits(&y_const));
+        let input_grad = |g: &candle_core::backprop::GradStore| bits(g.get(x.as_tensor()).unwrap());
+        assert_eq!(input_grad(&g_trained), input_grad(&g_const));
+        for (name, var) in net.named_vars() {
+            assert!(g_trained.get(var.as_tensor()).is_some(), "{name} trained");
+            assert!(g_const.get(var.as_tensor()).is_none(), "{name} constant");
+        }
     }
 }

@@ -202,6 +202,22 @@ impl WorldModel {
         ])
     }
 
+    /// Two online Qs' decoded values at (z, a) with their parameters as constants: the gradient
+    /// reaches z and a only (the policy's loss, which would discard the Qs' own gradients).
+    pub fn q_values_constant(
+        &self,
+        z: &Tensor,
+        a: &Tensor,
+        which: [usize; 2],
+    ) -> Result<[Tensor; 2]> {
+        let za = Tensor::cat(&[z, a], D::Minus1)?;
+        let h = self.two_hot();
+        Ok([
+            h.decode(&self.qs[which[0]].forward_constant(&za)?)?,
+            h.decode(&self.qs[which[1]].forward_constant(&za)?)?,
+        ])
+    }
+
     /// The mean of every Q's decoded value at (z, a), `[n, 1]`: the ensemble's estimate of the
     /// action value (what the cache ranks by and CASH bootstraps with).
     pub fn q_mean(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
