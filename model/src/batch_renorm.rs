@@ -103,37 +103,25 @@ impl BatchRenorm {
         Ok(y)
     }
 
-    /// Inference mode: normalises by the running statistics.
+    /// Inference mode: normalises by the running statistics, as the per-feature map of
+    /// [`BatchRenorm::inference_affine`] (the one the folded MLP holds too).
     pub fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
-        let normed = x
-            .broadcast_sub(&self.running_mean.as_tensor().unsqueeze(0)?)?
-            .broadcast_div(&self.running_std()?)?;
-        self.affine(&normed)
+        let (a, c) = self.inference_affine()?;
+        Ok(x.broadcast_mul(&a.unsqueeze(0)?)?
+            .broadcast_add(&c.unsqueeze(0)?)?)
     }
 
-    /// The inference-mode layer as a per-feature affine map `x·a + c`: `(a, c)`.
+    /// The inference-mode layer as a per-feature affine map `x·a + c`: `(a, c)`, with
+    /// a = γ / sqrt(σ² + ε) and c = β − μ·a from the running statistics.
     pub fn inference_affine(&self) -> Result<(Tensor, Tensor)> {
-        let a = self
-            .scale
-            .as_tensor()
-            .div(&self.running_std()?.squeeze(0)?)?;
-        let c = (self.shift.as_tensor() - (self.running_mean.as_tensor() * &a)?)?;
-        Ok((a, c))
-    }
-
-    fn running_std(&self) -> Result<Tensor> {
-        Ok(self
+        let running_std = self
             .running_var
             .as_tensor()
             .affine(1.0, self.settings.eps)?
-            .sqrt()?
-            .unsqueeze(0)?)
-    }
-
-    fn affine(&self, normed: &Tensor) -> Result<Tensor> {
-        Ok(normed
-            .broadcast_mul(&self.scale.as_tensor().unsqueeze(0)?)?
-            .broadcast_add(&self.shift.as_tensor().unsqueeze(0)?)?)
+            .sqrt()?;
+        let a = self.scale.as_tensor().div(&running_std)?;
+        let c = (self.shift.as_tensor() - (self.running_mean.as_tensor() * &a)?)?;
+        Ok((a, c))
     }
 }
 
