@@ -319,7 +319,7 @@ pub fn run(
                 env_steps: summary.env_steps,
                 updates: policy.header.map_or(0, |h| h.updates),
                 episode_return: mean as f32,
-                values: Default::default(),
+                ..Default::default()
             });
             tracing::info!(
                 env_steps = summary.env_steps,
@@ -553,7 +553,7 @@ fn step_batch(
                 env_steps: summary.env_steps + (e as u64 + 1) * batch.repeat,
                 updates: 0,
                 episode_return: batch.returns[e] as f32,
-                values: Default::default(),
+                ..Default::default()
             });
             batch.envs[e].reset(rng.random(), obs);
             batch.returns[e] = 0.0;

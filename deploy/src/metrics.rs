@@ -7,12 +7,28 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use cash_proto::config::Algorithm;
 use cash_proto::services::{self, Ipc, MetricsIn, Sizing};
 use cash_proto::{MetricKind, MetricsSample, RunScope};
 use iceoryx2::prelude::*;
 
-/// Column names of metrics.csv.
-pub const CSV_HEADER: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len,cause";
+/// metrics.csv's columns before the algorithm's own.
+const LEADING_COLUMNS: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length";
+/// metrics.csv's columns after the algorithm's own.
+const TRAILING_COLUMNS: &str = "updates_per_s,replay_len,cause";
+
+/// The header every run wrote before the columns were named per algorithm: SAC's names, under
+/// which TD-MPC wrote its value, policy, consistency and reward losses. A TD-MPC run directory
+/// that has it gets its own header when the run continues (see [`CsvWriter::open`]).
+const HEADER_BEFORE_NAMED_COLUMNS: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len,cause";
+
+/// metrics.csv's header for a run of `algorithm`: the run's columns, the algorithm's train
+/// values by their names ([`Algorithm::train_columns`]), the learner's rate and replay size,
+/// and a restart's cause.
+pub fn csv_header(algorithm: Algorithm) -> String {
+    let named = algorithm.train_columns().join(",");
+    format!("{LEADING_COLUMNS},{named},{TRAILING_COLUMNS}")
+}
 
 /// Starts the thread that receives metrics records and sends them to `out` until `stop` is set.
 /// iceoryx2 ports are not `Send`, so the node and its ports live and die on that thread.
@@ -57,8 +73,11 @@ pub struct RunStats {
     pub episodes: Vec<(u64, f64)>,
     /// `(env_steps, mean return)` of every evaluation.
     pub evals: Vec<(u64, f64)>,
-    /// `(updates, q_loss, policy_loss)` of every learner report.
+    /// `(updates, first, second)` train values of every learner report: the Q or value loss
+    /// and the policy loss.
     pub losses: Vec<(u64, f64, f64)>,
+    /// The names of the algorithm's train values (metrics.csv's), for labels.
+    pub train_columns: Vec<String>,
     /// Learner updates so far.
     pub updates: u64,
     /// Env steps the learner had received at its latest report.
@@ -68,10 +87,15 @@ pub struct RunStats {
 }
 
 impl RunStats {
-    /// Stats of a run with `actors` actors.
-    pub fn new(actors: usize) -> Self {
+    /// Stats of a run of `algorithm` with `actors` actors.
+    pub fn new(actors: usize, algorithm: Algorithm) -> Self {
         Self {
             actor_steps: vec![0; actors],
+            train_columns: algorithm
+                .train_columns()
+                .iter()
+                .map(|&c| c.to_owned())
+                .collect(),
             ..Default::default()
         }
     }
@@ -124,7 +148,7 @@ impl RunStats {
                 self.learner_env_steps = self.learner_env_steps.max(r.env_steps);
                 // NaN means "none": a report at exit with no update since the last one.
                 if r.values[0].is_finite() {
-                    self.updates_per_s = f64::from(r.values[4]);
+                    self.updates_per_s = f64::from(r.updates_per_s);
                     self.losses
                         .push((r.updates, f64::from(r.values[0]), f64::from(r.values[1])));
                 }
@@ -136,11 +160,20 @@ impl RunStats {
 
 impl RunStats {
     /// Rebuilds the stats of a finished (or running) run from its `metrics.csv`, for redrawing its
-    /// curves. Rows that do not parse are reported with their line number.
+    /// curves; the train values' names come from its header (every header so far has the Q or
+    /// value loss and the policy loss at fields 7 and 8). Rows that do not parse are reported
+    /// with their line number.
     pub fn from_csv(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let mut stats = RunStats::default();
+        let header = text.lines().next().unwrap_or_default();
+        stats.train_columns = header
+            .split(',')
+            .skip(7)
+            .take_while(|&c| c != "updates_per_s")
+            .map(str::to_owned)
+            .collect();
         for (n, line) in text.lines().enumerate().skip(1) {
             let f: Vec<&str> = line.split(',').collect();
             let bad = || anyhow::anyhow!("{}:{}: not a metrics row: {line}", path.display(), n + 1);
@@ -187,14 +220,25 @@ pub fn ingest(
 pub struct CsvWriter {
     file: std::io::BufWriter<std::fs::File>,
     started: Instant,
+    /// How many train values the run's algorithm names.
+    named: usize,
 }
 
 impl CsvWriter {
-    /// Opens (or continues) `path`, writing the header to a new file.
-    pub fn open(path: &Path) -> anyhow::Result<Self> {
+    /// Opens (or continues) the metrics.csv of a run of `algorithm`, writing the header to a new
+    /// file. A file with another header is refused by name, except the one every run wrote
+    /// before the columns were named per algorithm: a TD-MPC run's is rewritten to TD-MPC's
+    /// names (atomically, every row kept, an empty `termination_loss` added), SAC's and LOOP's
+    /// are theirs already.
+    pub fn open(path: &Path, algorithm: Algorithm) -> anyhow::Result<Self> {
+        let header = csv_header(algorithm);
+        if path.exists() {
+            adopt_header(path, &header)?;
+        }
         Ok(Self {
-            file: cash_proto::process::append_csv(path, CSV_HEADER).map_err(anyhow::Error::msg)?,
+            file: cash_proto::process::append_csv(path, &header).map_err(anyhow::Error::msg)?,
             started: Instant::now(),
+            named: algorithm.train_columns().len(),
         })
     }
 
@@ -215,25 +259,29 @@ impl CsvWriter {
         )?;
         match kind {
             MetricKind::Episode | MetricKind::Eval => {
+                let empty = ",".repeat(self.named + 3);
                 writeln!(
                     self.file,
-                    "{},{},,,,,,,",
+                    "{},{}{empty}",
                     r.episode_return, r.episode_length
                 )
             }
             MetricKind::Train => {
                 // An empty field where the learner had nothing to report (NaN).
-                let v = r.values.map(|x| {
+                let field = |x: f32| {
                     if x.is_finite() {
                         x.to_string()
                     } else {
                         String::new()
                     }
-                });
+                };
+                let named: Vec<String> = r.values[..self.named].iter().map(|&x| field(x)).collect();
                 writeln!(
                     self.file,
-                    ",,{},{},{},{},{},{},",
-                    v[0], v[1], v[2], v[3], v[4], v[5]
+                    ",,{},{},{},",
+                    named.join(","),
+                    field(r.updates_per_s),
+                    r.replay_len
                 )
             }
         }
@@ -249,9 +297,10 @@ impl CsvWriter {
     ) -> std::io::Result<()> {
         let t = self.started.elapsed().as_secs_f64();
         let cause = cause.replace(',', ";");
+        let empty = ",".repeat(self.named + 5);
         writeln!(
             self.file,
-            "{t:.3},restart,{process},{env_steps},{updates},,,,,,,,,{cause}"
+            "{t:.3},restart,{process},{env_steps},{updates}{empty}{cause}"
         )?;
         // A restart is rare and the moment worth keeping: on disk at once.
         self.file.flush()
@@ -261,6 +310,48 @@ impl CsvWriter {
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.file.flush()
     }
+}
+
+/// Makes the existing metrics.csv at `path` carry `header` (see [`CsvWriter::open`]).
+fn adopt_header(path: &Path, header: &str) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+    let first = text.lines().next().unwrap_or_default();
+    if first == header {
+        return Ok(());
+    }
+    let tdmpc = csv_header(Algorithm::Tdmpc);
+    if first == HEADER_BEFORE_NAMED_COLUMNS && header == tdmpc {
+        // The old columns held TD-MPC's values in the order of its names; only the termination
+        // loss is new, after the fourth (field 11 of every row).
+        let mut out = format!("{tdmpc}\n");
+        for line in text.lines().skip(1) {
+            let mut fields: Vec<&str> = line.split(',').collect();
+            anyhow::ensure!(
+                fields.len() == 14,
+                "{}: row `{line}` has {} fields where its header names 14",
+                path.display(),
+                fields.len()
+            );
+            fields.insert(11, "");
+            out.push_str(&fields.join(","));
+            out.push('\n');
+        }
+        cash_proto::process::write_atomically(path, out.as_bytes())
+            .map_err(|e| anyhow::anyhow!("{}: rewriting its header: {e}", path.display()))?;
+        tracing::info!(path = %path.display(), "metrics.csv's columns renamed to TD-MPC's");
+        return Ok(());
+    }
+    if text.is_empty() {
+        // Created and killed before its header reached the disk.
+        return std::fs::write(path, format!("{header}\n"))
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()));
+    }
+    anyhow::bail!(
+        "{}: its columns are `{first}` but this run writes `{header}` (a run directory of \
+         another algorithm? continue it with its own config, or start a new --run-id)",
+        path.display()
+    )
 }
 
 #[cfg(test)]
@@ -281,7 +372,7 @@ mod tests {
 
     #[test]
     fn totals_sum_actors_and_bad_records_are_refused() {
-        let mut s = RunStats::new(2);
+        let mut s = RunStats::new(2, Algorithm::Sac);
         s.add(&record(MetricKind::Episode, 0, 200, -1000.0));
         s.add(&record(MetricKind::Episode, 1, 400, -800.0));
         assert_eq!(s.env_steps(), 600);
@@ -300,18 +391,22 @@ mod tests {
     fn the_learners_exit_report_gives_counts_and_no_losses_and_restarts_are_rows() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("metrics.csv");
-        let mut csv = CsvWriter::open(&path).unwrap();
-        let mut stats = RunStats::new(1);
+        let mut csv = CsvWriter::open(&path, Algorithm::Sac).unwrap();
+        let mut stats = RunStats::new(1, Algorithm::Sac);
         let mut train = record(MetricKind::Train, 0, 900, 0.0);
         train.updates = 500;
-        train.values = [0.5, -1.0, 0.1, 0.2, 40.0, 900.0];
+        train.values = [0.5, -1.0, 0.1, 0.2, f32::NAN];
+        train.updates_per_s = 40.0;
+        train.replay_len = 900;
         ingest(&mut stats, &mut csv, &train).unwrap();
         csv.write_restart("learner", "signal: 9 (SIGKILL)", 900, 500)
             .unwrap();
         // At exit: every count exact, nothing else to report.
         let mut last = record(MetricKind::Train, 0, 1000, 0.0);
         last.updates = 600;
-        last.values = [f32::NAN, f32::NAN, f32::NAN, f32::NAN, f32::NAN, 1000.0];
+        last.values = [f32::NAN; cash_proto::TRAIN_VALUES];
+        last.updates_per_s = f32::NAN;
+        last.replay_len = 1000;
         ingest(&mut stats, &mut csv, &last).unwrap();
         csv.flush().unwrap();
         assert_eq!((stats.env_steps(), stats.updates), (1000, 600));
@@ -328,5 +423,112 @@ mod tests {
         );
         let again = RunStats::from_csv(&path).unwrap();
         assert_eq!((again.updates, again.losses), (600, vec![(500, 0.5, -1.0)]));
+    }
+
+    fn train(updates: u64, values: [f32; cash_proto::TRAIN_VALUES]) -> MetricsSample {
+        MetricsSample {
+            updates,
+            values,
+            updates_per_s: 5.0,
+            replay_len: updates,
+            ..record(MetricKind::Train, 0, updates, 0.0)
+        }
+    }
+
+    #[test]
+    fn each_algorithm_names_its_own_columns_and_every_row_has_them_all() {
+        let tmp = tempfile::tempdir().unwrap();
+        for algorithm in [Algorithm::Sac, Algorithm::Tdmpc, Algorithm::Loop] {
+            let path = tmp.path().join(format!("{algorithm:?}.csv"));
+            let mut csv = CsvWriter::open(&path, algorithm).unwrap();
+            let mut stats = RunStats::new(1, algorithm);
+            ingest(
+                &mut stats,
+                &mut csv,
+                &record(MetricKind::Episode, 0, 10, 3.0),
+            )
+            .unwrap();
+            ingest(&mut stats, &mut csv, &train(20, [1.0, 2.0, 3.0, 4.0, 5.0])).unwrap();
+            csv.write_restart("learner", "exit status: 1", 20, 20)
+                .unwrap();
+            drop(csv);
+            let text = std::fs::read_to_string(&path).unwrap();
+            let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+            let named = algorithm.train_columns();
+            assert_eq!(&header[7..7 + named.len()], named);
+            for line in text.lines() {
+                assert_eq!(
+                    line.split(',').count(),
+                    header.len(),
+                    "{algorithm:?}: {line}"
+                );
+            }
+            let train_row: Vec<&str> = text.lines().nth(2).unwrap().split(',').collect();
+            let column = |name: &str| train_row[header.iter().position(|&h| h == name).unwrap()];
+            assert_eq!((column("policy_loss"), column("replay_len")), ("2", "20"));
+            let again = RunStats::from_csv(&path).unwrap();
+            assert_eq!(again.train_columns, named);
+            assert_eq!(again.losses, [(20, 1.0, 2.0)]);
+        }
+        let tdmpc = csv_header(Algorithm::Tdmpc);
+        assert!(tdmpc
+            .contains(",value_loss,policy_loss,consistency_loss,reward_loss,termination_loss,"));
+        assert!(
+            !tdmpc.contains("alpha") && !tdmpc.contains("entropy"),
+            "{tdmpc}"
+        );
+    }
+
+    #[test]
+    fn a_tdmpc_run_written_under_the_old_names_continues_under_its_own() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.csv");
+        let old_rows = [
+            "9.5,episode,0,1000,0,302.5,188,,,,,,,",
+            "12.0,train,0,1100,50,,,0.36,-2.4,0.001,0.46,4.9,1100,",
+            "13.0,restart,planner,1100,50,,,,,,,,,signal: 9 (SIGKILL)",
+        ];
+        let old = format!("{HEADER_BEFORE_NAMED_COLUMNS}\n{}\n", old_rows.join("\n"));
+        std::fs::write(&path, &old).unwrap();
+        let mut csv = CsvWriter::open(&path, Algorithm::Tdmpc).unwrap();
+        csv.write(
+            MetricKind::Train,
+            &train(100, [0.3, -2.5, 0.002, 0.4, 0.1]),
+            1200,
+        )
+        .unwrap();
+        drop(csv);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], csv_header(Algorithm::Tdmpc));
+        assert_eq!(
+            lines[2],
+            "12.0,train,0,1100,50,,,0.36,-2.4,0.001,0.46,,4.9,1100,"
+        );
+        assert_eq!(
+            lines[3],
+            "13.0,restart,planner,1100,50,,,,,,,,,,signal: 9 (SIGKILL)"
+        );
+        assert!(
+            lines[4].ends_with(",0.3,-2.5,0.002,0.4,0.1,5,100,"),
+            "{}",
+            lines[4]
+        );
+        let stats = RunStats::from_csv(&path).unwrap();
+        assert_eq!(stats.losses.len(), 2);
+        assert_eq!(stats.losses[0], (50, 0.36, -2.4));
+
+        // A SAC run's file (the old header is SAC's) is SAC's; for TD-MPC's config it is a
+        // run directory of another algorithm: refused by name, and left as it was.
+        let sac = tmp.path().join("sac.csv");
+        std::fs::write(&sac, &old).unwrap();
+        assert!(CsvWriter::open(&sac, Algorithm::Sac).is_ok());
+        assert_eq!(std::fs::read_to_string(&sac).unwrap(), old);
+        let e = CsvWriter::open(&path, Algorithm::Sac)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("metrics.csv") && e.contains("value_loss"), "{e}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
     }
 }

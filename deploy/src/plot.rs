@@ -139,6 +139,14 @@ fn legend<'a, 'b: 'a>(
     Ok(())
 }
 
+/// The legend of train value `i` of the losses panel: its metrics.csv name, spaced.
+fn loss_label(stats: &RunStats, i: usize) -> String {
+    stats
+        .train_columns
+        .get(i)
+        .map_or_else(|| format!("train value {}", i + 1), |c| c.replace('_', " "))
+}
+
 /// Draws `stats` into `path` (written to a temporary file and renamed, so readers never see a
 /// half-written picture).
 pub fn draw(
@@ -188,14 +196,14 @@ pub fn draw(
                 stats.losses.iter().map(|l| (l.0 as f64, l.1)),
                 BLUE,
             ))?
-            .label("Q loss")
+            .label(loss_label(stats, 0))
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLUE));
         chart
             .draw_series(LineSeries::new(
                 stats.losses.iter().map(|l| (l.0 as f64, l.2)),
                 GREEN,
             ))?
-            .label("policy loss")
+            .label(loss_label(stats, 1))
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], GREEN));
         if labels {
             legend(&mut chart, SeriesLabelPosition::UpperRight)?;

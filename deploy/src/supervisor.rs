@@ -184,8 +184,8 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         stop_metrics.clone(),
     );
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exit>();
-    let mut csv = CsvWriter::open(&dir.metrics_csv())?;
-    let mut stats = RunStats::new(config.actor.count);
+    let mut csv = CsvWriter::open(&dir.metrics_csv(), config.learner.algorithm)?;
+    let mut stats = RunStats::new(config.actor.count, config.learner.algorithm);
     let progress = Progress::new(config.run.total_env_steps);
     let started = Instant::now();
 

@@ -22,7 +22,9 @@ fn every_shipped_config_loads_and_its_environment_builds() {
         [
             "cash-dmc-walker-run",
             "cash-pendulum",
+            "crossq-humanoid",
             "crossq-walker2d",
+            "loop-crossq-walker2d",
             "loop-dmc-walker-walk",
             "loop-pendulum",
             "loop-walker2d",
@@ -32,8 +34,34 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "tdmpc-dmc-walker-run",
             "tdmpc-dmc-walker-stand",
             "tdmpc-dmc-walker-walk",
+            "tdmpc-humanoid",
             "tdmpc-pendulum",
             "tdmpc-walker2d"
         ]
     );
+}
+
+/// Every reported run's resolved config, kept under docs/ so that its tables can be recomputed,
+/// still loads: `deploy/cash curves` reads it for the title and the scale, and a run resumes
+/// only under a config equal to it.
+#[test]
+fn every_committed_run_config_still_loads() {
+    fn configs(dir: &std::path::Path, found: &mut Vec<std::path::PathBuf>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                configs(&path, found);
+            } else if path.file_name().is_some_and(|n| n == "config.toml") {
+                found.push(path);
+            }
+        }
+    }
+    let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
+    let mut found = Vec::new();
+    configs(std::path::Path::new(docs), &mut found);
+    assert!(found.len() >= 10, "{found:?}");
+    for path in found {
+        cash_proto::config::RunConfig::load(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    }
 }

@@ -32,6 +32,11 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     // (800 − 300 seed steps) / 2 envs per request, over both actors, plus evaluation steps.
     assert!(answered >= 200, "the planner answered {answered} requests");
     let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let header = csv.lines().next().unwrap_or_default();
+    assert!(
+        header.contains(",value_loss,policy_loss,consistency_loss,reward_loss,termination_loss,"),
+        "metrics.csv names TD-MPC's own values: {header}"
+    );
     assert!(
         csv.lines().any(|l| l.contains(",eval,")),
         "no evaluation in {csv}"

@@ -7,12 +7,12 @@ use cash_model::sac::SacShape;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor};
 use cash_proto::config::Algorithm as AlgorithmId;
-use cash_proto::RunConfig;
+use cash_proto::{RunConfig, TRAIN_VALUES};
 use rand::rngs::StdRng;
 
 use crate::loop_sac::LoopSac;
 use crate::replay::Replay;
-use crate::sac::{Sac, UpdateStats};
+use crate::sac::Sac;
 use crate::sequences::{SequenceReplay, Step};
 use crate::tdmpc::Tdmpc;
 
@@ -129,33 +129,29 @@ impl Algorithm {
         }
     }
 
-    /// One update on a batch of `batch_size` samples; `None` when TD-MPC's replay holds no
-    /// sub-trajectory of its horizon yet. TD-MPC's losses go into SAC's report fields as
-    /// `q_loss` = value, `policy_loss` = policy, `alpha` = consistency, `entropy` = reward.
+    /// One update on a batch of `batch_size` samples, reported as the values of a train record
+    /// (named by the algorithm's `train_columns`); `None` when TD-MPC's replay holds no
+    /// sub-trajectory of its horizon yet.
     pub(crate) fn update(
         &mut self,
         batch_size: usize,
         rng: &mut StdRng,
-    ) -> cash_model::Result<Option<UpdateStats>> {
+    ) -> cash_model::Result<Option<[f32; TRAIN_VALUES]>> {
         match self {
             Self::Sac { sac, replay } => {
                 let batch = replay.sample(batch_size, rng)?;
-                sac.update(&batch, rng).map(Some)
+                Ok(Some(sac.update(&batch, rng)?.values()))
             }
             Self::Tdmpc { tdmpc, replay } => {
                 let horizon = tdmpc.horizon();
                 let Some(batch) = replay.sample(batch_size, horizon, rng)? else {
                     return Ok(None);
                 };
-                let s = tdmpc.update(&batch, rng)?;
-                Ok(Some(UpdateStats {
-                    q_loss: s.value,
-                    policy_loss: s.policy,
-                    alpha: s.consistency,
-                    entropy: s.reward,
-                }))
+                Ok(Some(tdmpc.update(&batch, rng)?.values()))
             }
-            Self::Loop { loop_sac, replay } => loop_sac.update(replay, batch_size, rng).map(Some),
+            Self::Loop { loop_sac, replay } => {
+                Ok(Some(loop_sac.update(replay, batch_size, rng)?.values()))
+            }
         }
     }
 

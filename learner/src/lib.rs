@@ -24,7 +24,7 @@ use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsOut, Sizing, TransitionsIn};
 use cash_proto::{
     check_finite, MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionLayout,
-    LAYOUT_VERSION,
+    LAYOUT_VERSION, TRAIN_VALUES,
 };
 use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
@@ -35,7 +35,6 @@ use algorithm::Algorithm;
 use intake::{StreamPosition, Verdict};
 use pace::Pace;
 use replay_log::{LogPosition, ReplayLog, SampleHead};
-use sac::UpdateStats;
 use sequences::Step;
 
 /// File stem of the learner's checkpoints in `<run>/checkpoints/`.
@@ -593,15 +592,15 @@ impl Learner<'_> {
     }
 }
 
-/// Loss means and update rate over the last reporting interval.
+/// Means of the reported values and the update rate over the last reporting interval.
 struct Window {
     started: Instant,
     start_updates: u64,
-    sum: UpdateStats,
-    n: u32,
-    /// Updates that stepped the policy (SAC with a policy delay steps it in some only; the
-    /// others report its loss and entropy as NaN).
-    n_policy: u32,
+    /// Per value: the sum and the number of updates that reported it (finite). A value may be
+    /// missing in some updates: SAC with a policy delay steps its policy in some only and
+    /// reports the policy loss and entropy of the others as NaN.
+    sum: [f64; TRAIN_VALUES],
+    reported: [u32; TRAIN_VALUES],
 }
 
 impl Window {
@@ -609,37 +608,31 @@ impl Window {
         Self {
             started: Instant::now(),
             start_updates: updates,
-            sum: UpdateStats::default(),
-            n: 0,
-            n_policy: 0,
+            sum: [0.0; TRAIN_VALUES],
+            reported: [0; TRAIN_VALUES],
         }
     }
 
-    fn add(&mut self, s: UpdateStats) {
-        self.sum.q_loss += s.q_loss;
-        if s.policy_loss.is_finite() {
-            self.sum.policy_loss += s.policy_loss;
-            self.sum.entropy += s.entropy;
-            self.n_policy += 1;
-        }
-        self.sum.alpha = s.alpha;
-        self.n += 1;
-    }
-
-    /// The interval's means; with no update in it (the report at exit right after a regular
-    /// one) the losses and the rate are NaN, "none", so that only the counts are read.
-    fn report(&mut self, learner: &Learner<'_>) -> MetricsSample {
-        let n = self.n as f32;
-        let some = |x: f32| if self.n == 0 { f32::NAN } else { x };
-        let policy_mean = |sum: f32| {
-            if self.n_policy == 0 {
-                f32::NAN
-            } else {
-                sum / self.n_policy as f32
+    fn add(&mut self, values: [f32; TRAIN_VALUES]) {
+        for ((sum, n), v) in self.sum.iter_mut().zip(&mut self.reported).zip(values) {
+            if v.is_finite() {
+                *sum += f64::from(v);
+                *n += 1;
             }
-        };
+        }
+    }
+
+    /// The interval's means; a value no update reported (every value, in the report at exit
+    /// right after a regular one) is NaN, "none", and so is the rate with no update at all.
+    fn report(&mut self, learner: &Learner<'_>) -> MetricsSample {
+        let updates = learner.counters.updates - self.start_updates;
         let elapsed = self.started.elapsed().as_secs_f32().max(1e-6);
-        let rate = (learner.counters.updates - self.start_updates) as f32 / elapsed;
+        let mut values = [f32::NAN; TRAIN_VALUES];
+        for ((v, sum), n) in values.iter_mut().zip(self.sum).zip(self.reported) {
+            if n > 0 {
+                *v = (sum / f64::from(n)) as f32;
+            }
+        }
         let record = MetricsSample {
             layout_version: LAYOUT_VERSION,
             kind: MetricKind::Train as u32,
@@ -647,15 +640,14 @@ impl Window {
             episode_length: 0,
             env_steps: learner.received(),
             updates: learner.counters.updates,
+            replay_len: learner.algorithm.replay_len() as u64,
             episode_return: 0.0,
-            values: [
-                some(self.sum.q_loss / n),
-                policy_mean(self.sum.policy_loss),
-                some(self.sum.alpha),
-                policy_mean(self.sum.entropy),
-                some(rate),
-                learner.algorithm.replay_len() as f32,
-            ],
+            updates_per_s: if updates == 0 {
+                f32::NAN
+            } else {
+                updates as f32 / elapsed
+            },
+            values,
         };
         *self = Window::new(learner.counters.updates);
         record

@@ -62,7 +62,7 @@ fn head(actor: u32, actor_env_steps: u64) -> SampleHead {
     }
 }
 
-fn one_update(learner: &mut Learner<'_>) -> UpdateStats {
+fn one_update(learner: &mut Learner<'_>) -> [f32; TRAIN_VALUES] {
     let mut rng = update_rng(learner.config.run.seed, 0);
     learner
         .algorithm
@@ -118,10 +118,7 @@ fn same_replay_after_restore(algorithm: AlgorithmId) {
     assert_eq!(restored.refused, live.refused);
     // Same networks (same seed), same replay, same generator: the same update, bit for bit.
     let (a, b) = (one_update(&mut live), one_update(&mut restored));
-    assert_eq!(
-        (a.q_loss.to_bits(), a.policy_loss.to_bits()),
-        (b.q_loss.to_bits(), b.policy_loss.to_bits())
-    );
+    assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits));
 }
 
 #[test]

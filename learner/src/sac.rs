@@ -17,6 +17,7 @@ use cash_model::flat;
 use cash_model::sac::{Policy, RenormTwinQ, SacShape, TwinQ};
 use cash_model::{scalar, standard_normal, Device, Tensor, Var};
 use cash_proto::config::{SacConfig, SacCritic};
+use cash_proto::TRAIN_VALUES;
 use rand::rngs::StdRng;
 
 use crate::replay::Batch;
@@ -32,6 +33,19 @@ pub struct UpdateStats {
     pub alpha: f32,
     /// Policy entropy estimate `−E[log π]`; NaN when the update did not step the policy.
     pub entropy: f32,
+}
+
+impl UpdateStats {
+    /// The values of a train record, in the order of `Algorithm::Sac.train_columns()`.
+    pub fn values(&self) -> [f32; TRAIN_VALUES] {
+        [
+            self.q_loss,
+            self.policy_loss,
+            self.alpha,
+            self.entropy,
+            f32::NAN,
+        ]
+    }
 }
 
 /// The critics of SAC (`sac.critic`).

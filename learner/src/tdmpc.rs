@@ -14,6 +14,7 @@ use cash_model::adam::{clip_grad_norm, Adam};
 use cash_model::tdmpc::WorldModel;
 use cash_model::{scalar, standard_normal, Device, Tensor, Var, D};
 use cash_proto::config::TdmpcConfig;
+use cash_proto::TRAIN_VALUES;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
 
@@ -42,10 +43,23 @@ pub struct TdmpcStats {
     pub value: f32,
     /// Policy loss.
     pub policy: f32,
-    /// Termination loss (episodic mode; 0 otherwise).
+    /// Termination loss (episodic mode; NaN, "none", otherwise).
     pub termination: f32,
     /// Global gradient norm of the model before clipping.
     pub grad_norm: f32,
+}
+
+impl TdmpcStats {
+    /// The values of a train record, in the order of `Algorithm::Tdmpc.train_columns()`.
+    pub fn values(&self) -> [f32; TRAIN_VALUES] {
+        [
+            self.value,
+            self.policy,
+            self.consistency,
+            self.reward,
+            self.termination,
+        ]
+    }
 }
 
 /// TD-MPC2's running scale of Q: an exponential average of the batch's 5–95 % percentile range.
@@ -194,7 +208,7 @@ impl Tdmpc {
             + (&value_loss * c.value_coef)?)?;
         // Episodic mode, as TD-MPC2: the head on the predicted next latents z_1..z_H learns each
         // step's flag by binary cross-entropy, a plain mean over steps (not ρ-weighted).
-        let mut termination_loss = 0.0;
+        let mut termination_loss = f32::NAN;
         if self.model.episodic() {
             let next_latents = Tensor::stack(&latents[1..], 0)?;
             if let Some(logits) = self.model.termination_logit(&next_latents)? {

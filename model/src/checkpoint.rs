@@ -4,7 +4,6 @@
 //! loads, and a damaged file is reported instead of being used.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -74,19 +73,7 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], counters: &serde_json::Va
     write_atomically(path, &bytes).map_err(|e| err(path, format!("write failed: {e}")))
 }
 
-/// Replaces `path` by `bytes` so that a crash at any point leaves either the old file or the new
-/// one, never a mix: a temporary file beside it, fsync, rename, fsync of the directory.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)?;
-    if let Some(dir) = path.parent() {
-        std::fs::File::open(dir)?.sync_all()?;
-    }
-    Ok(())
-}
+pub use cash_proto::process::write_atomically;
 
 impl Checkpoint {
     /// Sets every named variable from the tensor of the same name, refusing a missing tensor or

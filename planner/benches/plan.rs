@@ -65,16 +65,17 @@ fn model(config: &TdmpcConfig) -> WorldModel {
 /// environment's plan.
 fn ours(m: &WorldModel, batch: usize, seconds: f64) -> (f64, f64) {
     let config = PlannerConfig::default();
+    let horizon = TdmpcConfig::default().horizon;
     let mut rng = StdRng::seed_from_u64(2);
     let obs: Vec<f32> = (0..batch * OBS)
         .map(|_| rng.random_range(-1.0..1.0))
         .collect();
     let obs = Tensor::from_vec(obs, (batch, OBS), &Device::Cpu).unwrap();
     let mut warm: Vec<WarmStart> = (0..batch)
-        .map(|e| WarmStart::new(config.horizon, ACT, e as u64))
+        .map(|e| WarmStart::new(horizon, ACT, e as u64))
         .collect();
     let step = PlanStep {
-        horizon: config.horizon,
+        horizon,
         min_std: config.min_std,
         discount: 0.99,
         explore: true,

@@ -217,7 +217,7 @@ impl Method {
     /// Length of the plans each warm start keeps.
     fn horizon(&self, config: &RunConfig) -> usize {
         match self {
-            Self::Mppi { .. } => config.planner.horizon,
+            Self::Mppi { .. } => config.tdmpc.horizon,
             Self::Arc { .. } => config.loop_sac.horizon,
         }
     }
@@ -234,7 +234,7 @@ impl Method {
     ) -> anyhow::Result<Vec<f32>> {
         match self {
             Self::Mppi { model, q_pair } => {
-                let (horizon, min_std) = config.planner.scheduled(run_steps);
+                let (horizon, min_std) = config.planner.scheduled(config.tdmpc.horizon, run_steps);
                 let step = PlanStep {
                     horizon,
                     min_std,

@@ -58,7 +58,6 @@ fn config() -> PlannerConfig {
     PlannerConfig {
         samples: 64,
         iterations: 4,
-        horizon: H,
         elites: 8,
         policy_trajectories: 4,
         temperature: 0.5,

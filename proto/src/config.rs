@@ -290,6 +290,25 @@ pub enum Algorithm {
     Loop,
 }
 
+impl Algorithm {
+    /// What this algorithm's learner reports in a train record, in order: the names of
+    /// metrics.csv's columns between `episode_length` and `updates_per_s` (at most
+    /// [`crate::TRAIN_VALUES`]).
+    pub fn train_columns(self) -> &'static [&'static str] {
+        match self {
+            // LOOP's learner is its SAC; the ensemble's fits are logged by the learner.
+            Self::Sac | Self::Loop => &["q_loss", "policy_loss", "alpha", "entropy"],
+            Self::Tdmpc => &[
+                "value_loss",
+                "policy_loss",
+                "consistency_loss",
+                "reward_loss",
+                "termination_loss",
+            ],
+        }
+    }
+}
+
 /// The learner process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -417,7 +436,9 @@ impl Default for SacConfig {
     }
 }
 
-/// Settings of the planner service (types only until the TD-MPC issue serves it).
+/// Settings of TD-MPC's MPPI planner (the planner service; LOOP's ARC has its own in `[loop]`).
+/// The horizon is the model's, `tdmpc.horizon`: TD-MPC trains its model on sub-trajectories of
+/// the length it plans over, and TD-MPC2 has one field for both.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlannerConfig {
@@ -425,8 +446,10 @@ pub struct PlannerConfig {
     pub samples: usize,
     /// Refinement iterations (J).
     pub iterations: usize,
-    /// Planning horizon (H).
-    pub horizon: usize,
+    /// `planner.horizon` of configs written before the planner read `tdmpc.horizon`: accepted
+    /// only when equal to it (so that older run directories resume), never written.
+    #[serde(rename = "horizon", skip_serializing)]
+    pub legacy_horizon: Option<usize>,
     /// Elite trajectories kept per iteration.
     pub elites: usize,
     /// Policy-guided trajectories per iteration.
@@ -438,7 +461,7 @@ pub struct PlannerConfig {
     /// Upper bound of the sampling standard deviation.
     pub max_std: f64,
     /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
-    /// `horizon_start` to `horizon` and the lower std bound falls from `min_std_start` to
+    /// `horizon_start` to `tdmpc.horizon` and the lower std bound falls from `min_std_start` to
     /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
     /// 2 that is 50 000 here). 0 (default, TD-MPC2): both fixed.
     pub schedule_steps: u64,
@@ -449,16 +472,17 @@ pub struct PlannerConfig {
 }
 
 impl PlannerConfig {
-    /// The horizon and lower std bound after `env_steps` env steps of the run.
-    pub fn scheduled(&self, env_steps: u64) -> (usize, f64) {
+    /// The horizon and lower std bound after `env_steps` env steps of the run, planning up to
+    /// `horizon` steps (`tdmpc.horizon`).
+    pub fn scheduled(&self, horizon: usize, env_steps: u64) -> (usize, f64) {
         if self.schedule_steps == 0 {
-            return (self.horizon, self.min_std);
+            return (horizon, self.min_std);
         }
         let f = (env_steps as f64 / self.schedule_steps as f64).min(1.0);
-        let (h0, h1) = (self.horizon_start as f64, self.horizon as f64);
-        let horizon = (h0 + f * (h1 - h0)).floor() as usize;
+        let (h0, h1) = (self.horizon_start as f64, horizon as f64);
+        let scheduled = (h0 + f * (h1 - h0)).floor() as usize;
         let min_std = (1.0 - f) * self.min_std_start + f * self.min_std;
-        (horizon.clamp(1, self.horizon), min_std)
+        (scheduled.clamp(1, horizon), min_std)
     }
 }
 
@@ -467,7 +491,7 @@ impl Default for PlannerConfig {
         Self {
             samples: 512,
             iterations: 6,
-            horizon: 3,
+            legacy_horizon: None,
             elites: 64,
             policy_trajectories: 24,
             temperature: 0.5,
@@ -594,6 +618,8 @@ impl RunConfig {
                 field,
                 message,
             })?;
+        // Checked equal to tdmpc.horizon: one value, kept in one place.
+        config.planner.legacy_horizon = None;
         Ok(config)
     }
 
@@ -784,9 +810,15 @@ impl RunConfig {
         self.loop_sac.validate()?;
         let p = &self.planner;
         check(
-            p.samples >= 1 && p.iterations >= 1 && p.horizon >= 1,
+            p.samples >= 1 && p.iterations >= 1,
             "planner.samples",
-            "samples, iterations and horizon must be ≥ 1",
+            "samples and iterations must be ≥ 1",
+        )?;
+        check(
+            p.legacy_horizon.is_none_or(|h| h == self.tdmpc.horizon),
+            "planner.horizon",
+            "differs from tdmpc.horizon, which the planner plans over now (one horizon for the \
+             model and the planner, as in TD-MPC2): remove planner.horizon",
         )?;
         check(
             p.elites >= 1 && p.elites <= p.samples + p.policy_trajectories,
@@ -804,9 +836,9 @@ impl RunConfig {
             "must be a positive number",
         )?;
         check(
-            (1..=p.horizon).contains(&p.horizon_start),
+            (1..=self.tdmpc.horizon).contains(&p.horizon_start),
             "planner.horizon_start",
-            "must be 1 to planner.horizon",
+            "must be 1 to tdmpc.horizon",
         )?;
         check(
             p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
@@ -1047,23 +1079,44 @@ mod tests {
     #[test]
     fn planner_schedules_follow_tdmpc_and_default_to_fixed() {
         let fixed = PlannerConfig::default();
-        assert_eq!(fixed.scheduled(0), (3, 0.05));
-        assert_eq!(fixed.scheduled(1_000_000), (3, 0.05));
+        assert_eq!(fixed.scheduled(3, 0), (3, 0.05));
+        assert_eq!(fixed.scheduled(3, 1_000_000), (3, 0.05));
         let tdmpc = PlannerConfig {
-            horizon: 5,
             schedule_steps: 25_000,
             ..PlannerConfig::default()
         };
-        assert_eq!(tdmpc.scheduled(0), (1, 0.5));
-        let (h, std) = tdmpc.scheduled(12_500);
+        assert_eq!(tdmpc.scheduled(5, 0), (1, 0.5));
+        let (h, std) = tdmpc.scheduled(5, 12_500);
         assert_eq!(h, 3);
         assert!((std - 0.275).abs() < 1e-12);
-        assert_eq!(tdmpc.scheduled(24_999).0, 4);
-        assert_eq!(tdmpc.scheduled(25_000), (5, 0.05));
-        assert_eq!(tdmpc.scheduled(90_000), (5, 0.05));
-        let text = "[planner]\nhorizon = 3\nhorizon_start = 4\n";
+        assert_eq!(tdmpc.scheduled(5, 24_999).0, 4);
+        assert_eq!(tdmpc.scheduled(5, 25_000), (5, 0.05));
+        assert_eq!(tdmpc.scheduled(5, 90_000), (5, 0.05));
+        let text = "[tdmpc]\nhorizon = 3\n[planner]\nhorizon_start = 4\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("planner.horizon_start"), "{err}");
+    }
+
+    #[test]
+    fn the_planner_plans_over_the_models_horizon_and_old_configs_still_load() {
+        let text = "[tdmpc]\nhorizon = 5\n";
+        let config = RunConfig::parse(text, "c.toml").unwrap();
+        assert!(!config.to_toml().contains("[planner]\nhorizon"));
+        // A resolved config from before: planner.horizon, equal to the model's, is read and
+        // dropped; a different one is refused by name.
+        let old = format!("{text}[planner]\nhorizon = 5\n");
+        let loaded = RunConfig::parse(&old, "c.toml").unwrap();
+        assert_eq!(loaded, config);
+        assert_eq!(config.first_difference(&loaded), None);
+        let e = RunConfig::parse(&format!("{text}[planner]\nhorizon = 4\n"), "c.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("c.toml:4:")
+                && e.contains("planner.horizon")
+                && e.contains("tdmpc.horizon"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -15,6 +15,6 @@ pub mod services;
 pub use config::{ConfigError, RunConfig};
 pub use messages::{
     check_finite, MetricKind, MetricsSample, ParamsHeader, ProtocolError, TransitionHeader,
-    TransitionLayout, LAYOUT_VERSION,
+    TransitionLayout, LAYOUT_VERSION, TRAIN_VALUES,
 };
 pub use scope::RunScope;

@@ -7,7 +7,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every layout in this module; bump it whenever one of them changes.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Most actors a run may have (the params header counts env steps per actor).
 pub const MAX_ACTORS: usize = 32;
@@ -300,8 +300,9 @@ impl MetricKind {
     }
 }
 
-/// Number of algorithm-specific values a [`MetricsSample`] carries.
-pub const METRIC_VALUES: usize = 6;
+/// Most algorithm-specific values a train [`MetricsSample`] carries (TD-MPC's five losses); each
+/// algorithm names its own with [`crate::config::Algorithm::train_columns`].
+pub const TRAIN_VALUES: usize = 5;
 
 /// One metrics record, fixed size so it travels without a slice.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
@@ -319,23 +320,18 @@ pub struct MetricsSample {
     pub env_steps: u64,
     /// Learner updates at the time of the record.
     pub updates: u64,
-    /// Episode return (episode/eval), or the first train value.
+    /// Train: transitions the learner's replay holds.
+    pub replay_len: u64,
+    /// Episode return (episode/eval).
     pub episode_return: f32,
-    /// Train: q_loss, policy_loss, alpha, entropy, updates_per_s, replay_len.
-    pub values: [f32; METRIC_VALUES],
+    /// Train: learner updates per second over the interval.
+    pub updates_per_s: f32,
+    /// Train: the interval's means of the algorithm's values, in the order of its
+    /// `train_columns`; NaN where there were none (and in the slots past its columns).
+    pub values: [f32; TRAIN_VALUES],
 }
 
 impl MetricsSample {
-    /// Names of [`MetricsSample::values`] for train records, as in metrics.csv.
-    pub const TRAIN_VALUE_NAMES: [&'static str; METRIC_VALUES] = [
-        "q_loss",
-        "policy_loss",
-        "alpha",
-        "entropy",
-        "updates_per_s",
-        "replay_len",
-    ];
-
     /// The record's kind, checking the layout version.
     pub fn kind(&self) -> Result<MetricKind, ProtocolError> {
         expect(

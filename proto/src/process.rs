@@ -74,6 +74,20 @@ pub fn append_csv(path: &Path, header: &str) -> Result<std::io::BufWriter<std::f
     Ok(w)
 }
 
+/// Replaces `path` by `bytes` so that a crash at any point leaves either the old file or the new
+/// one, never a mix: a temporary file beside it, fsync, rename, fsync of the directory.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::File::create(&tmp)?;
+    std::io::Write::write_all(&mut f, bytes)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent() {
+        std::fs::File::open(dir)?.sync_all()?;
+    }
+    Ok(())
+}
+
 /// Splits `total` into `parts` shares that differ by at most one; share `index` of them.
 pub fn share(total: u64, parts: usize, index: usize) -> u64 {
     let parts = parts as u64;

@@ -50,7 +50,8 @@ pub struct TdmpcConfig {
     pub log_std_min: f64,
     /// Upper bound of the policy's log standard deviation.
     pub log_std_max: f64,
-    /// Length H of the sub-trajectories the model is trained on (and the planner's horizon).
+    /// Horizon H: the length of the sub-trajectories the model is trained on and the number of
+    /// steps MPPI plans over (the planner reads this field; `[planner]` has no horizon).
     pub horizon: usize,
     /// ρ: weight ρ^t of the losses at step t of a sub-trajectory.
     pub rho: f64,
