@@ -13,6 +13,7 @@ pub mod layers;
 pub mod loop_sac;
 pub mod mlp;
 pub mod sac;
+pub mod tanh_gaussian;
 pub mod tdmpc;
 pub mod twohot;
 

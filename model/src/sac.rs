@@ -6,6 +6,7 @@ use candle_core::{Device, Tensor, Var};
 use crate::batch_renorm::{RenormMlp, RenormSettings};
 use crate::flat::FlatLayout;
 use crate::mlp::{FrozenMlp, Mlp};
+use crate::tanh_gaussian;
 use crate::Result;
 
 /// Shapes of the SAC networks.
@@ -70,8 +71,6 @@ pub struct Policy {
     log_std_max: f64,
 }
 
-const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
-
 impl Policy {
     /// A freshly initialised policy.
     pub fn new(shape: &SacShape, seed: u64, device: &Device) -> Result<Self> {
@@ -104,12 +103,7 @@ impl Policy {
     /// standard-normal noise `eps` of shape `[batch, act]`.
     pub fn sample(&self, obs: &Tensor, eps: &Tensor) -> Result<(Tensor, Tensor)> {
         let (mean, log_std) = self.mean_log_std(obs)?;
-        let pre = (&mean + (log_std.exp()? * eps)?)?;
-        let action = pre.tanh()?;
-        let gauss = ((eps.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LN_2PI)?;
-        let squash = (action.sqr()?.affine(-1.0, 1.0 + 1e-6)?).log()?;
-        let log_prob = (gauss - squash)?.sum_keepdim(1)?;
-        Ok((action, log_prob))
+        tanh_gaussian::sample(&mean, &log_std, eps)
     }
 
     /// The deterministic action `tanh(μ)`.
@@ -391,7 +385,8 @@ mod tests {
             log_std.to_vec2::<f32>().unwrap()[0][0] as f64,
         );
         let u = m + ls.exp() * 0.7;
-        let expected = -0.5 * 0.49 - ls - HALF_LN_2PI - (1.0 - u.tanh().powi(2) + 1e-6).ln();
+        let expected =
+            -0.5 * 0.49 - ls - tanh_gaussian::HALF_LN_2PI - (1.0 - u.tanh().powi(2) + 1e-6).ln();
         assert!((a.to_vec2::<f32>().unwrap()[0][0] as f64 - u.tanh()).abs() < 1e-6);
         assert!((logp.to_vec2::<f32>().unwrap()[0][0] as f64 - expected).abs() < 1e-4);
     }

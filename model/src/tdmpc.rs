@@ -17,6 +17,7 @@ use cash_proto::config::{TdmpcConfig, TdmpcFormulation};
 
 use crate::flat::FlatLayout;
 use crate::layers::{Activation, Net, NetStyle};
+use crate::tanh_gaussian;
 use crate::twohot::TwoHot;
 use crate::Result;
 
@@ -55,8 +56,6 @@ pub struct WorldModel {
     target_qs: Vec<Net>,
     termination: Option<Net>,
 }
-
-const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 
 impl WorldModel {
     /// A freshly initialised model; the target Qs start equal to the Qs.
@@ -251,11 +250,7 @@ impl WorldModel {
         let (lo, hi) = (self.shape.config.log_std_min, self.shape.config.log_std_max);
         // TD-MPC2's bounded log-std: lo + (hi − lo)·(tanh(raw) + 1)/2.
         let log_std = ((raw.tanh()? + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?;
-        let sample = (&mean + (noise * log_std.exp()?)?)?;
-        let gaussian = ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LN_2PI)?;
-        let action = sample.tanh()?;
-        let squash = ((1.0 - action.sqr()?)?.relu()? + 1e-6)?.log()?;
-        let log_prob = (gaussian - squash)?.sum_keepdim(D::Minus1)?;
+        let (action, log_prob) = tanh_gaussian::sample(&mean, &log_std, noise)?;
         Ok(PolicyOutput {
             mean: mean.tanh()?,
             action,

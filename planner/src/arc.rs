@@ -28,9 +28,8 @@ use cash_model::loop_sac::FrozenLoop;
 use cash_proto::config::LoopConfig;
 use rand::rngs::StdRng;
 use rand::Rng;
-use rand_distr::{Distribution, StandardNormal};
 
-use crate::mppi::WarmStart;
+use crate::sampling::{draw, exp_weights, normal, weighted_moments, ShiftTail, WarmStart};
 
 /// One plan's settings besides `[loop]`.
 #[derive(Debug, Clone, Copy)]
@@ -42,10 +41,6 @@ pub struct ArcStep {
     pub explore: bool,
     /// The task's rule for terminal observations (imagined states past one earn nothing).
     pub terminal: Option<fn(&[f32]) -> bool>,
-}
-
-fn normal(rng: &mut StdRng) -> f32 {
-    StandardNormal.sample(rng)
 }
 
 /// A standard normal draw truncated to [−bound, bound] (by rejection: at bound 2, 95 % of draws
@@ -130,18 +125,15 @@ pub fn plan(
         }
         let returns = sequence_returns(nets, obs, &seqs, warm, config, step);
         for e in 0..b {
-            let r = &returns[e * per_env..(e + 1) * per_env];
-            let best = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let w = &mut weights[e * per_env..(e + 1) * per_env];
-            for (slot, &ret) in w.iter_mut().zip(r) {
-                *slot = ((config.kappa as f32) * (ret - best)).exp();
-            }
-            let total: f32 = w.iter().sum::<f32>() + 1e-10;
-            w.iter_mut().for_each(|x| *x /= total);
+            exp_weights(
+                &returns[e * per_env..(e + 1) * per_env],
+                config.kappa as f32,
+                w,
+            );
+            let rows = &seqs[e * per_env * ha..(e + 1) * per_env * ha];
             for j in 0..ha {
-                let at = |i: usize| seqs[(e * per_env + i) * ha + j];
-                let mu: f32 = (0..per_env).map(|i| w[i] * at(i)).sum();
-                let new_var: f32 = (0..per_env).map(|i| w[i] * (at(i) - mu).powi(2)).sum();
+                let (mu, new_var) = weighted_moments(rows, ha, w, j);
                 mean[e * ha + j] = mu;
                 let alpha = config.var_smoothing as f32;
                 var[e * ha + j] = alpha * var[e * ha + j] + (1.0 - alpha) * new_var;
@@ -154,15 +146,7 @@ pub fn plan(
     let mut sequences = vec![0.0f32; b * ha];
     for (e, w) in warm.iter_mut().enumerate() {
         let chosen: Vec<f32> = if step.explore {
-            let mut u: f32 = w.rng.random();
-            let wts = &weights[e * per_env..(e + 1) * per_env];
-            let i = wts
-                .iter()
-                .position(|&x| {
-                    u -= x;
-                    u <= 0.0
-                })
-                .unwrap_or(per_env - 1);
+            let i = draw(&weights[e * per_env..(e + 1) * per_env], &mut w.rng);
             seqs[(e * per_env + i) * ha..(e * per_env + i + 1) * ha].to_vec()
         } else {
             mean[e * ha..(e + 1) * ha].to_vec()
@@ -176,8 +160,7 @@ pub fn plan(
             actions[e * a + j] = (chosen[j] + noise).clamp(-1.0, 1.0);
         }
         // Warm start: shifted one step, the last action repeated (LOOP's shift).
-        w.mean[..ha - a].copy_from_slice(&chosen[a..]);
-        w.mean[ha - a..ha].copy_from_slice(&chosen[ha - a..]);
+        w.shift(&chosen, a, ShiftTail::RepeatLast);
         sequences[e * ha..(e + 1) * ha].copy_from_slice(&chosen);
     }
     ArcPlan { actions, sequences }

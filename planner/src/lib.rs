@@ -5,6 +5,7 @@
 
 pub mod arc;
 pub mod mppi;
+pub mod sampling;
 pub mod service;
 
 pub use cash_proto::config::PlannerConfig;

@@ -19,32 +19,10 @@ use cash_model::{Device, Tensor};
 use cash_proto::config::PlannerConfig;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
-use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 
-/// What the planner keeps per environment between plans.
-#[derive(Debug, Clone)]
-pub struct WarmStart {
-    /// The shifted mean of the last plan, `[horizon · act_dim]` (zeros after a reset).
-    pub mean: Vec<f32>,
-    /// The environment's sampling noise.
-    pub rng: StdRng,
-}
+use crate::sampling::{draw, exp_weights, normal, weighted_moments, ShiftTail};
 
-impl WarmStart {
-    /// A fresh warm start for an environment of `act_dim` actions, noise seeded with `seed`.
-    pub fn new(horizon: usize, act_dim: usize, seed: u64) -> Self {
-        Self {
-            mean: vec![0.0; horizon * act_dim],
-            rng: StdRng::seed_from_u64(seed),
-        }
-    }
-
-    /// Forgets the last plan (its environment was reset).
-    pub fn reset(&mut self) {
-        self.mean.fill(0.0);
-    }
-}
+pub use crate::sampling::WarmStart;
 
 /// One plan's settings that change over a run (TD-MPC's horizon and std schedules).
 #[derive(Debug, Clone, Copy)]
@@ -57,10 +35,6 @@ pub struct PlanStep {
     pub discount: f64,
     /// Add the final std as exploration noise to the executed action.
     pub explore: bool,
-}
-
-fn normal(rng: &mut StdRng) -> f32 {
-    StandardNormal.sample(rng)
 }
 
 /// `[rows, cols]` tensor from a row-major vector.
@@ -149,13 +123,9 @@ pub fn plan(
             let mut order: Vec<usize> = (0..per_env).collect();
             order.sort_by(|&x, &y| scores[y].total_cmp(&scores[x]));
             let elite = &order[..config.elites];
-            let best = scores[elite[0]];
+            let elite_scores: Vec<f32> = elite.iter().map(|&k| scores[k]).collect();
             let w = &mut weights[e * config.elites..(e + 1) * config.elites];
-            for (slot, &k) in w.iter_mut().zip(elite) {
-                *slot = ((config.temperature as f32) * (scores[k] - best)).exp();
-            }
-            let total: f32 = w.iter().sum::<f32>() + 1e-9;
-            w.iter_mut().for_each(|x| *x /= total);
+            exp_weights(&elite_scores, config.temperature as f32, w);
             for (i, &k) in elite.iter().enumerate() {
                 for t in 0..h {
                     let from = ((t * b + e) * per_env + k) * a;
@@ -163,17 +133,11 @@ pub fn plan(
                     elite_actions[to..to + a].copy_from_slice(&actions[from..from + a]);
                 }
             }
-            for t in 0..h {
-                for j in 0..a {
-                    let m = (e * h + t) * a + j;
-                    let at = |i: usize| elite_actions[((e * config.elites + i) * h + t) * a + j];
-                    let mu: f32 = (0..config.elites).map(|i| w[i] * at(i)).sum();
-                    let var: f32 = (0..config.elites)
-                        .map(|i| w[i] * (at(i) - mu).powi(2))
-                        .sum();
-                    mean[m] = mu;
-                    std[m] = var.sqrt().clamp(step.min_std as f32, config.max_std as f32);
-                }
+            let rows = &elite_actions[e * config.elites * h * a..(e + 1) * config.elites * h * a];
+            for m in 0..h * a {
+                let (mu, var) = weighted_moments(rows, h * a, w, m);
+                mean[e * h * a + m] = mu;
+                std[e * h * a + m] = var.sqrt().clamp(step.min_std as f32, config.max_std as f32);
             }
         }
     }
@@ -181,15 +145,10 @@ pub fn plan(
     // The executed action: an elite drawn by weight, its first action (+ std noise).
     let mut chosen = vec![0.0f32; b * a];
     for (e, warm_e) in warm.iter_mut().enumerate() {
-        let w = &weights[e * config.elites..(e + 1) * config.elites];
-        let mut u: f32 = warm_e.rng.random();
-        let i = w
-            .iter()
-            .position(|&x| {
-                u -= x;
-                u <= 0.0
-            })
-            .unwrap_or(config.elites - 1);
+        let i = draw(
+            &weights[e * config.elites..(e + 1) * config.elites],
+            &mut warm_e.rng,
+        );
         for j in 0..a {
             let first = elite_actions[((e * config.elites + i) * h) * a + j];
             let noise = if step.explore {
@@ -200,9 +159,7 @@ pub fn plan(
             chosen[e * a + j] = (first + noise).clamp(-1.0, 1.0);
         }
         // Warm start: the mean shifted one step, zero at the end.
-        let m = &mean[e * h * a..(e + 1) * h * a];
-        warm_e.mean.fill(0.0);
-        warm_e.mean[..(h - 1) * a].copy_from_slice(&m[a..]);
+        warm_e.shift(&mean[e * h * a..(e + 1) * h * a], a, ShiftTail::Zero);
     }
     Ok((chosen, mean))
 }
