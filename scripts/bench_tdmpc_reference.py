@@ -13,7 +13,7 @@ clipping as learner/src/tdmpc.rs, and the same MPPI as planner/src/mppi.rs (poli
 samples, elites, temperature-weighted moments, std bounds). One thread (torch.set_num_threads(1)),
 eager mode. Prints one number (`query`: three).
 
-`query` is the cache-server's query (cache-server/src/query.rs) done in one Python process: each
+`query` is the cache-server's query (cash/src/query.rs) done in one Python process: each
 of <policies> `cpu`-preset world models encodes the state and scores K candidate actions by the
 mean of its 5 decoded Qs, SciPy's kendalltau turns each into the Kendall distance (tie-free:
 (1 - tau) K (K - 1) / 4) against the estimates, and the policies are sorted by it.

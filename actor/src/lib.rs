@@ -7,7 +7,7 @@
 //! number of env steps the actors may have taken by then (the update-to-data ratio), and an actor
 //! that reaches its share flushes what it holds and sleeps on the params event until the next one.
 
-mod cash;
+mod cash_mode;
 mod policy;
 
 use std::path::Path;
@@ -28,8 +28,8 @@ use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use cash::Cash;
-pub use cash::{CashTotals, DECISION_LOG_HEADER};
+use cash_mode::Cash;
+pub use cash_mode::CashTotals;
 use policy::ActorPolicy;
 
 /// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor
@@ -154,7 +154,7 @@ pub fn run(
     };
     let mut cash = match config.actor.mode {
         ActorMode::Cash => {
-            let log = run_dir.join(format!("cash-decisions-{index}.csv"));
+            let log = run_dir.join(cash::decision_log::file_name(index));
             let client = CacheClient::open(
                 &node,
                 sizing,
@@ -413,7 +413,7 @@ fn cash_actions(
     batch: &mut Batch,
     spec: &cash_sim::EnvSpec,
     (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
-    query: &mut cash::Query<'_>,
+    query: &mut cash_mode::Query<'_>,
     rng: &mut StdRng,
     unit: &mut [f32],
 ) -> anyhow::Result<()> {

@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 mod pytorch;
 use pytorch::pytorch_reference_values;
 
-use cash_cache_server::policy::{CachedPolicy, NetworkKind};
-use cash_cache_server::store::{Entry, Store};
+use cash::policy::{CachedPolicy, NetworkKind};
+use cash::store::{Entry, Store};
 use cash_proto::config::TdmpcConfig;
 use cash_proto::services::{self, CacheClient, Sizing};
 use cash_proto::RunScope;

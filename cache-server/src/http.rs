@@ -3,7 +3,7 @@
 //! - `GET /v1/health` → `{"policies": N, "params_version": V}`
 //! - `GET /v1/policies` → every stored entry's metadata
 //! - `GET /v1/policies/{id}` → one entry, 404 when unknown
-//! - `POST /v1/query` with a [`Query`] → its [`crate::query::Answer`]
+//! - `POST /v1/query` with a [`Query`] → its [`cash::query::Answer`]
 //!
 //! Every error is JSON `{"error": "..."}` naming what is wrong: 400 for a malformed or invalid
 //! query, 404 for an unknown id, 413 for a body over `cache.http_max_body`.
@@ -19,9 +19,9 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::json;
 
-use crate::query::{Query, QueryError};
-use crate::service::{lock_current, SharedCache};
+use crate::shared::{lock_current, SharedCache};
 use crate::CacheConfig;
+use cash::query::{Query, QueryError};
 
 /// The running HTTP server.
 #[derive(Debug)]

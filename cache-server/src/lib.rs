@@ -1,14 +1,9 @@
-//! The policy cache service of CASH: stored policies ranked by Kendall tau distance against a
-//! state's rollout estimates.
+//! The `cash-cache-server` process: the run's policy store and online policy (the `cash`
+//! library's [`cash::cache::Cache`]), served to the actors over iceoryx2 ([`service`]) and to
+//! other tools over HTTP ([`http`]), both on one cache ([`shared`]).
 
-pub mod cache;
-pub mod horizons;
 pub mod http;
-pub mod kendall;
-pub mod policy;
-pub mod query;
 pub mod service;
-pub mod store;
-pub mod study;
+pub mod shared;
 
 pub use cash_proto::config::CacheConfig;

@@ -4,57 +4,24 @@
 //! own thread; both share the cache behind a mutex (a query holds it for the few milliseconds
 //! of its network evaluations).
 
-use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use cash_proto::config::Algorithm;
 use cash_proto::messages::{CacheRanked, CacheRefusal};
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, CacheRequest, CacheServer, Ipc, ParamsIn, Sizing};
 use cash_proto::{RunConfig, RunScope};
 use iceoryx2::prelude::*;
 
-use crate::cache::Cache;
-use crate::policy::NetworkKind;
-use crate::query::{Checked, QueryError};
-use crate::store::Store;
+use cash::cache::Cache;
+use cash::policy::online_kind;
+use cash::query::{Checked, QueryError};
+use cash::store::{store_dir, Store};
+
+use crate::shared::{lock, lock_current, SharedCache};
 
 /// Longest sleep between checks for a stop signal.
 const IDLE_WAKE: Duration = Duration::from_millis(500);
-
-/// The cache shared by the iceoryx2 loop and the HTTP server.
-pub type SharedCache = Arc<Mutex<Cache>>;
-
-/// The network kind of a run's online policy.
-pub fn online_kind(config: &RunConfig) -> anyhow::Result<NetworkKind> {
-    let env =
-        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
-    online_kind_for(config, env.spec())
-}
-
-/// The network kind of a run's online policy on environments of `spec` (a caller that has one).
-pub fn online_kind_for(
-    config: &RunConfig,
-    spec: &cash_sim::EnvSpec,
-) -> anyhow::Result<NetworkKind> {
-    match config.learner.algorithm {
-        Algorithm::Tdmpc => Ok(NetworkKind::Tdmpc {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-            config: config.tdmpc.clone(),
-        }),
-        Algorithm::Sac | Algorithm::Loop => anyhow::bail!(
-            "learner.algorithm: the cache stores TD-MPC policies so far (it ranks policies by \
-             their Q over the state); use \"tdmpc\""
-        ),
-    }
-}
-
-/// The store directory of a run: `cache.dir`, relative to the run directory unless absolute.
-pub fn store_dir(config: &RunConfig, run_dir: &Path) -> PathBuf {
-    run_dir.join(&config.cache.dir)
-}
 
 /// Entry point of the `cash-cache-server` binary.
 pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
@@ -126,31 +93,6 @@ pub fn serve_ipc(config: &RunConfig, scope: &RunScope, shared: &SharedCache) -> 
         server.notify_answered();
     }
     Ok(())
-}
-
-/// The cache, even if a thread panicked while holding it (the cache is never left half
-/// updated: every mutation replaces whole values).
-pub fn lock(shared: &SharedCache) -> std::sync::MutexGuard<'_, Cache> {
-    shared
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
-
-/// The cache with its store current: locked, then the store reopened if another process
-/// changed it (what reopening skipped is logged; on an error the loaded policies are kept).
-pub fn lock_current(shared: &SharedCache) -> std::sync::MutexGuard<'_, Cache> {
-    let mut cache = lock(shared);
-    match cache.refresh() {
-        Ok(skipped) => {
-            for s in skipped {
-                tracing::warn!("{s}");
-            }
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "store not reloaded; serving the policies loaded before")
-        }
-    }
-    cache
 }
 
 fn answer(

@@ -178,7 +178,7 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     let state = [0.3f32, -0.8, 0.1];
     let candidates: Vec<f32> = (0..K).map(|k| k as f32 / 4.0 - 1.0).collect();
     let mut estimates = Vec::new();
-    cash_cache_server::policy::CachedPolicy::Tdmpc(Box::new(stored))
+    cash::policy::CachedPolicy::Tdmpc(Box::new(stored))
         .q_values(&state, &candidates, K, &mut estimates)
         .unwrap();
     let mut answer = None;

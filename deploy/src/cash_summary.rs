@@ -1,5 +1,5 @@
 //! What CASH's decisions in a run amounted to, from the actors' decision logs
-//! (`cash-decisions-<actor>.csv`, columns [`cash_actor::DECISION_LOG_HEADER`]): how often each
+//! (`cash-decisions-<actor>.csv`, columns [`cash::decision_log::HEADER`]): how often each
 //! policy was chosen, its mean distance, the steps it was trusted for, and the env steps the
 //! rollouts simulated. The supervisor prints it when a CASH run ends.
 
@@ -178,7 +178,7 @@ pub fn chance_distance(candidates: usize, policies: usize, draws: u32, seed: u64
         let mut closest = f64::INFINITY;
         for _ in 0..policies {
             ranking.shuffle(&mut rng);
-            let pairs = cash_cache_server::kendall::pairs_quadratic(&estimates, &ranking);
+            let pairs = cash::kendall::pairs_quadratic(&estimates, &ranking);
             closest = closest.min(pairs.discordant as f64);
         }
         sum += closest;
@@ -193,7 +193,7 @@ mod tests {
     #[test]
     fn phases_split_the_decisions_at_their_ends() {
         let dir = tempfile::tempdir().unwrap();
-        let header = cash_actor::DECISION_LOG_HEADER;
+        let header = cash::decision_log::HEADER;
         let rows = "5000,0,1,4,8,1,1,4,10,320,0,2,1\n\
                     19990,0,0,12,14,1,1,2,10,320,0,2,1\n\
                     20000,0,2,10,14,1,1,2,10,320,0,2,1\n\
@@ -239,7 +239,7 @@ mod tests {
     fn decisions_are_counted_by_policy_and_bad_rows_named() {
         let dir = tempfile::tempdir().unwrap();
         assert_eq!(CashSummary::read(dir.path()).unwrap(), None);
-        let header = cash_actor::DECISION_LOG_HEADER;
+        let header = cash::decision_log::HEADER;
         let rows = "200,0,1,0,14,3.2,108,14,20,200,0,-108,-108\n\
                     220,0,0,4,6,1.0,2.0,2,2,200,0.1,-1,-2\n\
                     240,0,1,2,14,1.0,2.0,12,4,200,0.1,-1,-2\n\

@@ -7,4 +7,5 @@ pub mod metrics;
 pub mod plot;
 pub mod run_dir;
 pub mod stats;
+pub mod study;
 pub mod supervisor;

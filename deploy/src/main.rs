@@ -172,8 +172,8 @@ fn config_and_policy_names(
     run_dir: &std::path::Path,
 ) -> anyhow::Result<(cash_proto::RunConfig, BTreeMap<u64, String>)> {
     let config = cash_proto::RunConfig::load(&run_dir.join("config.toml"))?;
-    let store_dir = cash_cache_server::service::store_dir(&config, run_dir);
-    let names = cash_cache_server::store::listed_entries(&store_dir)?
+    let store_dir = cash::store::store_dir(&config, run_dir);
+    let names = cash::store::listed_entries(&store_dir)?
         .into_iter()
         .map(|e| (e.id, e.name))
         .collect();

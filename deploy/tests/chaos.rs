@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::Child;
 use std::time::Duration;
 
-use cash_cache_server::store::Store;
+use cash::store::Store;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 

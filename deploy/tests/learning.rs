@@ -16,7 +16,7 @@
 
 use std::path::Path;
 
-use cash_cache_server::store::{Entry, Store};
+use cash::store::{Entry, Store};
 
 mod common;
 
@@ -193,7 +193,7 @@ fn cash_run(tmp: &Path, name: &str, store: &Path, total: u64, from: Option<&Path
     );
     let log = std::fs::read_to_string(run.join("cash-decisions-0.csv")).unwrap();
     let mut rows = log.lines();
-    assert_eq!(rows.next(), Some(cash_actor::DECISION_LOG_HEADER));
+    assert_eq!(rows.next(), Some(cash::decision_log::HEADER));
     let chosen = rows
         .map(|r| {
             let f: Vec<&str> = r.split(',').collect();

@@ -8,7 +8,7 @@
 //! planner. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
 //! docs/results.md.
 
-use cash_cache_server::store::Store;
+use cash::store::Store;
 
 mod common;
 #[path = "common/smoke.rs"]

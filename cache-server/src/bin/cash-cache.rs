@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
-use cash_cache_server::store::Store;
+use cash::store::Store;
 use clap::{Parser, Subcommand};
 
 /// Manage a CASH policy store, or query a running cache-server.
@@ -143,7 +143,7 @@ fn run(command: Command) -> anyhow::Result<()> {
             let mut store = open(&dir)?;
             let (entry, policy) = store.get(id)?;
             let tensors = policy.q_negated_tensors().map_err(anyhow::Error::msg)?;
-            let entry = cash_cache_server::store::Entry {
+            let entry = cash::store::Entry {
                 name,
                 task: format!("{} (Q negated)", entry.task),
                 source: format!("policy {id} of {}, Q negated", dir.display()),

@@ -6,9 +6,9 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
-use cash_cache_server::study::gridworld::{Grid, Reward, Task};
-use cash_cache_server::study::tabular::{learn, CachedTable, Outcome, Rollout, Settings, Trust};
 use cash_deploy::stats::mean_ci;
+use cash_deploy::study::gridworld::{Grid, Reward, Task};
+use cash_deploy::study::tabular::{learn, CachedTable, Outcome, Rollout, Settings, Trust};
 use clap::Parser;
 
 /// Runs the tabular CASH study and writes its tables and plots.

@@ -1,7 +1,7 @@
 //! Times both Kendall tau algorithms over K, to find where Knight's merge algorithm overtakes the
 //! quadratic walk (`kendall::QUADRATIC_UP_TO`). Not a benchmark against a reference: a tool to
 //! set one constant.
-use cash_cache_server::kendall::{pairs_merge, pairs_quadratic, MergeScratch};
+use cash::kendall::{pairs_merge, pairs_quadratic, MergeScratch};
 use std::time::Instant;
 fn main() {
     let mut s = MergeScratch::default();

@@ -19,10 +19,10 @@
 use std::io::Write;
 use std::path::Path;
 
-use cash_cache_server::horizons::{rollout_horizon, trust_horizon};
-use cash_cache_server::policy::NetworkKind;
-use cash_cache_server::query::ONLINE_ID;
-use cash_cache_server::store::Store;
+use cash::horizons::{rollout_horizon, trust_horizon};
+use cash::policy::NetworkKind;
+use cash::query::ONLINE_ID;
+use cash::store::Store;
 use cash_proto::config::CashConfig;
 use cash_proto::services::CacheAnswer;
 use cash_proto::RunConfig;
@@ -117,12 +117,12 @@ impl Cash {
             let r_max = c.reward_max * repeat as f64;
             rollout_horizon(c.rollout_cost, r_max, discount.min(1.0 - 1e-9)).min(c.rollout_max)
         };
-        let dir = cash_cache_server::service::store_dir(config, run_dir);
+        let dir = cash::store::store_dir(config, run_dir);
         let (store, skipped) = Store::open(&dir)?;
         for s in &skipped {
             tracing::warn!(store = %dir.display(), "{s}");
         }
-        let online_kind = cash_cache_server::service::online_kind_for(config, spec)?;
+        let online_kind = cash::policy::online_kind_for(config, spec)?;
         let scratch = (0..c.candidates)
             .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
             .collect::<Result<_, _>>()
@@ -380,12 +380,9 @@ struct DecisionLog {
     rows: u64,
 }
 
-/// Column names of the decision log.
-pub const DECISION_LOG_HEADER: &str = "env_steps,env,chosen,distance,runner_up_distance,epsilon,runner_up_epsilon,gap,trust_steps,sim_env_steps,value_change,best_estimate,online_estimate";
-
 impl DecisionLog {
     fn open(path: &Path) -> anyhow::Result<Self> {
-        let file = cash_proto::process::append_csv(path, DECISION_LOG_HEADER)
+        let file = cash_proto::process::append_csv(path, cash::decision_log::HEADER)
             .map_err(anyhow::Error::msg)?;
         Ok(Self { file, rows: 0 })
     }
@@ -582,14 +579,14 @@ mod tests {
 
     #[test]
     fn a_cached_policy_acts_until_it_leaves_the_store() {
-        use cash_cache_server::policy::CachedPolicy;
-        use cash_cache_server::store::Entry;
+        use cash::policy::CachedPolicy;
+        use cash::store::Entry;
         let config = walker_config(2);
         let (mut cash, _, mut env, dir) = setup(&config);
         let kind = cash.online_kind.clone();
         let stored = CachedPolicy::untrained(&kind).unwrap();
         let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
-        let store_dir = cash_cache_server::service::store_dir(&config, dir.path());
+        let store_dir = cash::store::store_dir(&config, dir.path());
         let (mut store, _) = Store::open(&store_dir).unwrap();
         let id = store
             .insert(entry, stored.named_tensors().into_iter().collect())

@@ -3,11 +3,11 @@
 
 use std::collections::HashMap;
 
-use cash_cache_server::cache::Cache;
-use cash_cache_server::policy::{CachedPolicy, NetworkKind};
-use cash_cache_server::query::{Query, QueryError, ONLINE_ID};
-use cash_cache_server::store::{Entry, Store};
-use cash_cache_server::CacheConfig;
+use cash::cache::Cache;
+use cash::policy::{CachedPolicy, NetworkKind};
+use cash::query::{Query, QueryError, ONLINE_ID};
+use cash::store::{Entry, Store};
+use cash::CacheConfig;
 use cash_model::{Device, Tensor};
 use cash_proto::config::TdmpcFormulation;
 use cash_proto::ParamsHeader;

@@ -232,7 +232,7 @@ impl Store {
         use anyhow::Context;
         let config_path = run.join("config.toml");
         let config = cash_proto::RunConfig::load(&config_path)?;
-        let kind = crate::service::online_kind(&config)
+        let kind = crate::policy::online_kind(&config)
             .with_context(|| config_path.display().to_string())?;
         let (loaded, skipped) = match checkpoint {
             Some(f) => (cash_model::checkpoint::load(f)?, Vec::new()),
@@ -364,4 +364,9 @@ fn load_entry(dir: &Path, entry: &Entry) -> Result<CachedPolicy, String> {
         .map(|(n, t)| Ok((n, t.to_device(&Device::Cpu).map_err(|e| e.to_string())?)))
         .collect::<Result<HashMap<_, _>, String>>()?;
     CachedPolicy::build(&entry.kind, entry.layout_hash, &tensors)
+}
+
+/// The store directory of a run: `cache.dir`, relative to the run directory unless absolute.
+pub fn store_dir(config: &cash_proto::RunConfig, run_dir: &Path) -> PathBuf {
+    run_dir.join(&config.cache.dir)
 }

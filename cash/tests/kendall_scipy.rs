@@ -1,7 +1,7 @@
 //! Our Kendall tau counts against SciPy's `kendalltau` on recorded cases
-//! (`cache-server/fixtures/kendall_scipy.json`, written by `scripts/kendall_fixtures.py`).
+//! (`cash/fixtures/kendall_scipy.json`, written by `scripts/kendall_fixtures.py`).
 
-use cash_cache_server::kendall::{pairs_merge, pairs_quadratic, MergeScratch};
+use cash::kendall::{pairs_merge, pairs_quadratic, MergeScratch};
 use serde::Deserialize;
 
 #[derive(Deserialize)]

@@ -211,7 +211,7 @@ mod tests {
                     &base[s * ACTIONS..][..ACTIONS],
                     &other[s * ACTIONS..][..ACTIONS],
                 );
-                let p = crate::kendall::pairs_quadratic(b, o);
+                let p = cash::kendall::pairs_quadratic(b, o);
                 assert_eq!(
                     p.distance(0.5),
                     0.0,

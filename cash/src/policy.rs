@@ -10,8 +10,9 @@ use std::collections::HashMap;
 use cash_model::flat::{self, FlatLayout};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor, D};
-use cash_proto::config::TdmpcConfig;
+use cash_proto::config::{Algorithm, TdmpcConfig};
 use cash_proto::ParamsHeader;
+use cash_proto::RunConfig;
 use serde::{Deserialize, Serialize};
 
 /// A stored policy's network and shapes.
@@ -312,5 +313,30 @@ impl CachedPolicy {
             }
         }
         Ok(())
+    }
+}
+
+/// The network kind of a run's online policy.
+pub fn online_kind(config: &RunConfig) -> anyhow::Result<NetworkKind> {
+    let env =
+        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
+    online_kind_for(config, env.spec())
+}
+
+/// The network kind of a run's online policy on environments of `spec` (a caller that has one).
+pub fn online_kind_for(
+    config: &RunConfig,
+    spec: &cash_sim::EnvSpec,
+) -> anyhow::Result<NetworkKind> {
+    match config.learner.algorithm {
+        Algorithm::Tdmpc => Ok(NetworkKind::Tdmpc {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            config: config.tdmpc.clone(),
+        }),
+        Algorithm::Sac | Algorithm::Loop => anyhow::bail!(
+            "learner.algorithm: the cache stores TD-MPC policies so far (it ranks policies by \
+             their Q over the state); use \"tdmpc\""
+        ),
     }
 }

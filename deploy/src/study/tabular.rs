@@ -3,7 +3,7 @@
 //! CASH (DESIGN.md): at a decision state s, each of the 4 actions a_k is rolled out n* steps on a
 //! copy of the simulator (a gridworld state is its own snapshot) — a_k first, then the online
 //! greedy policy — and scored Q̂(s, a_k) = Σ γ^i r_i + γ^{n*}·V_0(s_{n*}); the cache ranks every
-//! cached table and the online Q_0 against Q̂ by Kendall tau distance ([`crate::query::rank`], the
+//! cached table and the online Q_0 against Q̂ by Kendall tau distance ([`cash::query::rank`], the
 //! server's own code); the chosen table acts ε-greedily for the next m real steps. Q_0 learns by
 //! Q-learning from every real transition, whichever table acted, so with a cache that never wins
 //! CASH acts exactly as Q-learning does (it only spends simulated steps).
@@ -12,10 +12,10 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
 use super::gridworld::{Grid, Task, ACTIONS};
-use crate::horizons::{rollout_horizon, trust_horizon};
-use crate::kendall::MergeScratch;
-use crate::policy::{CachedPolicy, NetworkKind};
-use crate::query::{rank, Answer, Checked, ONLINE_ID};
+use cash::horizons::{rollout_horizon, trust_horizon};
+use cash::kendall::MergeScratch;
+use cash::policy::{CachedPolicy, NetworkKind};
+use cash::query::{rank, Answer, Checked, ONLINE_ID};
 
 /// How long each candidate is rolled out.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -4,8 +4,8 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use cash_cache_server::policy::{CachedPolicy, NetworkKind};
-use cash_cache_server::store::{Entry, Store, StoreError};
+use cash::policy::{CachedPolicy, NetworkKind};
+use cash::store::{Entry, Store, StoreError};
 use cash_model::{Device, Tensor};
 
 const KIND: NetworkKind = NetworkKind::Tabular {
