@@ -7,7 +7,7 @@
 
 use std::collections::HashMap;
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -32,7 +32,8 @@ pub struct RunOptions {
     pub runs_dir: Option<PathBuf>,
     /// Overrides `run.seed`; the run directory's config.toml records the seed used.
     pub seed: Option<u64>,
-    /// Directory holding the `cash-actor` and `cash-learner` binaries.
+    /// Directory holding the binaries of the run's processes (`cash-learner`, `cash-actor`,
+    /// `cash-planner`, `cash-cache-server`).
     pub bin_dir: PathBuf,
 }
 
@@ -61,37 +62,106 @@ pub struct RunOutcome {
     pub already_finished: bool,
 }
 
+/// What a process of a run does; each role is one binary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Learner,
+    Planner,
+    CacheServer,
+    /// Actor `index` of `actor.count`.
+    Actor(usize),
+}
+
+impl Role {
+    /// The processes `config` runs, learner first.
+    fn all(config: &RunConfig) -> Vec<Role> {
+        let mut roles = vec![Role::Learner];
+        if config.plans() {
+            roles.push(Role::Planner);
+        }
+        if config.cache.serve {
+            roles.push(Role::CacheServer);
+        }
+        roles.extend((0..config.actor.count).map(Role::Actor));
+        roles
+    }
+
+    /// The name of its log files and of its `restart` rows.
+    fn name(self) -> String {
+        match self {
+            Role::Learner => "learner".into(),
+            Role::Planner => "planner".into(),
+            Role::CacheServer => "cache-server".into(),
+            Role::Actor(i) => format!("actor-{i}"),
+        }
+    }
+
+    fn binary(self) -> &'static str {
+        match self {
+            Role::Learner => "cash-learner",
+            Role::Planner => "cash-planner",
+            Role::CacheServer => "cash-cache-server",
+            Role::Actor(_) => "cash-actor",
+        }
+    }
+
+    /// Arguments besides those every process gets.
+    fn extra_args(self) -> Vec<String> {
+        match self {
+            Role::Actor(i) => vec!["--index".into(), i.to_string()],
+            Role::Learner | Role::Planner | Role::CacheServer => Vec::new(),
+        }
+    }
+
+    /// Whether it ends by itself when the run is done (actors, learner), rather than serving
+    /// until it is stopped (planner, cache-server).
+    fn runs_to_end(self) -> bool {
+        matches!(self, Role::Learner | Role::Actor(_))
+    }
+
+    /// Threads for its products (candle and OpenBLAS).
+    fn threads(self, config: &RunConfig) -> usize {
+        match self {
+            Role::Learner => config.learner.threads,
+            Role::Planner | Role::CacheServer | Role::Actor(_) => 1,
+        }
+    }
+}
+
 struct Proc {
+    role: Role,
     name: String,
-    binary: &'static str,
-    extra: Vec<String>,
+    /// The binary, in the directory of the run's binaries.
+    path: PathBuf,
     threads: usize,
     pid: Option<u32>,
     generation: u32,
     /// When this process was restarted within the current window.
     recent_restarts: std::collections::VecDeque<tokio::time::Instant>,
-    /// It ends by itself when the run is done (actors, learner), rather than serving until it
-    /// is stopped (planner, cache-server).
-    runs_to_end: bool,
     finished: bool,
     restart_at: Option<tokio::time::Instant>,
 }
 
 impl Proc {
-    /// A process not started yet.
-    fn new(name: String, binary: &'static str, extra: Vec<String>, threads: usize) -> Self {
-        Self {
-            name,
-            binary,
-            extra,
-            threads,
+    /// A process not started yet, of `role`, its binary in `bin_dir` (checked to exist).
+    fn new(role: Role, config: &RunConfig, bin_dir: &Path) -> anyhow::Result<Self> {
+        let path = bin_dir.join(role.binary());
+        anyhow::ensure!(
+            path.is_file(),
+            "{}: binary not found (build with `cargo build --release`)",
+            path.display()
+        );
+        Ok(Self {
+            role,
+            name: role.name(),
+            path,
+            threads: role.threads(config),
             pid: None,
             generation: 0,
             recent_restarts: Default::default(),
-            runs_to_end: matches!(binary, "cash-actor" | "cash-learner"),
             finished: false,
             restart_at: None,
-        }
+        })
     }
 }
 
@@ -140,39 +210,10 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         tracing::info!(run_id = %id, "run already finished; nothing to do");
         return Ok(outcome);
     }
-    let mut procs = vec![Proc::new(
-        "learner".into(),
-        "cash-learner",
-        vec![],
-        config.learner.threads,
-    )];
-    if config.plans() {
-        procs.push(Proc::new("planner".into(), "cash-planner", vec![], 1));
-    }
-    if config.cache.serve {
-        procs.push(Proc::new(
-            "cache-server".into(),
-            "cash-cache-server",
-            vec![],
-            1,
-        ));
-    }
-    for i in 0..config.actor.count {
-        procs.push(Proc::new(
-            format!("actor-{i}"),
-            "cash-actor",
-            vec!["--index".into(), i.to_string()],
-            1,
-        ));
-    }
-    for p in &procs {
-        let path = opts.bin_dir.join(p.binary);
-        anyhow::ensure!(
-            path.is_file(),
-            "{}: binary not found (build with `cargo build --release`)",
-            path.display()
-        );
-    }
+    let mut procs = Role::all(&config)
+        .into_iter()
+        .map(|role| Proc::new(role, &config, &opts.bin_dir))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     tracing::info!(run_id = %id, dir = %dir.root.display(), "run starting");
 
     let (metrics_tx, mut metrics_rx) = mpsc::unbounded_channel();
@@ -223,7 +264,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
             Some(exit) = exit_rx.recv() => {
                 let Some(p) = exited(&mut procs, &exit) else { continue };
                 p.pid = None;
-                if exit.success && p.runs_to_end {
+                if exit.success && p.role.runs_to_end() {
                     p.finished = true;
                     tracing::info!(process = %p.name, "finished");
                 } else {
@@ -262,7 +303,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
                         tracing::warn!(error = %e, "curves.png not drawn");
                     }
                 }
-                if procs.iter().filter(|p| p.runs_to_end).all(|p| p.finished) {
+                if procs.iter().filter(|p| p.role.runs_to_end()).all(|p| p.finished) {
                     break;
                 }
             }
@@ -356,9 +397,9 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .create(true)
         .append(true)
         .open(dir.stderr(&p.name))?;
-    let bin = std::env::current_exe()?.with_file_name(p.binary);
+    let bin = &p.path;
     let supervisor = std::process::id() as libc::pid_t;
-    let mut command = tokio::process::Command::new(&bin);
+    let mut command = tokio::process::Command::new(bin);
     // SAFETY: between fork and exec the closure makes only async-signal-safe calls (prctl,
     // signal, getppid, _exit) and touches no memory of the parent.
     unsafe {
@@ -386,7 +427,7 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .arg(&dir.root)
         .arg("--log")
         .arg(dir.log(&p.name))
-        .args(&p.extra)
+        .args(p.role.extra_args())
         // candle and OpenBLAS (cash-model's products) use this many threads; OpenBLAS also
         // starts no idle worker threads beyond it.
         .env("RAYON_NUM_THREADS", p.threads.to_string())
