@@ -81,6 +81,26 @@ struct Batch {
 }
 
 impl Batch {
+    /// `actor.envs` environments of the run's task, not reset yet.
+    fn new(config: &RunConfig) -> anyhow::Result<Self> {
+        let n = config.actor.envs;
+        let envs: Vec<Box<dyn Env>> = (0..n)
+            .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
+            .collect::<Result<_, _>>()
+            .map_err(anyhow::Error::msg)?;
+        let spec = envs[0].spec().clone();
+        Ok(Self {
+            envs,
+            obs: vec![0.0; n * spec.obs_dim],
+            next_obs: vec![0.0; n * spec.obs_dim],
+            actions: vec![0.0; n * spec.act_dim],
+            returns: vec![0.0; n],
+            lengths: vec![0; n],
+            just_reset: vec![true; n],
+            repeat: u64::from(config.env.action_repeat),
+        })
+    }
+
     /// `just_reset` as a plan request's bit mask.
     fn reset_mask(&self) -> u32 {
         self.just_reset
@@ -104,240 +124,333 @@ pub fn run(
         config.actor.count
     );
     let node = services::node(scope, &format!("actor-{index}"))?;
-    let sizing = Sizing {
-        actors: config.actor.count,
-    };
-    let n_envs = config.actor.envs;
-    let mut batch = Batch {
-        envs: (0..n_envs)
-            .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
-            .collect::<Result<_, _>>()
-            .map_err(anyhow::Error::msg)?,
-        obs: Vec::new(),
-        next_obs: Vec::new(),
-        actions: Vec::new(),
-        returns: vec![0.0; n_envs],
-        lengths: vec![0; n_envs],
-        just_reset: vec![true; n_envs],
-        repeat: u64::from(config.env.action_repeat),
-    };
-    let spec = batch.envs[0].spec().clone();
-    let layout = TransitionLayout {
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-    };
-    let mut transitions = TransitionsOut::open(
+    let params = ParamsIn::open(
         &node,
-        sizing,
-        layout,
-        index as u32,
-        config.actor.publish_batch + n_envs,
+        Sizing {
+            actors: config.actor.count,
+        },
     )?;
-    let params = ParamsIn::open(&node, sizing)?;
-    let metrics = MetricsOut::open(&node, sizing)?;
     let waitset = WaitSetBuilder::new()
         .create::<Ipc>()
         .map_err(|e| anyhow::anyhow!("creating the actor's wait set: {e:?}"))?;
     let _params_guard = waitset
         .attach_notification(params.ready.port())
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
-    let mut policy = ActorPolicy::new(config, &spec)?;
-    let planner = if config.plans() {
-        Some(PlanClient::open(
-            &node,
+    let mut actor = Actor::open(config, index, run_dir, (&node, &waitset, &params))?;
+    actor.resume()?;
+    actor.run_to_end()?;
+    actor.finish()
+}
+
+/// One actor: its environments, its services, and where it stands in the run.
+struct Actor<'a> {
+    config: &'a RunConfig,
+    index: usize,
+    node: &'a Node<Ipc>,
+    /// Sleeps on the params event (budget, confirmations).
+    waitset: &'a WaitSet<Ipc>,
+    params: &'a ParamsIn,
+    transitions: TransitionsOut,
+    metrics: MetricsOut,
+    planner: Option<PlanClient>,
+    /// Mode `cash`: the decisions and the cache's client.
+    cash: Option<(Cash, CacheClient)>,
+    policy: ActorPolicy,
+    spec: cash_sim::EnvSpec,
+    batch: Batch,
+    recorder: Recorder,
+    /// The planner's actions in [-1, 1], before they are mapped to the env's bounds.
+    unit: Vec<f32>,
+    summary: ActorSummary,
+    /// Agent steps recorded as bad as of the last sample sent: the next sample's span covers
+    /// the ones since, which carry no record.
+    bad_sent: u64,
+    /// This actor's share of the run's env steps and of the seed phase.
+    total: u64,
+    seed_steps: u64,
+    base_seed: u64,
+    rng: StdRng,
+    eval_rng: StdRng,
+    next_eval: u64,
+}
+
+impl<'a> Actor<'a> {
+    /// Builds the environments and opens the services besides `params`.
+    fn open(
+        config: &'a RunConfig,
+        index: usize,
+        run_dir: &Path,
+        (node, waitset, params): (&'a Node<Ipc>, &'a WaitSet<Ipc>, &'a ParamsIn),
+    ) -> anyhow::Result<Self> {
+        let sizing = Sizing {
+            actors: config.actor.count,
+        };
+        let batch = Batch::new(config)?;
+        let spec = batch.envs[0].spec().clone();
+        let n_envs = batch.envs.len();
+        let layout = TransitionLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        };
+        let transitions = TransitionsOut::open(
+            node,
             sizing,
+            layout,
             index as u32,
-            (spec.obs_dim, spec.act_dim, config.actor.plan_request_envs()),
-        )?)
-    } else {
-        None
-    };
-    let mut cash = match config.actor.mode {
-        ActorMode::Cash => {
-            let log = run_dir.join(cash::decision_log::file_name(index));
-            let client = CacheClient::open(
-                &node,
+            config.actor.publish_batch + n_envs,
+        )?;
+        let metrics = MetricsOut::open(node, sizing)?;
+        let policy = ActorPolicy::new(config, &spec)?;
+        let planner = if config.plans() {
+            Some(PlanClient::open(
+                node,
                 sizing,
                 index as u32,
-                (spec.obs_dim, spec.act_dim, config.cash.candidates),
-            )?;
-            Some((
-                Cash::new(config, &spec, n_envs, run_dir, Some(&log))?,
-                client,
-            ))
-        }
-        ActorMode::Policy | ActorMode::Planner => None,
-    };
-    let mut unit = vec![0.0f32; n_envs * spec.act_dim];
-
-    let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
-    let my_total = share(config.run.total_env_steps, config.actor.count, index);
-    let my_seed_steps = share(config.actor.seed_steps, config.actor.count, index);
-
-    // A restarted actor resumes its count from what the learner received from it.
-    services::sleep_until_woken(&waitset, RESUME_WAIT)?;
-    params.ready.clear();
-    policy.take_latest(&params)?;
-    if policy.header.is_some_and(|h| h.actor_env_steps[index] > 0) {
-        await_fresh_count(&waitset, &params, &mut policy)?;
-    }
-    let mut summary = ActorSummary {
-        env_steps: policy
-            .header
-            .map_or(0, |h| h.actor_env_steps[index])
-            .min(my_total),
-        ..Default::default()
-    };
-    if summary.env_steps > 0 {
-        tracing::info!(env_steps = summary.env_steps, "resuming after a restart");
-    }
-    // A resumed actor's generator is seeded by where it resumes too, so that it does not draw
-    // again what its predecessor drew from the start (a fresh actor: the seed alone, as before).
-    let mut rng =
-        StdRng::seed_from_u64(base_seed ^ summary.env_steps.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-
-    batch.obs.resize(n_envs * spec.obs_dim, 0.0);
-    batch.next_obs.resize(n_envs * spec.obs_dim, 0.0);
-    batch.actions.resize(n_envs * spec.act_dim, 0.0);
-    for (e, env) in batch.envs.iter_mut().enumerate() {
-        env.reset(
-            rng.random(),
-            &mut batch.obs[e * spec.obs_dim..(e + 1) * spec.obs_dim],
-        );
-    }
-    let mut records: Vec<f32> =
-        Vec::with_capacity((config.actor.publish_batch + n_envs) * layout.stride());
-    // Agent steps recorded as bad as of the last sample sent: the next sample's span covers the
-    // ones since, which carry no record.
-    let mut bad_sent = summary.bad_steps;
-    let mut flush = |transitions: &mut TransitionsOut,
-                     records: &mut Vec<f32>,
-                     summary: &ActorSummary|
-     -> anyhow::Result<()> {
-        let skipped = (summary.bad_steps - bad_sent) as u32;
-        transitions.send(records, skipped, summary.env_steps)?;
-        bad_sent = summary.bad_steps;
-        records.clear();
-        Ok(())
-    };
-    let evaluates = index == 0 && config.actor.eval_every > 0;
-    let mut next_eval =
-        (summary.env_steps / config.actor.eval_every.max(1) + 1) * config.actor.eval_every;
-    let mut eval_rng = StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1);
-
-    loop {
-        if node.wait(Duration::ZERO).is_err() {
-            tracing::info!("termination requested");
-            break;
-        }
-        take_and_confirm(&mut policy, &params, &mut transitions, index)?;
-        transitions.resend_stale()?;
-        if summary.env_steps >= my_total {
-            break;
-        }
-        let limit = match policy.header {
-            Some(h) => share(h.env_steps_budget, config.actor.count, index).max(my_seed_steps),
-            None => my_seed_steps,
+                (spec.obs_dim, spec.act_dim, config.actor.plan_request_envs()),
+            )?)
+        } else {
+            None
         };
-        if summary.env_steps >= limit {
-            tracing::debug!(
-                steps = summary.env_steps,
-                limit,
-                version = policy.header.map(|h| h.version),
-                "waiting for budget"
-            );
-            // Even an empty sample carries this actor's step count: a restarted learner learns
-            // where the actor is and grants budget from there.
-            flush(&mut transitions, &mut records, &summary)?;
-            if !services::sleep_until_woken(&waitset, BUDGET_WAIT)? {
-                break;
+        let cash = match config.actor.mode {
+            ActorMode::Cash => {
+                let log = run_dir.join(cash::decision_log::file_name(index));
+                let client = CacheClient::open(
+                    node,
+                    sizing,
+                    index as u32,
+                    (spec.obs_dim, spec.act_dim, config.cash.candidates),
+                )?;
+                Some((
+                    Cash::new(config, &spec, n_envs, run_dir, Some(&log))?,
+                    client,
+                ))
             }
-            params.ready.clear();
-            continue;
-        }
+            ActorMode::Policy | ActorMode::Planner => None,
+        };
+        let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
+        Ok(Self {
+            config,
+            index,
+            node,
+            waitset,
+            params,
+            transitions,
+            metrics,
+            planner,
+            cash,
+            policy,
+            unit: vec![0.0; n_envs * spec.act_dim],
+            recorder: Recorder::new(layout, index, config.actor.publish_batch + n_envs),
+            spec,
+            batch,
+            summary: ActorSummary::default(),
+            bad_sent: 0,
+            total: share(config.run.total_env_steps, config.actor.count, index),
+            seed_steps: share(config.actor.seed_steps, config.actor.count, index),
+            base_seed,
+            rng: StdRng::seed_from_u64(base_seed),
+            eval_rng: StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1),
+            next_eval: 0,
+        })
+    }
 
-        if summary.env_steps < my_seed_steps || policy.header.is_none() {
-            for (i, a) in batch.actions.iter_mut().enumerate() {
-                let d = i % spec.act_dim;
-                *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
+    /// Finds where this actor stands (a restarted actor resumes its count from what the learner
+    /// received from it), seeds its generator and resets its environments.
+    fn resume(&mut self) -> anyhow::Result<()> {
+        services::sleep_until_woken(self.waitset, RESUME_WAIT)?;
+        self.params.ready.clear();
+        self.policy.take_latest(self.params)?;
+        if self
+            .policy
+            .header
+            .is_some_and(|h| h.actor_env_steps[self.index] > 0)
+        {
+            await_fresh_count(self.waitset, self.params, &mut self.policy)?;
+        }
+        let steps = self
+            .policy
+            .header
+            .map_or(0, |h| h.actor_env_steps[self.index])
+            .min(self.total);
+        self.summary.env_steps = steps;
+        if steps > 0 {
+            tracing::info!(env_steps = steps, "resuming after a restart");
+        }
+        // A resumed actor's generator is seeded by where it resumes too, so that it does not
+        // draw again what its predecessor drew from the start (a fresh actor: the seed alone).
+        self.rng =
+            StdRng::seed_from_u64(self.base_seed ^ steps.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let o = self.spec.obs_dim;
+        for (e, env) in self.batch.envs.iter_mut().enumerate() {
+            env.reset(self.rng.random(), &mut self.batch.obs[e * o..(e + 1) * o]);
+        }
+        self.bad_sent = self.summary.bad_steps;
+        let every = self.config.actor.eval_every;
+        self.next_eval = (steps / every.max(1) + 1) * every;
+        Ok(())
+    }
+
+    /// Acts, steps and publishes until this actor's share is done or it is told to stop.
+    fn run_to_end(&mut self) -> anyhow::Result<()> {
+        let publish_at = self.config.actor.publish_batch * self.recorder.layout.stride();
+        loop {
+            if self.node.wait(Duration::ZERO).is_err() {
+                tracing::info!("termination requested");
+                return Ok(());
             }
-        } else if let Some((cash, client)) = &mut cash {
-            let timeout = Duration::from_millis(config.cash.query_timeout_ms);
+            take_and_confirm(
+                &mut self.policy,
+                self.params,
+                &mut self.transitions,
+                self.index,
+            )?;
+            self.transitions.resend_stale()?;
+            if self.summary.env_steps >= self.total {
+                return Ok(());
+            }
+            let limit = self.budget();
+            if self.summary.env_steps >= limit {
+                tracing::debug!(
+                    steps = self.summary.env_steps,
+                    limit,
+                    version = self.policy.header.map(|h| h.version),
+                    "waiting for budget"
+                );
+                // Even an empty sample carries this actor's step count: a restarted learner
+                // learns where the actor is and grants budget from there.
+                self.flush()?;
+                if !services::sleep_until_woken(self.waitset, BUDGET_WAIT)? {
+                    return Ok(());
+                }
+                self.params.ready.clear();
+                continue;
+            }
+            self.act()?;
+            self.step();
+            if self.recorder.records.len() >= publish_at {
+                self.flush()?;
+            }
+            self.evaluate_if_due()?;
+        }
+    }
+
+    /// The env steps this actor may have taken by now: its share of the learner's budget, and
+    /// the seed phase in any case.
+    fn budget(&self) -> u64 {
+        let (count, index) = (self.config.actor.count, self.index);
+        match self.policy.header {
+            Some(h) => share(h.env_steps_budget, count, index).max(self.seed_steps),
+            None => self.seed_steps,
+        }
+    }
+
+    /// Sends the recorded transitions (possibly none: the sample still carries the count).
+    fn flush(&mut self) -> anyhow::Result<()> {
+        let skipped = (self.summary.bad_steps - self.bad_sent) as u32;
+        self.transitions
+            .send(&self.recorder.records, skipped, self.summary.env_steps)?;
+        self.bad_sent = self.summary.bad_steps;
+        self.recorder.records.clear();
+        Ok(())
+    }
+
+    /// The batch's actions: random in the seed phase, then the cache's choices (mode `cash`)
+    /// or the online policy's.
+    fn act(&mut self) -> anyhow::Result<()> {
+        let env_steps = self.summary.env_steps;
+        if env_steps < self.seed_steps || self.policy.header.is_none() {
+            let spec = &self.spec;
+            for (i, a) in self.batch.actions.iter_mut().enumerate() {
+                let d = i % spec.act_dim;
+                *a = self
+                    .rng
+                    .random_range(spec.action_low[d]..=spec.action_high[d]);
+            }
+            return Ok(());
+        }
+        let planner = self.planner.as_ref();
+        if let Some((cash, client)) = &mut self.cash {
+            let timeout = Duration::from_millis(self.config.cash.query_timeout_ms);
             let mut query = |state: &[f32], candidates: &[f32], estimates: &[f64]| {
                 Ok(client.query(state, candidates, estimates, timeout)?)
             };
-            let ctx = (&policy, planner.as_ref(), summary.env_steps);
-            cash_actions(
-                cash, &mut batch, &spec, ctx, &mut query, &mut rng, &mut unit,
-            )?;
+            let ctx = (&self.policy, planner, env_steps);
+            let (batch, spec, rng, unit) =
+                (&mut self.batch, &self.spec, &mut self.rng, &mut self.unit);
+            cash_actions(cash, batch, spec, ctx, &mut query, rng, unit)
         } else {
-            online_actions(
-                &mut batch,
-                &policy,
-                planner.as_ref(),
-                summary.env_steps,
-                &mut rng,
-                &mut unit,
-            )?;
+            let (batch, rng, unit) = (&mut self.batch, &mut self.rng, &mut self.unit);
+            online_actions(batch, &self.policy, planner, env_steps, rng, unit)
         }
-        step_batch(
-            &mut batch,
-            &spec,
-            layout,
-            index,
-            &mut records,
-            &mut summary,
-            &mut |sample| metrics.send(sample),
-            &mut rng,
-        );
-        if let Some((cash, _)) = &mut cash {
-            for e in 0..n_envs {
+    }
+
+    /// One step of every environment; finished episodes are reported, and mode `cash` counts
+    /// the steps of each environment's choice.
+    fn step(&mut self) {
+        self.batch
+            .step(&mut self.recorder, &mut self.summary, &mut self.rng);
+        for episode in self.recorder.episodes.drain(..) {
+            self.metrics.send(episode);
+        }
+        if let Some((cash, _)) = &mut self.cash {
+            for e in 0..self.batch.envs.len() {
                 cash.stepped(e);
-                if batch.lengths[e] == 0 {
+                if self.batch.lengths[e] == 0 {
                     cash.episode_started(e);
                 }
             }
         }
-        if records.len() >= config.actor.publish_batch * layout.stride() {
-            flush(&mut transitions, &mut records, &summary)?;
-        }
-        if evaluates && summary.env_steps >= next_eval && policy.header.is_some() {
-            next_eval += config.actor.eval_every;
-            let (mean, length) = evaluate(
-                config,
-                &policy,
-                planner.as_ref(),
-                summary.env_steps,
-                &mut eval_rng,
-            )
-            .context("evaluation")?;
-            metrics.send(MetricsSample {
-                layout_version: LAYOUT_VERSION,
-                kind: MetricKind::Eval as u32,
-                source: index as u32,
-                episode_length: length,
-                env_steps: summary.env_steps,
-                updates: policy.header.map_or(0, |h| h.updates),
-                episode_return: mean as f32,
-                ..Default::default()
-            });
-            tracing::info!(
-                env_steps = summary.env_steps,
-                eval_return = mean,
-                cash = ?cash.as_ref().map(|(c, _)| &c.totals),
-                "evaluation"
-            );
-        }
     }
-    summary.cash = cash.map(|(c, _)| c.totals);
-    flush(&mut transitions, &mut records, &summary)?;
-    wait_until_received(
-        (&waitset, &params, &mut transitions),
-        &mut policy,
-        index,
-        summary.env_steps,
-    );
-    Ok(summary)
+
+    /// Actor 0 evaluates every `actor.eval_every` env steps once it holds a policy.
+    fn evaluate_if_due(&mut self) -> anyhow::Result<()> {
+        let every = self.config.actor.eval_every;
+        let due = self.index == 0 && every > 0 && self.summary.env_steps >= self.next_eval;
+        if !due || self.policy.header.is_none() {
+            return Ok(());
+        }
+        self.next_eval += every;
+        let env_steps = self.summary.env_steps;
+        let (mean, length) = evaluate(
+            self.config,
+            &self.policy,
+            self.planner.as_ref(),
+            env_steps,
+            &mut self.eval_rng,
+        )
+        .context("evaluation")?;
+        self.metrics.send(MetricsSample {
+            layout_version: LAYOUT_VERSION,
+            kind: MetricKind::Eval as u32,
+            source: self.index as u32,
+            episode_length: length,
+            env_steps,
+            updates: self.policy.header.map_or(0, |h| h.updates),
+            episode_return: mean as f32,
+            ..Default::default()
+        });
+        tracing::info!(
+            env_steps,
+            eval_return = mean,
+            cash = ?self.cash.as_ref().map(|(c, _)| &c.totals),
+            "evaluation"
+        );
+        Ok(())
+    }
+
+    /// Sends what is left and waits for the learner to confirm it; the actor's summary.
+    fn finish(mut self) -> anyhow::Result<ActorSummary> {
+        self.flush()?;
+        wait_until_received(
+            (self.waitset, self.params, &mut self.transitions),
+            &mut self.policy,
+            self.index,
+            self.summary.env_steps,
+        );
+        let mut summary = self.summary;
+        summary.cash = self.cash.map(|(c, _)| c.totals);
+        Ok(summary)
+    }
 }
 
 /// Takes the latest parameters; a new publication confirms this actor's samples up to the
@@ -492,78 +605,93 @@ fn wait_until_received(
     }
 }
 
-/// Steps every environment once with `batch.actions`, records the transitions and finished
-/// episodes, counts the env steps, and resets environments whose episode ended or whose
-/// simulation diverged (that step is not recorded).
-#[allow(clippy::too_many_arguments)]
-fn step_batch(
-    batch: &mut Batch,
-    spec: &cash_sim::EnvSpec,
+/// What stepping the batch produces for the actor to send: transitions and finished episodes.
+struct Recorder {
     layout: TransitionLayout,
-    index: usize,
-    records: &mut Vec<f32>,
-    summary: &mut ActorSummary,
-    on_episode: &mut dyn FnMut(MetricsSample),
-    rng: &mut StdRng,
-) {
-    let (o, a) = (spec.obs_dim, spec.act_dim);
-    for e in 0..batch.envs.len() {
-        let action = &batch.actions[e * a..(e + 1) * a];
-        let next = &mut batch.next_obs[e * o..(e + 1) * o];
-        let obs = &mut batch.obs[e * o..(e + 1) * o];
-        let outcome = match batch.envs[e].step(action, next) {
-            Ok(out) => out,
-            Err(err @ cash_sim::EnvError::Diverged { .. }) => {
-                // The physics blew up (MuJoCo reset its data): the transition is meaningless,
-                // so it is not recorded and the episode starts over.
-                summary.bad_steps += 1;
-                tracing::warn!(error = %err, env = e, "episode ended and not recorded");
-                batch.envs[e].reset(rng.random(), obs);
-                batch.returns[e] = 0.0;
-                batch.lengths[e] = 0;
-                batch.just_reset[e] = true;
-                continue;
-            }
-            Err(err) => {
-                summary.bad_steps += 1;
-                tracing::error!(error = %err, env = e, "step refused");
-                continue;
-            }
-        };
-        layout.push(
-            records,
-            obs,
-            action,
-            outcome.reward as f32,
-            next,
-            outcome.terminated,
-            outcome.truncated,
-            e,
-        );
-        batch.returns[e] += outcome.reward;
-        batch.lengths[e] += 1;
-        obs.copy_from_slice(next);
-        if outcome.terminated || outcome.truncated {
-            summary.episodes += 1;
-            on_episode(MetricsSample {
-                layout_version: LAYOUT_VERSION,
-                kind: MetricKind::Episode as u32,
-                source: index as u32,
-                episode_length: batch.lengths[e],
-                env_steps: summary.env_steps + (e as u64 + 1) * batch.repeat,
-                updates: 0,
-                episode_return: batch.returns[e] as f32,
-                ..Default::default()
-            });
-            batch.envs[e].reset(rng.random(), obs);
-            batch.returns[e] = 0.0;
-            batch.lengths[e] = 0;
-            batch.just_reset[e] = true;
+    /// The actor's index, the episodes' `source`.
+    source: u32,
+    /// Transitions recorded since the last sample sent.
+    records: Vec<f32>,
+    /// Episodes finished in the last step, to report.
+    episodes: Vec<MetricsSample>,
+}
+
+impl Recorder {
+    /// A recorder for actor `index`, with room for `capacity` transitions.
+    fn new(layout: TransitionLayout, index: usize, capacity: usize) -> Self {
+        Self {
+            layout,
+            source: index as u32,
+            records: Vec::with_capacity(capacity * layout.stride()),
+            episodes: Vec::new(),
         }
     }
-    // Every environment of the batch took one agent step, diverged ones included: their physics
-    // ran too.
-    summary.env_steps += batch.envs.len() as u64 * batch.repeat;
+}
+
+impl Batch {
+    /// Steps every environment once with `actions`, records the transitions and finished
+    /// episodes, counts the env steps, and resets environments whose episode ended or whose
+    /// simulation diverged (that step is not recorded).
+    fn step(&mut self, out: &mut Recorder, summary: &mut ActorSummary, rng: &mut StdRng) {
+        let (o, a) = (out.layout.obs_dim, out.layout.act_dim);
+        for e in 0..self.envs.len() {
+            let action = &self.actions[e * a..(e + 1) * a];
+            let next = &mut self.next_obs[e * o..(e + 1) * o];
+            let obs = &mut self.obs[e * o..(e + 1) * o];
+            let outcome = match self.envs[e].step(action, next) {
+                Ok(out) => out,
+                Err(err @ cash_sim::EnvError::Diverged { .. }) => {
+                    // The physics blew up (MuJoCo reset its data): the transition is
+                    // meaningless, so it is not recorded and the episode starts over.
+                    summary.bad_steps += 1;
+                    tracing::warn!(error = %err, env = e, "episode ended and not recorded");
+                    self.envs[e].reset(rng.random(), obs);
+                    self.returns[e] = 0.0;
+                    self.lengths[e] = 0;
+                    self.just_reset[e] = true;
+                    continue;
+                }
+                Err(err) => {
+                    summary.bad_steps += 1;
+                    tracing::error!(error = %err, env = e, "step refused");
+                    continue;
+                }
+            };
+            out.layout.push(
+                &mut out.records,
+                obs,
+                action,
+                outcome.reward as f32,
+                next,
+                outcome.terminated,
+                outcome.truncated,
+                e,
+            );
+            self.returns[e] += outcome.reward;
+            self.lengths[e] += 1;
+            obs.copy_from_slice(next);
+            if outcome.terminated || outcome.truncated {
+                summary.episodes += 1;
+                out.episodes.push(MetricsSample {
+                    layout_version: LAYOUT_VERSION,
+                    kind: MetricKind::Episode as u32,
+                    source: out.source,
+                    episode_length: self.lengths[e],
+                    env_steps: summary.env_steps + (e as u64 + 1) * self.repeat,
+                    updates: 0,
+                    episode_return: self.returns[e] as f32,
+                    ..Default::default()
+                });
+                self.envs[e].reset(rng.random(), obs);
+                self.returns[e] = 0.0;
+                self.lengths[e] = 0;
+                self.just_reset[e] = true;
+            }
+        }
+        // Every environment of the batch took one agent step, diverged ones included: their
+        // physics ran too.
+        summary.env_steps += self.envs.len() as u64 * self.repeat;
+    }
 }
 
 /// Mean return and mean length of `actor.eval_episodes` episodes with the deterministic policy, on
@@ -668,32 +796,27 @@ mod tests {
             obs_dim: o,
             act_dim: a,
         };
-        let (mut records, mut summary) = (Vec::new(), ActorSummary::default());
-        let mut episodes = Vec::new();
+        let mut out = Recorder::new(layout, 0, 4);
+        let mut summary = ActorSummary::default();
         let mut rng = StdRng::seed_from_u64(0);
-        let mut step = |batch: &mut Batch, records: &mut Vec<f32>, summary: &mut ActorSummary| {
-            step_batch(
-                batch,
-                &spec,
-                layout,
-                0,
-                records,
-                summary,
-                &mut |m| episodes.push(m),
-                &mut rng,
-            )
-        };
-        step(&mut batch, &mut records, &mut summary);
+        batch.step(&mut out, &mut summary, &mut rng);
         assert_eq!(summary.bad_steps, 1);
-        assert_eq!(records.len(), layout.stride(), "only env 0's transition");
+        assert_eq!(
+            out.records.len(),
+            layout.stride(),
+            "only env 0's transition"
+        );
         assert!(batch.obs.iter().all(|x| x.is_finite()));
-        step(&mut batch, &mut records, &mut summary);
-        assert_eq!((summary.bad_steps, records.len()), (1, 3 * layout.stride()));
+        batch.step(&mut out, &mut summary, &mut rng);
+        assert_eq!(
+            (summary.bad_steps, out.records.len()),
+            (1, 3 * layout.stride())
+        );
         assert_eq!(batch.lengths, vec![2, 1]);
         assert_eq!(
             summary.env_steps, 8,
             "2 envs × 2 agent steps × action repeat 2"
         );
-        assert!(episodes.is_empty());
+        assert!(out.episodes.is_empty());
     }
 }
