@@ -48,12 +48,25 @@ pub enum ConfigError {
 
 mod cash;
 mod loop_sac;
+mod planner;
 mod preset;
+mod sac;
 mod tdmpc;
 pub use cash::{CashConfig, OnlineActs};
 pub use loop_sac::LoopConfig;
+pub use planner::PlannerConfig;
 pub use preset::Preset;
+pub use sac::{SacConfig, SacCritic};
 pub use tdmpc::{TdmpcConfig, TdmpcFormulation};
+
+/// `Ok` if `ok`, else the `(field, message)` that validation reports.
+fn check(ok: bool, field: &str, message: &str) -> Result<(), (String, String)> {
+    if ok {
+        Ok(())
+    } else {
+        Err((field.to_owned(), message.to_owned()))
+    }
+}
 
 /// A whole run: which environment, how many actors, which algorithm with which settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -351,159 +364,6 @@ impl Default for LearnerConfig {
     }
 }
 
-/// Soft Actor-Critic hyperparameters.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SacConfig {
-    /// Hidden layer widths of the policy and of each Q network.
-    pub hidden: Vec<usize>,
-    /// Adam learning rate of the policy.
-    pub policy_lr: f64,
-    /// Adam learning rate of the twin Q networks.
-    pub q_lr: f64,
-    /// Adam learning rate of log α.
-    pub alpha_lr: f64,
-    /// Discount factor γ.
-    pub gamma: f64,
-    /// Polyak rate τ of the target Q networks.
-    pub tau: f64,
-    /// Initial temperature α.
-    pub init_alpha: f64,
-    /// Target entropy; `None` (field omitted) means −action_dim.
-    pub target_entropy: Option<f64>,
-    /// Lower bound of the policy's log standard deviation.
-    pub log_std_min: f64,
-    /// Upper bound of the policy's log standard deviation.
-    pub log_std_max: f64,
-    /// How the critics are made and their targets taken: `"target_network"` (default, SAC:
-    /// MLPs with Polyak-averaged copies, `tau`) or `"batch_renorm"` (CrossQ: Batch
-    /// Renormalization before every linear layer, no target copies; the targets come from one
-    /// training-mode pass over (s, a) and (s′, a′) together, so both share batch statistics).
-    pub critic: SacCritic,
-    /// Hidden widths of each Q network; omitted: `hidden` (CrossQ widens them to 2048).
-    pub critic_hidden: Option<Vec<usize>>,
-    /// β₁ of every Adam of SAC (CrossQ: 0.5; the usual 0.9 by default).
-    pub adam_beta1: f64,
-    /// The policy and α are updated once per this many critic updates (CrossQ: 3).
-    pub policy_delay: u64,
-    /// `batch_renorm` critics: rate at which the running statistics follow the batch's.
-    pub renorm_momentum: f64,
-    /// `batch_renorm` critics: added to the variance before its square root.
-    pub renorm_eps: f64,
-    /// `batch_renorm` critics: critic updates of plain batch normalisation before the
-    /// renormalisation's corrections start (CrossQ: 100 000).
-    pub renorm_warmup: u64,
-}
-
-/// The critic of SAC (see [`SacConfig::critic`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SacCritic {
-    /// Twin MLPs with Polyak-averaged target copies (SAC).
-    TargetNetwork,
-    /// Twin Batch-Renormalized MLPs without target copies (CrossQ).
-    BatchRenorm,
-}
-
-impl SacConfig {
-    /// Hidden widths of each Q network.
-    pub fn critic_widths(&self) -> &[usize] {
-        self.critic_hidden.as_deref().unwrap_or(&self.hidden)
-    }
-}
-
-impl Default for SacConfig {
-    fn default() -> Self {
-        Self {
-            hidden: vec![256, 256],
-            policy_lr: 3e-4,
-            q_lr: 1e-3,
-            alpha_lr: 1e-3,
-            gamma: 0.99,
-            tau: 0.005,
-            init_alpha: 1.0,
-            target_entropy: None,
-            log_std_min: -5.0,
-            log_std_max: 2.0,
-            critic: SacCritic::TargetNetwork,
-            critic_hidden: None,
-            adam_beta1: 0.9,
-            policy_delay: 1,
-            renorm_momentum: 0.01,
-            renorm_eps: 1e-3,
-            renorm_warmup: 100_000,
-        }
-    }
-}
-
-/// Settings of TD-MPC's MPPI planner (the planner service; LOOP's ARC has its own in `[loop]`).
-/// The horizon is the model's, `tdmpc.horizon`: TD-MPC trains its model on sub-trajectories of
-/// the length it plans over, and TD-MPC2 has one field for both.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PlannerConfig {
-    /// Trajectories sampled per iteration (N).
-    pub samples: usize,
-    /// Refinement iterations (J).
-    pub iterations: usize,
-    /// `planner.horizon` of configs written before the planner read `tdmpc.horizon`: accepted
-    /// only when equal to it (so that older run directories resume), never written.
-    #[serde(rename = "horizon", skip_serializing)]
-    pub legacy_horizon: Option<usize>,
-    /// Elite trajectories kept per iteration.
-    pub elites: usize,
-    /// Policy-guided trajectories per iteration.
-    pub policy_trajectories: usize,
-    /// MPPI temperature.
-    pub temperature: f64,
-    /// Lower bound of the sampling standard deviation.
-    pub min_std: f64,
-    /// Upper bound of the sampling standard deviation.
-    pub max_std: f64,
-    /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
-    /// `horizon_start` to `tdmpc.horizon` and the lower std bound falls from `min_std_start` to
-    /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
-    /// 2 that is 50 000 here). 0 (default, TD-MPC2): both fixed.
-    pub schedule_steps: u64,
-    /// First horizon of the schedule.
-    pub horizon_start: usize,
-    /// First lower std bound of the schedule.
-    pub min_std_start: f64,
-}
-
-impl PlannerConfig {
-    /// The horizon and lower std bound after `env_steps` env steps of the run, planning up to
-    /// `horizon` steps (`tdmpc.horizon`).
-    pub fn scheduled(&self, horizon: usize, env_steps: u64) -> (usize, f64) {
-        if self.schedule_steps == 0 {
-            return (horizon, self.min_std);
-        }
-        let f = (env_steps as f64 / self.schedule_steps as f64).min(1.0);
-        let (h0, h1) = (self.horizon_start as f64, horizon as f64);
-        let scheduled = (h0 + f * (h1 - h0)).floor() as usize;
-        let min_std = (1.0 - f) * self.min_std_start + f * self.min_std;
-        (scheduled.clamp(1, horizon), min_std)
-    }
-}
-
-impl Default for PlannerConfig {
-    fn default() -> Self {
-        Self {
-            samples: 512,
-            iterations: 6,
-            legacy_horizon: None,
-            elites: 64,
-            policy_trajectories: 24,
-            temperature: 0.5,
-            min_std: 0.05,
-            max_std: 2.0,
-            schedule_steps: 0,
-            horizon_start: 1,
-            min_std_start: 0.5,
-        }
-    }
-}
-
 /// Settings of the policy cache service (`cash-cache-server`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -668,14 +528,6 @@ impl RunConfig {
 
     /// Checks every value's range; the error names the dotted field and what is wrong.
     pub fn validate(&self) -> Result<(), (String, String)> {
-        fn check(ok: bool, field: &str, message: &str) -> Result<(), (String, String)> {
-            if ok {
-                Ok(())
-            } else {
-                Err((field.to_owned(), message.to_owned()))
-            }
-        }
-        let unit = |x: f64| x > 0.0 && x < 1.0;
         check(!self.run.name.is_empty(), "run.name", "must not be empty")?;
         check(
             self.run.total_env_steps > 0,
@@ -749,102 +601,10 @@ impl RunConfig {
             "learner.threads",
             "must be 1 to 256",
         )?;
-        let s = &self.sac;
-        check(
-            !s.hidden.is_empty() && s.hidden.iter().all(|&h| h >= 1),
-            "sac.hidden",
-            "must list at least one width, each ≥ 1",
-        )?;
-        for (field, lr) in [
-            ("sac.policy_lr", s.policy_lr),
-            ("sac.q_lr", s.q_lr),
-            ("sac.alpha_lr", s.alpha_lr),
-        ] {
-            check(
-                lr.is_finite() && lr > 0.0,
-                field,
-                "must be a positive number",
-            )?;
-        }
-        check(unit(s.gamma), "sac.gamma", "must lie in (0, 1)")?;
-        check(s.tau > 0.0 && s.tau <= 1.0, "sac.tau", "must lie in (0, 1]")?;
-        check(
-            s.init_alpha.is_finite() && s.init_alpha > 0.0,
-            "sac.init_alpha",
-            "must be a positive number",
-        )?;
-        check(
-            s.target_entropy.is_none_or(f64::is_finite),
-            "sac.target_entropy",
-            "must be a finite number",
-        )?;
-        check(
-            s.log_std_min.is_finite() && s.log_std_max.is_finite() && s.log_std_min < s.log_std_max,
-            "sac.log_std_min",
-            "must be finite and below sac.log_std_max",
-        )?;
-        check(
-            s.critic_hidden
-                .as_ref()
-                .is_none_or(|h| !h.is_empty() && h.iter().all(|&w| w >= 1)),
-            "sac.critic_hidden",
-            "must list at least one width, each ≥ 1",
-        )?;
-        check(
-            (0.0..1.0).contains(&s.adam_beta1),
-            "sac.adam_beta1",
-            "must lie in [0, 1)",
-        )?;
-        check(s.policy_delay >= 1, "sac.policy_delay", "must be ≥ 1")?;
-        check(
-            s.renorm_momentum > 0.0 && s.renorm_momentum <= 1.0,
-            "sac.renorm_momentum",
-            "must lie in (0, 1]",
-        )?;
-        check(
-            s.renorm_eps.is_finite() && s.renorm_eps > 0.0,
-            "sac.renorm_eps",
-            "must be a positive number",
-        )?;
+        self.sac.validate()?;
         self.tdmpc.validate()?;
         self.loop_sac.validate()?;
-        let p = &self.planner;
-        check(
-            p.samples >= 1 && p.iterations >= 1,
-            "planner.samples",
-            "samples and iterations must be ≥ 1",
-        )?;
-        check(
-            p.legacy_horizon.is_none_or(|h| h == self.tdmpc.horizon),
-            "planner.horizon",
-            "differs from tdmpc.horizon, which the planner plans over now (one horizon for the \
-             model and the planner, as in TD-MPC2): remove planner.horizon",
-        )?;
-        check(
-            p.elites >= 1 && p.elites <= p.samples + p.policy_trajectories,
-            "planner.elites",
-            "must be 1 to samples + policy_trajectories",
-        )?;
-        check(
-            p.min_std > 0.0 && p.min_std <= p.max_std,
-            "planner.min_std",
-            "must be positive and ≤ planner.max_std",
-        )?;
-        check(
-            p.temperature.is_finite() && p.temperature > 0.0,
-            "planner.temperature",
-            "must be a positive number",
-        )?;
-        check(
-            (1..=self.tdmpc.horizon).contains(&p.horizon_start),
-            "planner.horizon_start",
-            "must be 1 to tdmpc.horizon",
-        )?;
-        check(
-            p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
-            "planner.min_std_start",
-            "must be positive and ≤ planner.max_std",
-        )?;
+        self.planner.validate(self.tdmpc.horizon)?;
         let c = &self.cache;
         check(
             (0.0..=1.0).contains(&c.tie_penalty),

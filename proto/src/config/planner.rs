@@ -1,0 +1,118 @@
+//! `[planner]`: TD-MPC's MPPI planner.
+
+use serde::{Deserialize, Serialize};
+
+use super::check;
+
+/// Settings of TD-MPC's MPPI planner (the planner service; LOOP's ARC has its own in `[loop]`).
+/// The horizon is the model's, `tdmpc.horizon`: TD-MPC trains its model on sub-trajectories of
+/// the length it plans over, and TD-MPC2 has one field for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Trajectories sampled per iteration (N).
+    pub samples: usize,
+    /// Refinement iterations (J).
+    pub iterations: usize,
+    /// `planner.horizon` of configs written before the planner read `tdmpc.horizon`: accepted
+    /// only when equal to it (so that older run directories resume), never written.
+    #[serde(rename = "horizon", skip_serializing)]
+    pub legacy_horizon: Option<usize>,
+    /// Elite trajectories kept per iteration.
+    pub elites: usize,
+    /// Policy-guided trajectories per iteration.
+    pub policy_trajectories: usize,
+    /// MPPI temperature.
+    pub temperature: f64,
+    /// Lower bound of the sampling standard deviation.
+    pub min_std: f64,
+    /// Upper bound of the sampling standard deviation.
+    pub max_std: f64,
+    /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
+    /// `horizon_start` to `tdmpc.horizon` and the lower std bound falls from `min_std_start` to
+    /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
+    /// 2 that is 50 000 here). 0 (default, TD-MPC2): both fixed.
+    pub schedule_steps: u64,
+    /// First horizon of the schedule.
+    pub horizon_start: usize,
+    /// First lower std bound of the schedule.
+    pub min_std_start: f64,
+}
+
+impl PlannerConfig {
+    /// The horizon and lower std bound after `env_steps` env steps of the run, planning up to
+    /// `horizon` steps (`tdmpc.horizon`).
+    pub fn scheduled(&self, horizon: usize, env_steps: u64) -> (usize, f64) {
+        if self.schedule_steps == 0 {
+            return (horizon, self.min_std);
+        }
+        let f = (env_steps as f64 / self.schedule_steps as f64).min(1.0);
+        let (h0, h1) = (self.horizon_start as f64, horizon as f64);
+        let scheduled = (h0 + f * (h1 - h0)).floor() as usize;
+        let min_std = (1.0 - f) * self.min_std_start + f * self.min_std;
+        (scheduled.clamp(1, horizon), min_std)
+    }
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            samples: 512,
+            iterations: 6,
+            legacy_horizon: None,
+            elites: 64,
+            policy_trajectories: 24,
+            temperature: 0.5,
+            min_std: 0.05,
+            max_std: 2.0,
+            schedule_steps: 0,
+            horizon_start: 1,
+            min_std_start: 0.5,
+        }
+    }
+}
+
+impl PlannerConfig {
+    /// Checks ranges against the model's `horizon` (`tdmpc.horizon`); `(field, message)` on the
+    /// first bad one.
+    pub fn validate(&self, horizon: usize) -> Result<(), (String, String)> {
+        let p = self;
+        check(
+            p.samples >= 1 && p.iterations >= 1,
+            "planner.samples",
+            "samples and iterations must be ≥ 1",
+        )?;
+        check(
+            p.legacy_horizon.is_none_or(|h| h == horizon),
+            "planner.horizon",
+            "differs from tdmpc.horizon, which the planner plans over now (one horizon for the \
+             model and the planner, as in TD-MPC2): remove planner.horizon",
+        )?;
+        check(
+            p.elites >= 1 && p.elites <= p.samples + p.policy_trajectories,
+            "planner.elites",
+            "must be 1 to samples + policy_trajectories",
+        )?;
+        check(
+            p.min_std > 0.0 && p.min_std <= p.max_std,
+            "planner.min_std",
+            "must be positive and ≤ planner.max_std",
+        )?;
+        check(
+            p.temperature.is_finite() && p.temperature > 0.0,
+            "planner.temperature",
+            "must be a positive number",
+        )?;
+        check(
+            (1..=horizon).contains(&p.horizon_start),
+            "planner.horizon_start",
+            "must be 1 to tdmpc.horizon",
+        )?;
+        check(
+            p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
+            "planner.min_std_start",
+            "must be positive and ≤ planner.max_std",
+        )?;
+        Ok(())
+    }
+}
