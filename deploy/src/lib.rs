@@ -5,6 +5,7 @@
 pub mod cash_summary;
 pub mod metrics;
 pub mod plot;
+pub mod progress;
 pub mod run_dir;
 pub mod stats;
 pub mod study;

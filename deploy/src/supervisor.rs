@@ -6,19 +6,18 @@
 //! supervisor stops them in order (final checkpoint first) instead.
 
 use std::collections::HashMap;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cash_proto::{RunConfig, RunScope};
-use indicatif::{ProgressBar, ProgressStyle};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;
 
 use crate::metrics::{self, CsvWriter, RunStats};
 use crate::plot;
+use crate::progress::Progress;
 use crate::run_dir::RunDir;
 
 /// How a run is started.
@@ -227,7 +226,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exit>();
     let mut csv = CsvWriter::open(&dir.metrics_csv(), config.learner.algorithm)?;
     let mut stats = RunStats::new(config.actor.count, config.learner.algorithm);
-    let progress = Progress::new(config.run.total_env_steps);
+    let mut progress = Progress::new(config.run.total_env_steps);
     let started = Instant::now();
 
     for p in &mut procs {
@@ -286,6 +285,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
                 }
             }
             _ = tick.tick() => {
+                progress.tick(&stats);
                 let now = tokio::time::Instant::now();
                 let mut spawned = false;
                 for p in procs.iter_mut().filter(|p| p.restart_at.is_some_and(|t| t <= now)) {
@@ -469,87 +469,5 @@ fn write_processes(dir: &RunDir, procs: &[Proc]) {
         .and_then(|()| std::fs::rename(&tmp, dir.processes_json()));
     if let Err(e) = written {
         tracing::warn!(error = %e, "processes.json not written");
-    }
-}
-
-/// The progress line: a bar on a terminal, a plain line every 10 s elsewhere (CI logs).
-struct Progress {
-    bar: Option<ProgressBar>,
-    total: u64,
-    last_line: std::cell::Cell<Instant>,
-}
-
-impl Progress {
-    fn new(total: u64) -> Self {
-        let bar = std::io::stderr().is_terminal().then(|| {
-            let bar = ProgressBar::new(total);
-            bar.set_style(
-                ProgressStyle::with_template("{elapsed_precise} [{bar:30.cyan/blue}] {human_pos}/{human_len} env steps, ETA {eta} | {msg}")
-                    .expect("valid template")
-                    .progress_chars("=> "),
-            );
-            bar
-        });
-        Self {
-            bar,
-            total,
-            last_line: std::cell::Cell::new(Instant::now()),
-        }
-    }
-
-    fn message(stats: &RunStats) -> String {
-        let recent = stats
-            .recent_return(10)
-            .map_or("-".into(), |r| format!("{r:.1}"));
-        let eval = stats
-            .evals
-            .last()
-            .map_or("-".into(), |e| format!("{:.1}", e.1));
-        format!(
-            "return {recent} | eval {eval} | {} updates, {:.0} upd/s",
-            stats.updates, stats.updates_per_s
-        )
-    }
-
-    fn update(&self, stats: &RunStats) {
-        match &self.bar {
-            Some(bar) => {
-                bar.set_position(stats.env_steps().min(self.total));
-                bar.set_message(Self::message(stats));
-            }
-            None if self.last_line.get().elapsed() >= Duration::from_secs(10) => {
-                self.last_line.set(Instant::now());
-                eprintln!(
-                    "{}/{} env steps | {}",
-                    stats.env_steps(),
-                    self.total,
-                    Self::message(stats)
-                );
-            }
-            None => {}
-        }
-    }
-
-    fn println(&self, line: String) {
-        match &self.bar {
-            Some(bar) => bar.println(line),
-            None => eprintln!("{line}"),
-        }
-    }
-
-    fn finish(&self, stats: &RunStats) {
-        match &self.bar {
-            Some(bar) => {
-                // `abandon` keeps the position (`finish` would jump to 100 % on a stopped run).
-                bar.set_position(stats.env_steps().min(self.total));
-                bar.abandon_with_message(Self::message(stats));
-            }
-            None => eprintln!(
-                "{}/{} env steps | {}",
-                stats.env_steps(),
-                self.total,
-                Self::message(stats)
-            ),
-        }
     }
 }

@@ -36,7 +36,7 @@ fn last_evaluation(tmp: &Path, name: &str, edits: &[(&str, &str)], run_id: &str)
         text = text.replace(from, to);
     }
     std::fs::write(&config, text).unwrap();
-    let stdout = common::run_to_end(&config, run_id);
+    let (stdout, _) = common::run_to_end(&config, run_id);
     let eval: f64 = stdout
         .split("last evaluation return ")
         .nth(1)

@@ -20,7 +20,23 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     let tmp = tempfile::tempdir().unwrap();
     let config = smoke_config(tmp.path(), "planner", 800, "");
     let run_id = format!("ttdmpc{}", std::process::id());
-    let stdout = common::run_to_end(&config, &run_id);
+    let (stdout, stderr) = common::run_to_end(&config, &run_id);
+    // Without a terminal the supervisor prints progress lines; the last one has every field.
+    let last = stderr
+        .lines()
+        .rev()
+        .find(|l| l.contains(" env steps | "))
+        .unwrap_or_else(|| panic!("no progress line in {stderr}"));
+    for field in [
+        "env steps/s",
+        "return ",
+        "eval ",
+        "updates, ",
+        "upd/s",
+        "ETA ",
+    ] {
+        assert!(last.contains(field), "`{field}` missing from {last}");
+    }
     let run = tmp.path().join("runs").join(&run_id);
     let planner_log = std::fs::read_to_string(run.join("logs/planner.jsonl")).unwrap();
     let answered: u64 = planner_log
@@ -76,7 +92,7 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     );
     let config = smoke_config(tmp.path(), "cash", 800, &extra);
     let cash_id = format!("tcash{}", std::process::id());
-    let stdout = common::run_to_end(&config, &cash_id);
+    let (stdout, _) = common::run_to_end(&config, &cash_id);
     assert!(stdout.contains("0 restarts"), "{stdout}");
     let cash_run = tmp.path().join("runs").join(&cash_id);
     for actor in 0..2 {
