@@ -331,7 +331,7 @@ impl Store {
         let path = self.dir.join("index.json");
         let mut bytes = serde_json::to_vec_pretty(&index).expect("the index serialises");
         bytes.push(b'\n');
-        checkpoint::write_atomically(&path, &bytes).map_err(|e| io(&path, e))
+        cash_proto::process::write_atomically(&path, &bytes).map_err(|e| io(&path, e))
     }
 }
 

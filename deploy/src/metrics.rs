@@ -170,7 +170,7 @@ impl RunStats {
         let header = text.lines().next().unwrap_or_default();
         stats.train_columns = header
             .split(',')
-            .skip(7)
+            .skip(LEADING_COLUMNS.split(',').count())
             .take_while(|&c| c != "updates_per_s")
             .map(str::to_owned)
             .collect();
@@ -323,17 +323,23 @@ fn adopt_header(path: &Path, header: &str) -> anyhow::Result<()> {
     let tdmpc = csv_header(Algorithm::Tdmpc);
     if first == HEADER_BEFORE_NAMED_COLUMNS && header == tdmpc {
         // The old columns held TD-MPC's values in the order of its names; only the termination
-        // loss is new, after the fourth (field 11 of every row).
+        // loss is new, after the fourth (where `updates_per_s` was).
+        let old: Vec<&str> = HEADER_BEFORE_NAMED_COLUMNS.split(',').collect();
+        let at = old
+            .iter()
+            .position(|&c| c == "updates_per_s")
+            .unwrap_or(old.len());
         let mut out = format!("{tdmpc}\n");
         for line in text.lines().skip(1) {
             let mut fields: Vec<&str> = line.split(',').collect();
             anyhow::ensure!(
-                fields.len() == 14,
-                "{}: row `{line}` has {} fields where its header names 14",
+                fields.len() == old.len(),
+                "{}: row `{line}` has {} fields where its header names {}",
                 path.display(),
-                fields.len()
+                fields.len(),
+                old.len()
             );
-            fields.insert(11, "");
+            fields.insert(at, "");
             out.push_str(&fields.join(","));
             out.push('\n');
         }

@@ -1,5 +1,8 @@
 //! Every shipped run config loads, passes validation and names an environment that builds.
 
+#[path = "common/files.rs"]
+mod files;
+
 #[test]
 fn every_shipped_config_loads_and_its_environment_builds() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
@@ -46,19 +49,10 @@ fn every_shipped_config_loads_and_its_environment_builds() {
 /// only under a config equal to it.
 #[test]
 fn every_committed_run_config_still_loads() {
-    fn configs(dir: &std::path::Path, found: &mut Vec<std::path::PathBuf>) {
-        for entry in std::fs::read_dir(dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                configs(&path, found);
-            } else if path.file_name().is_some_and(|n| n == "config.toml") {
-                found.push(path);
-            }
-        }
-    }
     let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
-    let mut found = Vec::new();
-    configs(std::path::Path::new(docs), &mut found);
+    let found = files::files_under(std::path::Path::new(docs), &|p| {
+        p.file_name().is_some_and(|n| n == "config.toml")
+    });
     assert!(found.len() >= 10, "{found:?}");
     for path in found {
         cash_proto::config::RunConfig::load(&path)

@@ -1,6 +1,9 @@
 //! The workspace's shape, checked from its sources: processes depend on libraries only, and no
 //! two modules of a crate import each other, directly or around a circle.
 
+#[path = "common/files.rs"]
+mod files;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
@@ -56,18 +59,7 @@ fn no_process_crate_depends_on_another() {
 /// The crate's modules (file stems under src/, directories as one module) and, for each, the
 /// other modules it names as `crate::<module>` or `super::<module>` at its top level.
 fn module_imports(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
-    fn files(dir: &Path, out: &mut Vec<PathBuf>) {
-        for entry in std::fs::read_dir(dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                files(&path, out);
-            } else if path.extension().is_some_and(|e| e == "rs") {
-                out.push(path);
-            }
-        }
-    }
-    let mut all = Vec::new();
-    files(src, &mut all);
+    let all = files::files_under(src, &|p| p.extension().is_some_and(|e| e == "rs"));
     let module_of = |path: &Path| -> Option<String> {
         let rel = path.strip_prefix(src).unwrap();
         let first = rel.components().next()?.as_os_str().to_str()?.to_owned();

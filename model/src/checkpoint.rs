@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
+use cash_proto::process::write_atomically;
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::{ModelError, Result};
@@ -72,8 +73,6 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], counters: &serde_json::Va
         .map_err(|e| err(path, e.to_string()))?;
     write_atomically(path, &bytes).map_err(|e| err(path, format!("write failed: {e}")))
 }
-
-pub use cash_proto::process::write_atomically;
 
 impl Checkpoint {
     /// Sets every named variable from the tensor of the same name, refusing a missing tensor or

@@ -17,7 +17,7 @@ use pytorch::script_values;
 use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
 use cash_model::{blas, Device, Tensor};
 use cash_planner::arc::{plan, ArcStep};
-use cash_planner::mppi::WarmStart;
+use cash_planner::sampling::WarmStart;
 use cash_proto::config::{LoopConfig, SacConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

@@ -20,9 +20,7 @@ use cash_proto::config::PlannerConfig;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
 
-use crate::sampling::{draw, exp_weights, normal, weighted_moments, ShiftTail};
-
-pub use crate::sampling::WarmStart;
+use crate::sampling::{draw, exp_weights, normal, weighted_moments, ShiftTail, WarmStart};
 
 /// One plan's settings that change over a run (TD-MPC's horizon and std schedules).
 #[derive(Debug, Clone, Copy)]
@@ -98,6 +96,7 @@ pub fn plan(
     let mut actions = vec![0.0f32; h * b * per_env * a];
     let mut elite_actions = vec![0.0f32; b * config.elites * h * a];
     let mut weights = vec![0.0f32; b * config.elites];
+    let mut elite_scores = vec![0.0f32; config.elites];
     for _ in 0..config.iterations {
         for (e, w) in warm.iter_mut().enumerate() {
             for t in 0..h {
@@ -123,7 +122,9 @@ pub fn plan(
             let mut order: Vec<usize> = (0..per_env).collect();
             order.sort_by(|&x, &y| scores[y].total_cmp(&scores[x]));
             let elite = &order[..config.elites];
-            let elite_scores: Vec<f32> = elite.iter().map(|&k| scores[k]).collect();
+            for (s, &k) in elite_scores.iter_mut().zip(elite) {
+                *s = scores[k];
+            }
             let w = &mut weights[e * config.elites..(e + 1) * config.elites];
             exp_weights(&elite_scores, config.temperature as f32, w);
             for (i, &k) in elite.iter().enumerate() {

@@ -22,7 +22,8 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::arc::{self, ArcStep};
-use crate::mppi::{self, PlanStep, WarmStart};
+use crate::mppi::{self, PlanStep};
+use crate::sampling::WarmStart;
 
 /// How long the planner sleeps at most before it looks at stop signals again.
 const IDLE_WAKE: Duration = Duration::from_secs(1);

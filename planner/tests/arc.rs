@@ -6,7 +6,7 @@
 use cash_model::loop_sac::LoopNetworks;
 use cash_model::{standard_normal, Device, Tensor, Var};
 use cash_planner::arc::{plan, ArcStep};
-use cash_planner::mppi::WarmStart;
+use cash_planner::sampling::WarmStart;
 use cash_proto::config::{LoopConfig, SacConfig};
 use rand::rngs::StdRng;
 use rand::SeedableRng;

@@ -5,7 +5,8 @@
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{standard_normal, Device, Tensor};
-use cash_planner::mppi::{estimate_value, plan, PlanStep, WarmStart};
+use cash_planner::mppi::{estimate_value, plan, PlanStep};
+use cash_planner::sampling::WarmStart;
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
