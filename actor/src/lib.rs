@@ -146,7 +146,6 @@ pub fn run(
 struct Actor<'a> {
     config: &'a RunConfig,
     index: usize,
-    node: &'a Node<Ipc>,
     /// Sleeps on the params event (budget, confirmations).
     waitset: &'a WaitSet<Ipc>,
     params: &'a ParamsIn,
@@ -231,7 +230,6 @@ impl<'a> Actor<'a> {
         Ok(Self {
             config,
             index,
-            node,
             waitset,
             params,
             transitions,
@@ -294,7 +292,7 @@ impl<'a> Actor<'a> {
     fn run_to_end(&mut self) -> anyhow::Result<()> {
         let publish_at = self.config.actor.publish_batch * self.recorder.layout.stride();
         loop {
-            if self.node.wait(Duration::ZERO).is_err() {
+            if cash_proto::process::stop_requested() {
                 tracing::info!("termination requested");
                 return Ok(());
             }

@@ -10,3 +10,4 @@ pub mod run_dir;
 pub mod stats;
 pub mod study;
 pub mod supervisor;
+pub mod tensorboard;

@@ -150,6 +150,13 @@ fn run(
         },
         outcome.wall_s
     );
+    let tensorboard = outcome.run_dir.join("tb");
+    if tensorboard.is_dir() {
+        println!(
+            "its metrics in TensorBoard: tensorboard --logdir {}",
+            tensorboard.display()
+        );
+    }
     match cash_summary(&outcome.run_dir, outcome.env_steps) {
         Ok(Some(line)) => println!("{line}"),
         Ok(None) => {}

@@ -10,6 +10,8 @@ use std::time::{Duration, Instant};
 use cash_proto::config::Algorithm;
 use cash_proto::services::{self, Ipc, MetricsIn, Sizing};
 use cash_proto::{MetricKind, MetricsSample, RunScope};
+
+use crate::tensorboard::EventWriter;
 use iceoryx2::prelude::*;
 
 /// metrics.csv's columns before the algorithm's own.
@@ -19,7 +21,7 @@ const TRAILING_COLUMNS: &str = "updates_per_s,replay_len,cause";
 
 /// The header every run wrote before the columns were named per algorithm: SAC's names, under
 /// which TD-MPC wrote its value, policy, consistency and reward losses. A TD-MPC run directory
-/// that has it gets its own header when the run continues (see [`CsvWriter::open`]).
+/// that has it gets its own header when the run continues (see [`MetricsWriter::open`]).
 const HEADER_BEFORE_NAMED_COLUMNS: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,q_loss,policy_loss,alpha,entropy,updates_per_s,replay_len,cause";
 
 /// metrics.csv's header for a run of `algorithm`: the run's columns, the algorithm's train
@@ -207,7 +209,7 @@ impl RunStats {
 /// Takes one record into `stats` and, when accepted, appends it to `csv`.
 pub fn ingest(
     stats: &mut RunStats,
-    csv: &mut CsvWriter,
+    csv: &mut MetricsWriter,
     record: &MetricsSample,
 ) -> std::io::Result<()> {
     match stats.add(record) {
@@ -216,30 +218,46 @@ pub fn ingest(
     }
 }
 
-/// metrics.csv, appended to as records arrive.
-pub struct CsvWriter {
+/// metrics.csv and, when the run keeps them, its TensorBoard event file: one row each, appended
+/// as records arrive.
+pub struct MetricsWriter {
     file: std::io::BufWriter<std::fs::File>,
+    /// The same rows as scalars (see [`tensorboard_scalars`]).
+    events: Option<EventWriter>,
+    /// metrics.csv's columns.
+    columns: Vec<String>,
     started: Instant,
     /// How many train values the run's algorithm names.
     named: usize,
 }
 
-impl CsvWriter {
+impl MetricsWriter {
     /// Opens (or continues) the metrics.csv of a run of `algorithm`, writing the header to a new
-    /// file. A file with another header is refused by name, except the one every run wrote
-    /// before the columns were named per algorithm: a TD-MPC run's is rewritten to TD-MPC's
-    /// names (atomically, every row kept, an empty `termination_loss` added), SAC's and LOOP's
-    /// are theirs already.
-    pub fn open(path: &Path, algorithm: Algorithm) -> anyhow::Result<Self> {
+    /// file, and starts an event file in `tensorboard_dir` if one is given. A metrics.csv with
+    /// another header is refused by name, except the one every run wrote before the columns
+    /// were named per algorithm: a TD-MPC run's is rewritten to TD-MPC's names (atomically,
+    /// every row kept, an empty `termination_loss` added), SAC's and LOOP's are theirs already.
+    pub fn open(
+        path: &Path,
+        tensorboard_dir: Option<&Path>,
+        algorithm: Algorithm,
+    ) -> anyhow::Result<Self> {
         let header = csv_header(algorithm);
         if path.exists() {
             adopt_header(path, &header)?;
         }
         Ok(Self {
             file: cash_proto::process::append_csv(path, &header).map_err(anyhow::Error::msg)?,
+            events: tensorboard_dir.map(EventWriter::create).transpose()?,
+            columns: header.split(',').map(str::to_string).collect(),
             started: Instant::now(),
             named: algorithm.train_columns().len(),
         })
+    }
+
+    /// The event file written to, if any.
+    pub fn event_file(&self) -> Option<&Path> {
+        self.events.as_ref().map(EventWriter::path)
     }
 
     /// Appends one accepted record; `env_steps` is the run's total at that moment.
@@ -249,42 +267,49 @@ impl CsvWriter {
         r: &MetricsSample,
         env_steps: u64,
     ) -> std::io::Result<()> {
+        let fields = self.fields(kind, r, env_steps);
+        writeln!(self.file, "{}", fields.join(","))?;
+        if let Some(events) = &mut self.events {
+            let scalars = tensorboard_scalars(kind, &self.columns, &fields);
+            events.scalars(unix_seconds(), env_steps, &scalars)?;
+        }
+        Ok(())
+    }
+
+    /// The fields of a record's row, in the order of the header.
+    fn fields(&self, kind: MetricKind, r: &MetricsSample, env_steps: u64) -> Vec<String> {
         let t = self.started.elapsed().as_secs_f64();
-        write!(
-            self.file,
-            "{t:.3},{},{},{env_steps},{},",
-            kind.name(),
-            r.source,
-            r.updates
-        )?;
+        // An empty field where there is nothing to report (NaN from the learner, or a column of
+        // another kind of row).
+        let field = |x: f32| {
+            if x.is_finite() {
+                x.to_string()
+            } else {
+                String::new()
+            }
+        };
+        let mut fields = vec![
+            format!("{t:.3}"),
+            kind.name().to_string(),
+            r.source.to_string(),
+            env_steps.to_string(),
+            r.updates.to_string(),
+        ];
         match kind {
             MetricKind::Episode | MetricKind::Eval => {
-                let empty = ",".repeat(self.named + 3);
-                writeln!(
-                    self.file,
-                    "{},{}{empty}",
-                    r.episode_return, r.episode_length
-                )
+                fields.push(field(r.episode_return));
+                fields.push(r.episode_length.to_string());
+                fields.resize(self.columns.len(), String::new());
             }
             MetricKind::Train => {
-                // An empty field where the learner had nothing to report (NaN).
-                let field = |x: f32| {
-                    if x.is_finite() {
-                        x.to_string()
-                    } else {
-                        String::new()
-                    }
-                };
-                let named: Vec<String> = r.values[..self.named].iter().map(|&x| field(x)).collect();
-                writeln!(
-                    self.file,
-                    ",,{},{},{},",
-                    named.join(","),
-                    field(r.updates_per_s),
-                    r.replay_len
-                )
+                fields.extend([String::new(), String::new()]);
+                fields.extend(r.values[..self.named].iter().map(|&x| field(x)));
+                fields.push(field(r.updates_per_s));
+                fields.push(r.replay_len.to_string());
+                fields.push(String::new());
             }
         }
+        fields
     }
 
     /// Appends a `restart` row: `process` exited with `cause` and is being restarted.
@@ -306,13 +331,40 @@ impl CsvWriter {
         self.file.flush()
     }
 
-    /// Pushes buffered rows to the file.
+    /// Pushes buffered rows to the files.
     pub fn flush(&mut self) -> std::io::Result<()> {
+        if let Some(events) = &mut self.events {
+            events.flush()?;
+        }
         self.file.flush()
     }
 }
 
-/// Makes the existing metrics.csv at `path` carry `header` (see [`CsvWriter::open`]).
+/// A metrics.csv row as TensorBoard scalars, each numeric field under `<kind>/<column>`
+/// (`eval/episode_return`, `train/value_loss`), stable across runs. The row's time and env
+/// steps are the event's own; its source (which actor) and empty fields are no scalar.
+pub fn tensorboard_scalars(
+    kind: MetricKind,
+    columns: &[String],
+    fields: &[String],
+) -> Vec<(String, f32)> {
+    const NOT_SCALARS: [&str; 4] = ["wall_s", "kind", "source", "env_steps"];
+    columns
+        .iter()
+        .zip(fields)
+        .filter(|(c, _)| !NOT_SCALARS.contains(&c.as_str()))
+        .filter_map(|(c, f)| Some((format!("{}/{c}", kind.name()), f.parse::<f32>().ok()?)))
+        .collect()
+}
+
+fn unix_seconds() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs_f64()
+}
+
+/// Makes the existing metrics.csv at `path` carry `header` (see [`MetricsWriter::open`]).
 fn adopt_header(path: &Path, header: &str) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
@@ -397,7 +449,7 @@ mod tests {
     fn the_learners_exit_report_gives_counts_and_no_losses_and_restarts_are_rows() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("metrics.csv");
-        let mut csv = CsvWriter::open(&path, Algorithm::Sac).unwrap();
+        let mut csv = MetricsWriter::open(&path, None, Algorithm::Sac).unwrap();
         let mut stats = RunStats::new(1, Algorithm::Sac);
         let mut train = record(MetricKind::Train, 0, 900, 0.0);
         train.updates = 500;
@@ -446,7 +498,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         for algorithm in [Algorithm::Sac, Algorithm::Tdmpc, Algorithm::Loop] {
             let path = tmp.path().join(format!("{algorithm:?}.csv"));
-            let mut csv = CsvWriter::open(&path, algorithm).unwrap();
+            let mut csv = MetricsWriter::open(&path, None, algorithm).unwrap();
             let mut stats = RunStats::new(1, algorithm);
             ingest(
                 &mut stats,
@@ -496,7 +548,7 @@ mod tests {
         ];
         let old = format!("{HEADER_BEFORE_NAMED_COLUMNS}\n{}\n", old_rows.join("\n"));
         std::fs::write(&path, &old).unwrap();
-        let mut csv = CsvWriter::open(&path, Algorithm::Tdmpc).unwrap();
+        let mut csv = MetricsWriter::open(&path, None, Algorithm::Tdmpc).unwrap();
         csv.write(
             MetricKind::Train,
             &train(100, [0.3, -2.5, 0.002, 0.4, 0.1]),
@@ -528,9 +580,9 @@ mod tests {
         // run directory of another algorithm: refused by name, and left as it was.
         let sac = tmp.path().join("sac.csv");
         std::fs::write(&sac, &old).unwrap();
-        assert!(CsvWriter::open(&sac, Algorithm::Sac).is_ok());
+        assert!(MetricsWriter::open(&sac, None, Algorithm::Sac).is_ok());
         assert_eq!(std::fs::read_to_string(&sac).unwrap(), old);
-        let e = CsvWriter::open(&path, Algorithm::Sac)
+        let e = MetricsWriter::open(&path, None, Algorithm::Sac)
             .err()
             .unwrap()
             .to_string();

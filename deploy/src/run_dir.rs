@@ -82,6 +82,10 @@ impl RunDir {
     pub fn metrics_csv(&self) -> PathBuf {
         self.root.join("metrics.csv")
     }
+    /// TensorBoard's event files (`supervisor.tensorboard`).
+    pub fn tensorboard(&self) -> PathBuf {
+        self.root.join("tb")
+    }
     /// The learning curves.
     pub fn curves_png(&self) -> PathBuf {
         self.root.join("curves.png")

@@ -15,7 +15,7 @@ use cash_proto::{RunConfig, RunScope};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;
 
-use crate::metrics::{self, CsvWriter, RunStats};
+use crate::metrics::{self, MetricsWriter, RunStats};
 use crate::plot;
 use crate::progress::Progress;
 use crate::run_dir::RunDir;
@@ -224,7 +224,12 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         stop_metrics.clone(),
     );
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exit>();
-    let mut csv = CsvWriter::open(&dir.metrics_csv(), config.learner.algorithm)?;
+    let tensorboard = config.supervisor.tensorboard.then(|| dir.tensorboard());
+    let mut csv = MetricsWriter::open(
+        &dir.metrics_csv(),
+        tensorboard.as_deref(),
+        config.learner.algorithm,
+    )?;
     let mut stats = RunStats::new(config.actor.count, config.learner.algorithm);
     let mut progress = Progress::new(config.run.total_env_steps);
     let started = Instant::now();

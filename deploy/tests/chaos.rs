@@ -19,7 +19,10 @@ mod common;
 mod procs;
 #[path = "common/smoke.rs"]
 mod smoke;
-use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for};
+use procs::{
+    all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for,
+    wait_until_gone,
+};
 use smoke::smoke_config;
 
 const TOTAL: u64 = 12_000;
@@ -84,9 +87,7 @@ fn fifty_random_kills_lose_no_transition_and_leave_nothing_behind() {
             let children = all_pids(&dir);
             kill(child.id(), libc::SIGKILL);
             let _ = child.wait_with_output();
-            wait_for(30, "the children to die with the supervisor", || {
-                children.iter().all(|&p| gone(p))
-            });
+            wait_until_gone(30, &children);
             child = supervisor(&config, &id);
             wait_for(30, "the resumed run's learner", || {
                 pid_of(&dir, "learner").is_some_and(|p| !children.contains(&p))

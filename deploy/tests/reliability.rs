@@ -10,7 +10,13 @@ use cash_proto::RunScope;
 
 #[path = "common/procs.rs"]
 mod procs;
-use procs::{all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for};
+#[path = "common/tensorboard.rs"]
+mod tensorboard;
+use procs::{
+    all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for,
+    wait_until_gone,
+};
+use tensorboard::assert_tensorboard_matches_metrics;
 
 /// A small, fast run: 64-wide networks, short seed phase, frequent checkpoints.
 fn small_config(dir: &Path, total_env_steps: u64) -> PathBuf {
@@ -316,6 +322,10 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     // Both made exactly the updates the ratio asks for: the learner ends the run, not SIGTERM.
     assert_eq!(uninterrupted["updates"], due_updates(5000));
     assert_eq!(resumed["updates"], due_updates(5000));
+    // TensorBoard reads both starts' event files as the one metrics.csv.
+    let event_files = std::fs::read_dir(dir.join("tb")).unwrap().count();
+    assert_eq!(event_files, 2, "one event file per start");
+    assert_tensorboard_matches_metrics(&dir);
 }
 
 #[test]
@@ -391,9 +401,7 @@ fn the_children_die_with_a_killed_supervisor_and_the_run_resumes() {
     assert_eq!(children.len(), 2, "learner and actor");
     kill(child.id(), libc::SIGKILL);
     let _ = finish(child);
-    wait_for(20, "the children to exit", || {
-        children.iter().all(|&p| gone(p))
-    });
+    wait_until_gone(20, &children);
     assert!(
         log_of(&dir, "learner").contains("checkpoint written"),
         "a clean stop"

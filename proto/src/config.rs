@@ -420,6 +420,9 @@ pub struct SupervisorConfig {
     pub stop_timeout_ms: u64,
     /// Seconds between redraws of curves.png.
     pub plot_every_s: u64,
+    /// Write every metrics.csv row as TensorBoard scalars too, into `runs/<id>/tb/` (a new
+    /// event file each time the run is started or resumed; `tensorboard --logdir runs`).
+    pub tensorboard: bool,
 }
 
 impl Default for SupervisorConfig {
@@ -431,6 +434,7 @@ impl Default for SupervisorConfig {
             restart_backoff_max_ms: 8000,
             stop_timeout_ms: 10_000,
             plot_every_s: 10,
+            tensorboard: true,
         }
     }
 }

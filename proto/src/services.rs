@@ -167,11 +167,18 @@ fn ready_event(
 }
 
 /// Sleeps on `waitset` until an attached event arrives or `timeout` passes. Returns `Ok(false)`
-/// when SIGTERM or SIGINT arrived, so that the caller stops cleanly.
+/// when SIGTERM or SIGINT arrived, now or at any time before (see
+/// [`stop_requested`](crate::process::stop_requested)), so that the caller stops cleanly.
 pub fn sleep_until_woken(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<bool, ServiceError> {
     use iceoryx2::waitset::WaitSetRunResult;
+    if crate::process::stop_requested() {
+        return Ok(false);
+    }
     match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout) {
-        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => Ok(false),
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+            crate::process::note_stop_request();
+            Ok(false)
+        }
         Ok(_) => Ok(true),
         Err(e) => Err(ServiceError::Iceoryx {
             what: "waiting on the wait set".into(),

@@ -61,6 +61,33 @@ pub(crate) fn gone(pid: u32) -> bool {
     }
 }
 
+/// Waits until every process in `pids` is gone, failing the test after `secs` seconds with the
+/// command line of each one still alive (which process ignored its stop).
+pub(crate) fn wait_until_gone(secs: u64, pids: &[u32]) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        let alive: Vec<String> = pids
+            .iter()
+            .filter(|&&p| !gone(p))
+            .map(|&p| {
+                let cmdline = std::fs::read(format!("/proc/{p}/cmdline")).unwrap_or_default();
+                format!(
+                    "{p}: {}",
+                    String::from_utf8_lossy(&cmdline).replace('\0', " ")
+                )
+            })
+            .collect();
+        if alive.is_empty() {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "still alive {secs} s after the supervisor died: {alive:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// Every pid in the run's process table.
 pub(crate) fn all_pids(dir: &Path) -> Vec<u32> {
     let text = std::fs::read_to_string(dir.join("processes.json")).unwrap();
