@@ -292,7 +292,7 @@ impl<'a> Actor<'a> {
     fn run_to_end(&mut self) -> anyhow::Result<()> {
         let publish_at = self.config.actor.publish_batch * self.recorder.layout.stride();
         loop {
-            if cash_proto::process::stop_requested() {
+            if services::stop_requested() {
                 tracing::info!("termination requested");
                 return Ok(());
             }

@@ -173,7 +173,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, run_dir: &Path) -> anyhow::Resu
     learner.publish(&params)?;
     let mut window = Window::new(learner.counters.updates);
     loop {
-        if cash_proto::process::stop_requested() {
+        if services::stop_requested() {
             tracing::info!("termination requested");
             break;
         }

@@ -1,7 +1,6 @@
 //! What every process of a run shares at start: its command line, its log, its thread count.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::{RunConfig, RunScope};
 
@@ -114,34 +113,6 @@ pub fn retain_freed_memory() {
     }
 }
 
-/// Set once a stop signal was seen, and never cleared.
-///
-/// Why: iceoryx2 keeps only the last signal and hands it to whichever check reads it first (its
-/// `SignalHandler::last_signal` swaps the slot empty; wait sets and `Node::wait` read it the
-/// same way). A check whose answer was not acted on — a plan request cut short by the signal,
-/// after which the actor falls back to its policy network — ate the stop: the actor then ran on
-/// with its supervisor dead. Every check goes through [`stop_requested`] and this latch instead.
-static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
-
-/// Whether SIGTERM or SIGINT arrived at any time since [`capture_stop_signals`]; once true,
-/// true for the rest of the process.
-pub fn stop_requested() -> bool {
-    if STOP_REQUESTED.load(Ordering::Acquire) {
-        return true;
-    }
-    let requested = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
-    if requested {
-        note_stop_request();
-    }
-    requested
-}
-
-/// Records a stop request that another iceoryx2 call (a wait set's wait) took from the signal
-/// slot, so that [`stop_requested`] answers true from now on.
-pub(crate) fn note_stop_request() {
-    STOP_REQUESTED.store(true, Ordering::Release);
-}
-
 /// Captures SIGTERM and SIGINT as stop requests from here on; true if one came already.
 ///
 /// Why this runs first: iceoryx2 installs its signal capture when a process first asks about
@@ -150,7 +121,7 @@ pub(crate) fn note_stop_request() {
 /// store, the HTTP listener) died by the signal instead of stopping cleanly. Captured here, a
 /// stop that arrives during start-up is taken by the first wait on the wait set.
 pub fn capture_stop_signals() -> bool {
-    stop_requested()
+    crate::services::stop_requested()
 }
 
 /// `main` of a process binary that takes only the common [`ProcessArgs`]: parses them (with

@@ -9,6 +9,7 @@
 //! process (whose dead predecessor still counts until cleaned) finds a free port.
 
 use std::fmt::Debug;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
@@ -166,17 +167,45 @@ fn ready_event(
         .map_err(ctx(format!("opening event service {full}")))
 }
 
+/// Set once a stop signal was seen, and never cleared.
+///
+/// Why: iceoryx2 keeps only the last signal and hands it to whichever check reads it first (its
+/// `SignalHandler::last_signal` swaps the slot empty; wait sets and `Node::wait` read it the
+/// same way). A check whose answer was not acted on — a plan request cut short by the signal,
+/// after which the actor falls back to its policy network — ate the stop: the actor then ran on
+/// with its supervisor dead. Every check goes through [`stop_requested`] and this latch instead.
+static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+/// Whether SIGTERM or SIGINT arrived at any time since [`capture_stop_signals`](crate::process::capture_stop_signals); once true,
+/// true for the rest of the process.
+pub fn stop_requested() -> bool {
+    if STOP_REQUESTED.load(Ordering::Acquire) {
+        return true;
+    }
+    let requested = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+    if requested {
+        note_stop_request();
+    }
+    requested
+}
+
+/// Records a stop request that another iceoryx2 call (a wait set's wait) took from the signal
+/// slot, so that [`stop_requested`] answers true from now on.
+fn note_stop_request() {
+    STOP_REQUESTED.store(true, Ordering::Release);
+}
+
 /// Sleeps on `waitset` until an attached event arrives or `timeout` passes. Returns `Ok(false)`
 /// when SIGTERM or SIGINT arrived, now or at any time before (see
-/// [`stop_requested`](crate::process::stop_requested)), so that the caller stops cleanly.
+/// [`stop_requested`]), so that the caller stops cleanly.
 pub fn sleep_until_woken(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<bool, ServiceError> {
     use iceoryx2::waitset::WaitSetRunResult;
-    if crate::process::stop_requested() {
+    if stop_requested() {
         return Ok(false);
     }
     match waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout) {
         Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-            crate::process::note_stop_request();
+            note_stop_request();
             Ok(false)
         }
         Ok(_) => Ok(true),

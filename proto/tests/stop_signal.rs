@@ -5,8 +5,8 @@
 
 use std::time::{Duration, Instant};
 
-use cash_proto::process::{capture_stop_signals, stop_requested};
-use cash_proto::services::sleep_until_woken;
+use cash_proto::process::capture_stop_signals;
+use cash_proto::services::{sleep_until_woken, stop_requested};
 use iceoryx2::prelude::*;
 
 #[test]
