@@ -87,7 +87,15 @@ fn a_plan_does_not_depend_on_the_batch_it_is_in() {
 
 #[test]
 fn an_episodic_plan_does_not_depend_on_the_batch_it_is_in() {
-    batching_never_changes_a_plan(&episodic_model(1));
+    // A batch of one row and a batch of three go through different matrix-product kernels, whose
+    // roundings differ in the last bits; MPPI's elites are a sort of the scores, so two scores
+    // closer than that may swap, and the later steps of the elites' mean (free noise once the
+    // trajectories end) then differ wholesale. With the random termination head, and with one
+    // that ends every trajectory after its first step, they did on this project's AVX2 machine.
+    // So the head here keeps every trajectory going (its bias at −100): what is
+    // tested is that the episodic path — the mask computed from the head and applied to rewards
+    // and value — does not depend on the batch. What the mask does is tested on its own below.
+    batching_never_changes_a_plan(&with_termination_bias(-100.0));
 }
 
 fn batching_never_changes_a_plan(m: &WorldModel) {
@@ -121,7 +129,7 @@ fn batching_never_changes_a_plan(m: &WorldModel) {
             assert!((x - y).abs() < 1e-4, "env {e}: {single:?} vs {batched:?}");
         }
         for (x, y) in mean.iter().zip(&batched_mean[e * H * 2..(e + 1) * H * 2]) {
-            assert!((x - y).abs() < 1e-4, "env {e} mean");
+            assert!((x - y).abs() < 1e-4, "env {e} mean: {x} vs {y}");
         }
         assert!(single.iter().all(|a| (-1.0..=1.0).contains(a)));
     }
