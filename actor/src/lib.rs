@@ -70,6 +70,9 @@ struct Batch {
     envs: Vec<Box<dyn Env>>,
     obs: Vec<f32>,
     next_obs: Vec<f32>,
+    /// The actions decided for the next step, in [-1, 1]: what the transitions record.
+    unit: Vec<f32>,
+    /// The same actions in the environment's bounds, what it is stepped with.
     actions: Vec<f32>,
     returns: Vec<f64>,
     lengths: Vec<u32>,
@@ -93,6 +96,7 @@ impl Batch {
             envs,
             obs: vec![0.0; n * spec.obs_dim],
             next_obs: vec![0.0; n * spec.obs_dim],
+            unit: vec![0.0; n * spec.act_dim],
             actions: vec![0.0; n * spec.act_dim],
             returns: vec![0.0; n],
             lengths: vec![0; n],
@@ -158,8 +162,6 @@ struct Actor<'a> {
     spec: cash_sim::EnvSpec,
     batch: Batch,
     recorder: Recorder,
-    /// The planner's actions in [-1, 1], before they are mapped to the env's bounds.
-    unit: Vec<f32>,
     summary: ActorSummary,
     /// Agent steps recorded as bad as of the last sample sent: the next sample's span covers
     /// the ones since, which carry no record.
@@ -237,7 +239,6 @@ impl<'a> Actor<'a> {
             planner,
             cash,
             policy,
-            unit: vec![0.0; n_envs * spec.act_dim],
             recorder: Recorder::new(layout, index, config.actor.publish_batch + n_envs),
             spec,
             batch,
@@ -357,12 +358,9 @@ impl<'a> Actor<'a> {
     fn act(&mut self) -> anyhow::Result<()> {
         let env_steps = self.summary.env_steps;
         if env_steps < self.seed_steps || self.policy.header.is_none() {
-            let spec = &self.spec;
-            for (i, a) in self.batch.actions.iter_mut().enumerate() {
-                let d = i % spec.act_dim;
-                *a = self
-                    .rng
-                    .random_range(spec.action_low[d]..=spec.action_high[d]);
+            // Uniform over the action box, as the references' seed phase.
+            for u in &mut self.batch.unit {
+                *u = self.rng.random_range(-1.0..=1.0);
             }
             return Ok(());
         }
@@ -373,12 +371,16 @@ impl<'a> Actor<'a> {
                 Ok(client.query(state, candidates, estimates, timeout)?)
             };
             let ctx = (&self.policy, planner, env_steps);
-            let (batch, spec, rng, unit) =
-                (&mut self.batch, &self.spec, &mut self.rng, &mut self.unit);
-            cash_actions(cash, batch, spec, ctx, &mut query, rng, unit)
+            let (batch, spec, rng) = (&mut self.batch, &self.spec, &mut self.rng);
+            cash_actions(cash, batch, spec, ctx, &mut query, rng)
         } else {
-            let (batch, rng, unit) = (&mut self.batch, &mut self.rng, &mut self.unit);
-            online_actions(batch, &self.policy, planner, env_steps, rng, unit)
+            online_actions(
+                &mut self.batch,
+                &self.policy,
+                planner,
+                env_steps,
+                &mut self.rng,
+            )
         }
     }
 
@@ -499,21 +501,28 @@ fn online_actions(
     planner: Option<&PlanClient>,
     env_steps: u64,
     rng: &mut StdRng,
-    unit: &mut [f32],
 ) -> anyhow::Result<()> {
     let n_envs = batch.envs.len();
     if let Some(client) = planner {
         let mask = batch.reset_mask();
-        match client.plan(&batch.obs, mask, true, env_steps, unit, PLAN_TIMEOUT) {
+        match client.plan(
+            &batch.obs,
+            mask,
+            true,
+            env_steps,
+            &mut batch.unit,
+            PLAN_TIMEOUT,
+        ) {
             Ok(_) => {
-                policy.to_bounds(unit, &mut batch.actions);
                 batch.just_reset.fill(false);
                 return Ok(());
             }
             Err(e) => tracing::warn!(error = %e, "no plan; acting with the policy network"),
         }
     }
-    policy.act(&batch.obs, n_envs, false, rng, &mut batch.actions)
+    let unit = policy.act_unit(&batch.obs, n_envs, false, rng)?;
+    batch.unit.copy_from_slice(&unit);
+    Ok(())
 }
 
 /// Mode `cash`: each environment whose steps are up decides which policy it follows, then the
@@ -526,7 +535,6 @@ fn cash_actions(
     (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
     query: &mut cash_mode::Query<'_>,
     rng: &mut StdRng,
-    unit: &mut [f32],
 ) -> anyhow::Result<()> {
     let (o, a) = (spec.obs_dim, spec.act_dim);
     let n_envs = batch.envs.len();
@@ -556,11 +564,11 @@ fn cash_actions(
         batch.just_reset[e] |= before != cash.following(e);
     }
     if cached.iter().any(Option::is_none) {
-        online_actions(batch, policy, planner, env_steps, rng, unit)?;
+        online_actions(batch, policy, planner, env_steps, rng)?;
     }
     for (e, u) in cached.iter().enumerate() {
         if let Some(u) = u {
-            policy.to_bounds(u, &mut batch.actions[e * a..(e + 1) * a]);
+            batch.unit[e * a..(e + 1) * a].copy_from_slice(u);
         }
     }
     Ok(())
@@ -627,11 +635,13 @@ impl Recorder {
 }
 
 impl Batch {
-    /// Steps every environment once with `actions`, records the transitions and finished
-    /// episodes, counts the env steps, and resets environments whose episode ended or whose
-    /// simulation diverged (that step is not recorded).
+    /// Steps every environment once with `unit` (mapped to the bounds), records the transitions
+    /// (their actions as decided, in [-1, 1]) and finished episodes, counts the env steps, and
+    /// resets environments whose episode ended or whose simulation diverged (that step is not
+    /// recorded).
     fn step(&mut self, out: &mut Recorder, summary: &mut ActorSummary, rng: &mut StdRng) {
         let (o, a) = (out.layout.obs_dim, out.layout.act_dim);
+        self.envs[0].spec().to_bounds(&self.unit, &mut self.actions);
         for e in 0..self.envs.len() {
             let action = &self.actions[e * a..(e + 1) * a];
             let next = &mut self.next_obs[e * o..(e + 1) * o];
@@ -658,7 +668,7 @@ impl Batch {
             out.layout.push(
                 &mut out.records,
                 obs,
-                action,
+                &self.unit[e * a..(e + 1) * a],
                 outcome.reward as f32,
                 next,
                 outcome.terminated,
@@ -774,7 +784,8 @@ mod tests {
                 .collect(),
             obs: vec![0.0; 2 * o],
             next_obs: vec![0.0; 2 * o],
-            actions: vec![0.1; 2 * a],
+            unit: vec![0.1; 2 * a],
+            actions: vec![0.0; 2 * a],
             returns: vec![0.0; 2],
             lengths: vec![0; 2],
             just_reset: vec![true; 2],
@@ -816,5 +827,48 @@ mod tests {
             "2 envs × 2 agent steps × action repeat 2"
         );
         assert!(out.episodes.is_empty());
+    }
+
+    #[test]
+    fn a_transition_records_the_decided_action_and_the_env_steps_in_its_bounds() {
+        // Humanoid's bounds are [-0.4, 0.4]: 0.5 decided is 0.2 applied.
+        let mut batch = Batch {
+            envs: vec![cash_sim::make(EnvId::HumanoidV5, 1).unwrap()],
+            obs: Vec::new(),
+            next_obs: Vec::new(),
+            unit: vec![0.5; 17],
+            actions: vec![0.0; 17],
+            returns: vec![0.0],
+            lengths: vec![0],
+            just_reset: vec![true],
+            repeat: 1,
+        };
+        let spec = batch.envs[0].spec().clone();
+        let (o, a) = (spec.obs_dim, spec.act_dim);
+        batch.obs = vec![0.0; o];
+        batch.next_obs = vec![0.0; o];
+        batch.envs[0].reset(3, &mut batch.obs);
+        let mut reference = cash_sim::make(EnvId::HumanoidV5, 1).unwrap();
+        let mut expected = vec![0.0; o];
+        reference.reset(3, &mut expected);
+        let mut applied = vec![0.0; a];
+        spec.to_bounds(&[0.5; 17], &mut applied);
+        assert!(
+            applied.iter().all(|x| (x - 0.2).abs() < 1e-6),
+            "{applied:?}"
+        );
+        reference.step(&applied, &mut expected).unwrap();
+
+        let layout = TransitionLayout {
+            obs_dim: o,
+            act_dim: a,
+        };
+        let mut out = Recorder::new(layout, 0, 1);
+        let mut rng = StdRng::seed_from_u64(0);
+        batch.step(&mut out, &mut ActorSummary::default(), &mut rng);
+        let record = &out.records[..layout.stride()];
+        assert_eq!(&record[layout.action()..layout.reward()], &[0.5; 17][..]);
+        let next = &record[layout.next_obs()..layout.next_obs() + o];
+        assert_eq!(next, &expected[..], "stepped with 0.2");
     }
 }

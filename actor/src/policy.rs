@@ -17,8 +17,8 @@ use rand::rngs::StdRng;
 pub(crate) struct ActorPolicy {
     net: Net,
     layout: FlatLayout,
-    low: Vec<f32>,
-    high: Vec<f32>,
+    /// The environment's shapes and action bounds.
+    spec: EnvSpec,
     /// Header of the parameters in use; `None` until the first set arrived.
     pub(crate) header: Option<ParamsHeader>,
 }
@@ -61,8 +61,7 @@ impl ActorPolicy {
         Ok(Self {
             net,
             layout,
-            low: spec.action_low.clone(),
-            high: spec.action_high.clone(),
+            spec: spec.clone(),
             header: None,
         })
     }
@@ -111,7 +110,7 @@ impl ActorPolicy {
         deterministic: bool,
         rng: &mut StdRng,
     ) -> anyhow::Result<Vec<f32>> {
-        let act_dim = self.low.len();
+        let act_dim = self.spec.act_dim;
         let obs = Tensor::from_slice(obs, (n, obs.len() / n), &Device::Cpu)?;
         let unit = match &self.net {
             Net::Sac(p) if deterministic => p.mean_action(&obs)?,
@@ -172,11 +171,7 @@ impl ActorPolicy {
 
     /// Maps actions in [-1, 1] (the networks' and the planner's) to the environment's bounds.
     pub(crate) fn to_bounds(&self, unit: &[f32], out: &mut [f32]) {
-        let act_dim = self.low.len();
-        for (i, (o, u)) in out.iter_mut().zip(unit).enumerate() {
-            let (lo, hi) = (self.low[i % act_dim], self.high[i % act_dim]);
-            *o = lo + (u + 1.0) * 0.5 * (hi - lo);
-        }
+        self.spec.to_bounds(unit, out);
     }
 }
 

@@ -111,8 +111,9 @@ struct Learner<'a> {
     config: &'a RunConfig,
     algorithm: Algorithm,
     layout: TransitionLayout,
-    act_low: Vec<f32>,
-    act_high: Vec<f32>,
+    /// The environment's action bounds, for replay segments of the first format (actions in
+    /// the bounds; the actors record [-1, 1] now).
+    spec: cash_sim::EnvSpec,
     counters: Counters,
     pace: Pace,
     /// Since when each actor's stream has had a sample waiting past a gap (see `intake`).
@@ -281,8 +282,7 @@ impl<'a> Learner<'a> {
                 obs_dim: spec.obs_dim,
                 act_dim: spec.act_dim,
             },
-            act_low: spec.action_low.clone(),
-            act_high: spec.action_high.clone(),
+            spec,
             counters: Counters {
                 actor_env_steps: vec![0; config.actor.count],
                 layout_hash,
@@ -410,10 +410,9 @@ impl Learner<'_> {
                 tracing::warn!(error = %e, actor, "transition refused");
                 continue;
             }
-            for (d, x) in action.iter_mut().enumerate() {
-                let (lo, hi) = (self.act_low[d], self.act_high[d]);
-                let env_action = record[layout.action() + d].clamp(lo, hi);
-                *x = 2.0 * (env_action - lo) / (hi - lo) - 1.0;
+            // The actors record the actions they decided, in [-1, 1], the networks' units.
+            for (x, &u) in action.iter_mut().zip(&record[layout.action()..]) {
+                *x = u.clamp(-1.0, 1.0);
             }
             self.algorithm.push(
                 (head.actor, record[layout.env()] as u32),
@@ -545,11 +544,17 @@ impl Learner<'_> {
         let durable = self.counters.replay_log;
         let (mut index, mut after_checkpoint, mut failure) = (0u64, 0u64, None);
         let stride = self.layout.stride();
-        let (log, recovery) = ReplayLog::open(dir, self.layout, |entry| {
+        let (log, recovery) = ReplayLog::open(dir, self.layout, |mut entry| {
             if index >= durable.entries {
                 after_checkpoint += (entry.records.len() / stride) as u64;
             }
             index += 1;
+            if entry.env_bounds {
+                let actions = self.layout.action()..self.layout.action() + self.layout.act_dim;
+                for record in entry.records.chunks_exact_mut(stride) {
+                    self.spec.to_unit(&mut record[actions.clone()]);
+                }
+            }
             if failure.is_none() {
                 failure = self.accept(entry.head, &entry.records, None).err();
             }

@@ -14,6 +14,11 @@
 //! little-endian f32. Reading stops at the first entry that is torn or fails its checksum: the
 //! segment is cut there (the damage reported with file and offset, never loaded as data) and any
 //! later segments are set aside as `*.after-damage`, since a gap would join unrelated transitions.
+//!
+//! Two formats, told apart by the magic: `CASHRPL2` segments hold the actions as the actor
+//! decided them, in [-1, 1]; `CASHRPL1` segments (written before, by actors that recorded the
+//! environment's bounds) are read with [`Entry::env_bounds`] set, for the learner to map back as
+//! it did then. A log whose last segment is of the first format continues in a new segment.
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
@@ -22,7 +27,10 @@ use std::path::{Path, PathBuf};
 use cash_proto::TransitionLayout;
 use serde::{Deserialize, Serialize};
 
-const MAGIC: &[u8; 8] = b"CASHRPL1";
+/// The magic of the segments written now: actions in [-1, 1].
+const MAGIC: &[u8; 8] = b"CASHRPL2";
+/// The magic of the first format's segments: actions in the environment's bounds.
+const MAGIC_ENV_BOUNDS: &[u8; 8] = b"CASHRPL1";
 const HEADER_BYTES: u64 = 24;
 const ENTRY_HEAD: usize = 8;
 const PAYLOAD_HEAD: usize = 16;
@@ -48,6 +56,9 @@ pub struct Entry {
     pub head: SampleHead,
     /// The records, `stride` floats each.
     pub records: Vec<f32>,
+    /// The records' actions are in the environment's bounds, not in [-1, 1] (a segment of the
+    /// first format).
+    pub env_bounds: bool,
 }
 
 /// Where the log ends: the segment being written and how many entries the log holds.
@@ -121,14 +132,21 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b[at..at + 4].try_into().expect("four bytes"))
 }
 
-/// Reads one segment's entries into `each`; returns the length of its valid prefix and the
-/// damage past it, if any.
+/// What reading one segment found: the length of its valid prefix, the damage past it, and
+/// whether it is of the first format (actions in the environment's bounds).
+struct SegmentRead {
+    valid: u64,
+    damage: Option<String>,
+    env_bounds: bool,
+}
+
+/// Reads one segment's entries into `each`.
 fn read_segment(
     path: &Path,
     layout: TransitionLayout,
     each: &mut dyn FnMut(Entry),
     recovery: &mut Recovery,
-) -> anyhow::Result<(u64, Option<String>)> {
+) -> anyhow::Result<SegmentRead> {
     let mut bytes = Vec::new();
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
@@ -137,10 +155,16 @@ fn read_segment(
         |offset: usize, what: &str| Some(format!("{}: offset {offset}: {what}", path.display()));
     if bytes.len() < HEADER_BYTES as usize {
         // A header torn by a kill right after the segment was created: no entry yet.
-        return Ok((0, damage(0, "torn segment header")));
+        return Ok(SegmentRead {
+            valid: 0,
+            damage: damage(0, "torn segment header"),
+            env_bounds: false,
+        });
     }
+    let header = header_bytes(layout);
+    let env_bounds = &bytes[..8] == MAGIC_ENV_BOUNDS;
     anyhow::ensure!(
-        bytes[..HEADER_BYTES as usize] == header_bytes(layout),
+        (&bytes[..8] == MAGIC || env_bounds) && bytes[8..HEADER_BYTES as usize] == header[8..],
         "{}: not a replay segment of this run's transition layout (observation {}, action {}); \
          left as it is",
         path.display(),
@@ -151,26 +175,39 @@ fn read_segment(
     let mut at = HEADER_BYTES as usize;
     while at < bytes.len() {
         if bytes.len() - at < ENTRY_HEAD {
-            return Ok((at as u64, damage(at, "torn entry header")));
+            return Ok(SegmentRead {
+                valid: at as u64,
+                damage: damage(at, "torn entry header"),
+                env_bounds,
+            });
         }
         let len = u32_at(&bytes, at) as usize;
         let crc = u32_at(&bytes, at + 4);
         let body = at + ENTRY_HEAD;
         if len < PAYLOAD_HEAD || !(len - PAYLOAD_HEAD).is_multiple_of(stride_bytes) {
-            return Ok((
-                at as u64,
-                damage(
+            return Ok(SegmentRead {
+                valid: at as u64,
+                damage: damage(
                     at,
                     &format!("entry length {len} is not a whole number of records"),
                 ),
-            ));
+                env_bounds,
+            });
         }
         if bytes.len() - body < len {
-            return Ok((at as u64, damage(at, "torn entry")));
+            return Ok(SegmentRead {
+                valid: at as u64,
+                damage: damage(at, "torn entry"),
+                env_bounds,
+            });
         }
         let payload = &bytes[body..body + len];
         if crc32fast::hash(payload) != crc {
-            return Ok((at as u64, damage(at, "checksum mismatch")));
+            return Ok(SegmentRead {
+                valid: at as u64,
+                damage: damage(at, "checksum mismatch"),
+                env_bounds,
+            });
         }
         let records = payload[PAYLOAD_HEAD..]
             .chunks_exact(4)
@@ -187,10 +224,15 @@ fn read_segment(
                 ),
             },
             records,
+            env_bounds,
         });
         at = body + len;
     }
-    Ok((at as u64, None))
+    Ok(SegmentRead {
+        valid: at as u64,
+        damage: None,
+        env_bounds,
+    })
 }
 
 impl ReplayLog {
@@ -209,8 +251,9 @@ impl ReplayLog {
         let mut last = (0u32, 0u64);
         for (n, &index) in indices.iter().enumerate() {
             let path = segment_path(dir, index);
-            let (mut valid, damage) = read_segment(&path, layout, &mut each, &mut recovery)?;
-            if let Some(what) = damage {
+            let read = read_segment(&path, layout, &mut each, &mut recovery)?;
+            let mut valid = read.valid;
+            if let Some(what) = read.damage {
                 set_aside(dir, &indices[n + 1..])?;
                 // A torn header holds no entry: the segment starts over.
                 if valid < HEADER_BYTES {
@@ -220,6 +263,10 @@ impl ReplayLog {
                 recovery.damage = Some(what);
             }
             last = (index, valid);
+            if read.env_bounds && valid >= HEADER_BYTES {
+                // Entries of the current format never go into a segment of the first.
+                last = (index + 1, 0);
+            }
             if recovery.damage.is_some() {
                 break;
             }
@@ -358,6 +405,7 @@ mod tests {
             records: (0..records * LAYOUT.stride())
                 .map(|k| i as f32 + k as f32 / 100.0)
                 .collect(),
+            env_bounds: false,
         }
     }
 
@@ -461,5 +509,39 @@ mod tests {
         assert!(e.to_string().contains("transition layout"), "{e}");
         // Nothing was cut: the run's own layout still reads the entry.
         assert_eq!(read_all(tmp.path()).0, [entry(0, 1)]);
+    }
+
+    #[test]
+    fn a_segment_of_the_first_format_is_read_as_such_and_continued_in_a_new_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        append(&mut log, &entry(0, 2));
+        drop(log);
+        // What a learner of the first format left: the same bytes under the first magic.
+        let first = segment_path(tmp.path(), 0);
+        let mut bytes = std::fs::read(&first).unwrap();
+        bytes[..8].copy_from_slice(MAGIC_ENV_BOUNDS);
+        std::fs::write(&first, &bytes).unwrap();
+
+        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+        assert_eq!(
+            log.position().segment,
+            1,
+            "a new segment for the new format"
+        );
+        append(&mut log, &entry(1, 1));
+        drop(log);
+        assert_eq!(
+            std::fs::read(&first).unwrap(),
+            bytes,
+            "the old segment untouched"
+        );
+        let (got, recovery, _) = read_all(tmp.path());
+        let old = Entry {
+            env_bounds: true,
+            ..entry(0, 2)
+        };
+        assert_eq!(got, [old, entry(1, 1)]);
+        assert_eq!(recovery.damage, None);
     }
 }

@@ -156,3 +156,41 @@ fn a_checkpoint_names_a_durable_log_position() {
     assert_eq!(restored.counters.actor_env_steps, [16, 0]);
     assert_eq!((restored.algorithm.replay_len(), restored.lost), (16, 0));
 }
+
+/// `records` with every action set to `action`.
+fn with_action(layout: TransitionLayout, mut records: Vec<f32>, action: f32) -> Vec<f32> {
+    for record in records.chunks_exact_mut(layout.stride()) {
+        record[layout.action()] = action;
+    }
+    records
+}
+
+#[test]
+fn a_log_of_the_first_format_is_restored_with_its_actions_in_units() {
+    let config = config(AlgorithmId::Sac);
+    let layout = Learner::new(&config).unwrap().layout;
+    // Pendulum's torque bounds are [-2, 2]: 1.0 there is 0.5 in [-1, 1].
+    let log = |dir: &Path, action: f32| {
+        let (mut log, _) = ReplayLog::open(dir, layout, |_| {}).unwrap();
+        let r = with_action(layout, records(layout, 0, 16, 2, None), action);
+        log.append(head(0, 16), &r).unwrap();
+        log.sync().unwrap();
+    };
+    let (units, bounds) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    log(units.path(), 0.5);
+    log(bounds.path(), 1.0);
+    // What an actor of the first format and its learner left: the first format's magic.
+    let segment = bounds.path().join("segment-000000.log");
+    let mut bytes = std::fs::read(&segment).unwrap();
+    bytes[..8].copy_from_slice(b"CASHRPL1");
+    std::fs::write(&segment, bytes).unwrap();
+
+    let mut from_units = Learner::new(&config).unwrap();
+    from_units.restore_replay(units.path()).unwrap();
+    let mut from_bounds = Learner::new(&config).unwrap();
+    from_bounds.restore_replay(bounds.path()).unwrap();
+    assert_eq!(from_bounds.algorithm.replay_len(), 16);
+    // The same replay: the same update, bit for bit.
+    let (a, b) = (one_update(&mut from_units), one_update(&mut from_bounds));
+    assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits));
+}

@@ -75,6 +75,26 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], counters: &serde_json::Va
 }
 
 impl Checkpoint {
+    /// The tensors `layout` names, in its order, as one flat parameter set (what the learner
+    /// would publish from this state), refusing a missing tensor or one of another shape.
+    pub fn flat(&self, layout: &crate::flat::FlatLayout) -> Result<Vec<f32>> {
+        let mut out = Vec::with_capacity(layout.len());
+        for (name, dims) in layout.entries() {
+            let t = self
+                .tensors
+                .get(name)
+                .ok_or_else(|| ModelError::Layout(format!("checkpoint lacks tensor {name}")))?;
+            if t.dims() != dims {
+                return Err(ModelError::Layout(format!(
+                    "tensor {name} has shape {:?}, expected {dims:?}",
+                    t.dims()
+                )));
+            }
+            out.extend(t.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
     /// Sets every named variable from the tensor of the same name, refusing a missing tensor or
     /// one of another shape (naming it) before the caller goes on.
     pub fn restore_vars(&self, named: &[(String, candle_core::Var)]) -> Result<()> {

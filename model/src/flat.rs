@@ -29,6 +29,11 @@ impl FlatLayout {
         Self { entries }
     }
 
+    /// The names and shapes, in slice order.
+    pub fn entries(&self) -> impl Iterator<Item = (&str, &[usize])> {
+        self.entries.iter().map(|(n, s)| (n.as_str(), s.as_slice()))
+    }
+
     /// Total number of floats.
     pub fn len(&self) -> usize {
         self.entries

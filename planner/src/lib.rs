@@ -4,8 +4,10 @@
 //! settings are the run config's `[planner]` section, ARC's are in `[loop]`.
 
 pub mod arc;
+pub mod method;
 pub mod mppi;
 pub mod sampling;
 pub mod service;
+pub mod video;
 
 pub use cash_proto::config::PlannerConfig;

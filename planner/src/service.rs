@@ -7,22 +7,14 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
-use cash_model::flat::{self, FlatLayout};
-use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
-use cash_model::tdmpc::{TdmpcShape, WorldModel};
-use cash_model::{Device, Tensor, Var};
-use cash_proto::config::Algorithm;
+use cash_model::flat;
 use cash_proto::messages::PlanRefusal;
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, ParamsIn, PlanRequest, PlanServer, Sizing};
 use cash_proto::{check_finite, RunConfig, RunScope};
 use iceoryx2::prelude::*;
-use rand::rngs::StdRng;
-use rand::SeedableRng;
 
-use crate::arc::{self, ArcStep};
-use crate::mppi::{self, PlanStep};
+use crate::method::Method;
 use crate::sampling::WarmStart;
 
 /// How long the planner sleeps at most before it looks at stop signals again.
@@ -138,128 +130,6 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         }
     }
     Ok(planner.summary)
-}
-
-/// How the planner plans: MPPI over TD-MPC's world model, or ARC over LOOP's networks.
-enum Method {
-    Mppi {
-        model: Box<WorldModel>,
-        /// Draws the two Qs of each plan's value estimate.
-        q_pair: Box<StdRng>,
-    },
-    Arc {
-        /// What the parameters are imported into.
-        nets: Box<LoopNetworks>,
-        /// Their plain copies, which ARC plans with (taken at each load, not at each plan).
-        frozen: Box<FrozenLoop>,
-        /// The task's rule for terminal observations, applied to imagined states.
-        terminal: Option<fn(&[f32]) -> bool>,
-    },
-}
-
-impl Method {
-    /// The method the run's learner algorithm publishes parameters for.
-    fn new(config: &RunConfig, spec: &cash_sim::EnvSpec) -> anyhow::Result<Self> {
-        let (obs_dim, act_dim) = (spec.obs_dim, spec.act_dim);
-        Ok(match config.learner.algorithm {
-            Algorithm::Tdmpc => {
-                let shape = TdmpcShape {
-                    obs_dim,
-                    act_dim,
-                    config: config.tdmpc.clone(),
-                };
-                Self::Mppi {
-                    model: Box::new(WorldModel::new(&shape, config.run.seed, &Device::Cpu)?),
-                    q_pair: Box::new(StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9)),
-                }
-            }
-            Algorithm::Loop => {
-                let nets = LoopNetworks::from_config(
-                    obs_dim,
-                    act_dim,
-                    &config.sac,
-                    &config.loop_sac,
-                    &Device::Cpu,
-                )?;
-                Self::Arc {
-                    frozen: Box::new(nets.frozen()?),
-                    nets: Box::new(nets),
-                    terminal: cash_sim::terminal_observation(config.env.id),
-                }
-            }
-            Algorithm::Sac => anyhow::bail!(
-                "the planner plans for learner.algorithm = \"tdmpc\" or \"loop\"; SAC publishes no model"
-            ),
-        })
-    }
-
-    fn layout(&self) -> FlatLayout {
-        match self {
-            Self::Mppi { model, .. } => model.layout(),
-            Self::Arc { nets, .. } => nets.layout(),
-        }
-    }
-
-    fn layout_vars(&self) -> Vec<&Var> {
-        match self {
-            Self::Mppi { model, .. } => model.layout_vars(),
-            Self::Arc { nets, .. } => nets.layout_vars(),
-        }
-    }
-
-    /// After a parameter set was imported: ARC's plain copies follow it.
-    fn loaded(&mut self) -> cash_model::Result<()> {
-        if let Self::Arc { nets, frozen, .. } = self {
-            **frozen = nets.frozen()?;
-        }
-        Ok(())
-    }
-
-    /// Length of the plans each warm start keeps.
-    fn horizon(&self, config: &RunConfig) -> usize {
-        match self {
-            Self::Mppi { .. } => config.tdmpc.horizon,
-            Self::Arc { .. } => config.loop_sac.horizon,
-        }
-    }
-
-    /// First actions `[rows · act_dim]` for the observations `obs` (`[rows · obs_dim]`), one warm
-    /// start per row; `run_steps` are the run's env steps so far (TD-MPC's schedules).
-    fn plan(
-        &mut self,
-        config: &RunConfig,
-        obs: Vec<f32>,
-        warm: &mut [WarmStart],
-        run_steps: u64,
-        explore: bool,
-    ) -> anyhow::Result<Vec<f32>> {
-        match self {
-            Self::Mppi { model, q_pair } => {
-                let (horizon, min_std) = config.planner.scheduled(config.tdmpc.horizon, run_steps);
-                let step = PlanStep {
-                    horizon,
-                    min_std,
-                    discount: config.tdmpc.discount,
-                    explore,
-                };
-                let rows = warm.len();
-                let obs = Tensor::from_vec(obs, (rows, model.shape.obs_dim), &Device::Cpu)?;
-                let (actions, _) = mppi::plan(model, &obs, warm, &config.planner, step, q_pair)
-                    .context("planning a batch")?;
-                Ok(actions)
-            }
-            Self::Arc {
-                frozen, terminal, ..
-            } => {
-                let step = ArcStep {
-                    discount: config.sac.gamma,
-                    explore,
-                    terminal: *terminal,
-                };
-                Ok(arc::plan(frozen, &obs, warm, &config.loop_sac, step).actions)
-            }
-        }
-    }
 }
 
 /// The planner's state between batches.

@@ -6,8 +6,9 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Version of every layout in this module; bump it whenever one of them changes.
-pub const LAYOUT_VERSION: u32 = 3;
+/// Version of every layout in this module; bump it whenever one of them changes (4: a
+/// transition's action is in [-1, 1], as decided, not in the environment's bounds).
+pub const LAYOUT_VERSION: u32 = 4;
 
 /// Most actors a run may have (the params header counts env steps per actor).
 pub const MAX_ACTORS: usize = 32;
@@ -91,7 +92,8 @@ pub fn check_finite(service: &'static str, values: &[f32]) -> Result<(), Protoco
 }
 
 /// Layout of one transition record inside a transitions slice:
-/// `obs[obs_dim] | action[act_dim] | reward | next_obs[obs_dim] | terminated | truncated | env`.
+/// `obs[obs_dim] | action[act_dim] | reward | next_obs[obs_dim] | terminated | truncated | env`,
+/// the action in [-1, 1] (the networks' units; the actor maps it to the environment's bounds).
 ///
 /// `env` is the index of the environment inside its actor's batch, so the learner can rebuild
 /// per-environment trajectories; `terminated` and `truncated` are 0.0 or 1.0.

@@ -17,7 +17,7 @@ use crate::physics::Physics;
 use crate::tolerance::{Sigmoid, Tolerance};
 use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
-const XML: &str = include_str!("../assets/dmc_walker.xml");
+pub(crate) const XML: &str = include_str!("../assets/dmc_walker.xml");
 /// dm_control's `_CONTROL_TIMESTEP` / the model's timestep.
 const PHYSICS_STEPS: usize = 10;
 /// 25 s at 25 ms per control step.

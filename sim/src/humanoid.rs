@@ -11,7 +11,7 @@
 use crate::physics::{numpy_sum, Physics};
 use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
-const XML: &str = include_str!("../assets/humanoid_v5.xml");
+pub(crate) const XML: &str = include_str!("../assets/humanoid_v5.xml");
 const FRAME_SKIP: usize = 5;
 const RESET_NOISE: f64 = 1e-2;
 const FORWARD_REWARD_WEIGHT: f64 = 1.25;

@@ -10,6 +10,8 @@ mod dmc_walker;
 mod humanoid;
 mod pendulum;
 mod physics;
+#[cfg(feature = "render")]
+pub mod render;
 pub mod replay;
 pub mod tolerance;
 mod walker2d;
@@ -41,6 +43,33 @@ pub struct EnvSpec {
     pub action_high: Vec<f32>,
     /// Steps after which an episode is truncated.
     pub max_episode_steps: u32,
+}
+
+impl EnvSpec {
+    /// Maps actions in [-1, 1] (the networks', the planner's and the replay's units) to the
+    /// environment's bounds, element by element over a batch of rows of `act_dim`.
+    pub fn to_bounds(&self, unit: &[f32], out: &mut [f32]) {
+        for (i, (o, u)) in out.iter_mut().zip(unit).enumerate() {
+            let (lo, hi) = (
+                self.action_low[i % self.act_dim],
+                self.action_high[i % self.act_dim],
+            );
+            *o = lo + (u + 1.0) * 0.5 * (hi - lo);
+        }
+    }
+
+    /// The inverse of [`to_bounds`](Self::to_bounds), in place, clipping to the bounds first:
+    /// for transitions written in the environment's bounds (replay segments of the first
+    /// format).
+    pub fn to_unit(&self, actions: &mut [f32]) {
+        for (i, x) in actions.iter_mut().enumerate() {
+            let (lo, hi) = (
+                self.action_low[i % self.act_dim],
+                self.action_high[i % self.act_dim],
+            );
+            *x = 2.0 * (x.clamp(lo, hi) - lo) / (hi - lo) - 1.0;
+        }
+    }
 }
 
 /// What one step produced besides the observation.
@@ -277,6 +306,26 @@ mod tests {
         assert_eq!(humanoid.spec().action_high, vec![0.4; 17]);
         let repeated = make(EnvId::DmcWalkerWalk, 2).unwrap();
         assert_eq!(repeated.spec().max_episode_steps, 500);
+    }
+
+    #[test]
+    fn actions_map_between_units_and_bounds_both_ways() {
+        let spec = make(EnvId::HumanoidV5, 1).unwrap().spec().clone();
+        let unit: Vec<f32> = (0..2 * spec.act_dim)
+            .map(|i| i as f32 / spec.act_dim as f32 - 1.0)
+            .collect();
+        let mut bounds = vec![0.0; unit.len()];
+        spec.to_bounds(&unit, &mut bounds);
+        assert_eq!((bounds[0], bounds[spec.act_dim]), (-0.4, 0.0));
+        assert!(bounds.iter().all(|b| (-0.4..=0.4).contains(b)));
+        spec.to_unit(&mut bounds);
+        for (u, back) in unit.iter().zip(&bounds) {
+            assert!((u - back).abs() < 1e-6, "{u} came back as {back}");
+        }
+        // Beyond the bounds is clipped to them first.
+        let mut beyond = vec![0.5; spec.act_dim];
+        spec.to_unit(&mut beyond);
+        assert_eq!(beyond, vec![1.0; spec.act_dim]);
     }
 
     #[test]

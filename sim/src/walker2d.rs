@@ -9,7 +9,7 @@
 use crate::physics::Physics;
 use crate::{check_action, Env, EnvError, EnvSpec, StepOutcome};
 
-const XML: &str = include_str!("../assets/walker2d_v5.xml");
+pub(crate) const XML: &str = include_str!("../assets/walker2d_v5.xml");
 const FRAME_SKIP: usize = 4;
 const RESET_NOISE: f64 = 5e-3;
 

@@ -1,0 +1,144 @@
+//! The planning method of a run, in-process: MPPI over TD-MPC's world model or ARC over LOOP's
+//! dynamics ensemble, loaded from the learner's flat parameters. The planner process serves it
+//! to the actors ([`crate::service`]); `cash-video` plans with it directly.
+
+use anyhow::Context;
+use cash_model::flat::FlatLayout;
+use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
+use cash_model::tdmpc::{TdmpcShape, WorldModel};
+use cash_model::{Device, Tensor, Var};
+use cash_proto::config::Algorithm;
+use cash_proto::RunConfig;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use crate::arc::{self, ArcStep};
+use crate::mppi::{self, PlanStep};
+use crate::sampling::WarmStart;
+
+/// How a run plans: MPPI over TD-MPC's world model, or ARC over LOOP's networks.
+pub enum Method {
+    /// TD-MPC's MPPI.
+    Mppi {
+        /// The world model the parameters are imported into.
+        model: Box<WorldModel>,
+        /// Draws the two Qs of each plan's value estimate.
+        q_pair: Box<StdRng>,
+    },
+    /// LOOP's ARC.
+    Arc {
+        /// What the parameters are imported into.
+        nets: Box<LoopNetworks>,
+        /// Their plain copies, which ARC plans with (taken at each load, not at each plan).
+        frozen: Box<FrozenLoop>,
+        /// The task's rule for terminal observations, applied to imagined states.
+        terminal: Option<fn(&[f32]) -> bool>,
+    },
+}
+
+impl Method {
+    /// The method the run's learner algorithm publishes parameters for.
+    pub fn new(config: &RunConfig, spec: &cash_sim::EnvSpec) -> anyhow::Result<Self> {
+        let (obs_dim, act_dim) = (spec.obs_dim, spec.act_dim);
+        Ok(match config.learner.algorithm {
+            Algorithm::Tdmpc => {
+                let shape = TdmpcShape {
+                    obs_dim,
+                    act_dim,
+                    config: config.tdmpc.clone(),
+                };
+                Self::Mppi {
+                    model: Box::new(WorldModel::new(&shape, config.run.seed, &Device::Cpu)?),
+                    q_pair: Box::new(StdRng::seed_from_u64(config.run.seed ^ 0x9e37_79b9)),
+                }
+            }
+            Algorithm::Loop => {
+                let nets = LoopNetworks::from_config(
+                    obs_dim,
+                    act_dim,
+                    &config.sac,
+                    &config.loop_sac,
+                    &Device::Cpu,
+                )?;
+                Self::Arc {
+                    frozen: Box::new(nets.frozen()?),
+                    nets: Box::new(nets),
+                    terminal: cash_sim::terminal_observation(config.env.id),
+                }
+            }
+            Algorithm::Sac => anyhow::bail!(
+                "the planner plans for learner.algorithm = \"tdmpc\" or \"loop\"; SAC publishes no model"
+            ),
+        })
+    }
+
+    /// The flat layout of the parameters the method plans with.
+    pub fn layout(&self) -> FlatLayout {
+        match self {
+            Self::Mppi { model, .. } => model.layout(),
+            Self::Arc { nets, .. } => nets.layout(),
+        }
+    }
+
+    /// The variables of [`Method::layout`], in its order, to import parameters into.
+    pub fn layout_vars(&self) -> Vec<&Var> {
+        match self {
+            Self::Mppi { model, .. } => model.layout_vars(),
+            Self::Arc { nets, .. } => nets.layout_vars(),
+        }
+    }
+
+    /// After a parameter set was imported: ARC's plain copies follow it.
+    pub fn loaded(&mut self) -> cash_model::Result<()> {
+        if let Self::Arc { nets, frozen, .. } = self {
+            **frozen = nets.frozen()?;
+        }
+        Ok(())
+    }
+
+    /// Length of the plans each warm start keeps.
+    pub fn horizon(&self, config: &RunConfig) -> usize {
+        match self {
+            Self::Mppi { .. } => config.tdmpc.horizon,
+            Self::Arc { .. } => config.loop_sac.horizon,
+        }
+    }
+
+    /// First actions `[rows · act_dim]` for the observations `obs` (`[rows · obs_dim]`), one warm
+    /// start per row; `run_steps` are the run's env steps so far (TD-MPC's schedules).
+    pub fn plan(
+        &mut self,
+        config: &RunConfig,
+        obs: Vec<f32>,
+        warm: &mut [WarmStart],
+        run_steps: u64,
+        explore: bool,
+    ) -> anyhow::Result<Vec<f32>> {
+        match self {
+            Self::Mppi { model, q_pair } => {
+                let (horizon, min_std) = config.planner.scheduled(config.tdmpc.horizon, run_steps);
+                let step = PlanStep {
+                    horizon,
+                    min_std,
+                    discount: config.tdmpc.discount,
+                    explore,
+                };
+                let rows = warm.len();
+                let obs = Tensor::from_vec(obs, (rows, model.shape.obs_dim), &Device::Cpu)?;
+                let (actions, _) = mppi::plan(model, &obs, warm, &config.planner, step, q_pair)
+                    .context("planning a batch")?;
+                Ok(actions)
+            }
+            Self::Arc {
+                frozen, terminal, ..
+            } => {
+                let step = ArcStep {
+                    discount: config.sac.gamma,
+                    explore,
+                    terminal: *terminal,
+                };
+                Ok(arc::plan(frozen, &obs, warm, &config.loop_sac, step).actions)
+            }
+        }
+    }
+}
