@@ -194,3 +194,57 @@ fn a_log_of_the_first_format_is_restored_with_its_actions_in_units() {
     let (a, b) = (one_update(&mut from_units), one_update(&mut from_bounds));
     assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits));
 }
+
+/// The published parameters, recovered from a checkpoint's tensors, equal what the learner
+/// publishes: what `cash-video` loads checkpoints by (by name; LOOP's folded Q₁ rebuilt).
+fn published_from_checkpoint(config: &RunConfig) {
+    let learner = Learner::new(config).unwrap();
+    let tensors = learner.algorithm.state_tensors().unwrap();
+    let mut seen = std::collections::HashSet::new();
+    let twice: Vec<&String> = tensors
+        .iter()
+        .map(|(n, _)| n)
+        .filter(|n| !seen.insert(*n))
+        .collect();
+    assert!(twice.is_empty(), "names held twice: {twice:?}");
+    let checkpoint = cash_model::checkpoint::Checkpoint {
+        tensors: tensors.into_iter().collect(),
+        counters: serde_json::Value::Null,
+    };
+    let mut published = Vec::new();
+    learner.algorithm.export(&mut published).unwrap();
+    let recovered = match config.learner.algorithm {
+        AlgorithmId::Loop => {
+            let (o, a) = (learner.layout.obs_dim, learner.layout.act_dim);
+            let nets = cash_model::loop_sac::LoopNetworks::from_config(
+                o,
+                a,
+                &config.sac,
+                &config.loop_sac,
+                &cash_model::Device::Cpu,
+            )
+            .unwrap();
+            let shape = cash_model::sac::SacShape::from_config(o, a, &config.sac);
+            cash_model::loop_sac::published_from_checkpoint(&checkpoint, &nets, &shape, &config.sac)
+                .unwrap()
+        }
+        _ => checkpoint.flat(&learner.algorithm.layout()).unwrap(),
+    };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert!(
+        bits(&recovered) == bits(&published),
+        "{:?} ({:?}): the checkpoint does not give the published parameters",
+        config.learner.algorithm,
+        config.sac.critic
+    );
+}
+
+#[test]
+fn every_algorithms_published_parameters_are_in_its_checkpoint() {
+    for algorithm in [AlgorithmId::Sac, AlgorithmId::Tdmpc, AlgorithmId::Loop] {
+        published_from_checkpoint(&config(algorithm));
+    }
+    let mut crossq_loop = config(AlgorithmId::Loop);
+    crossq_loop.sac.critic = cash_proto::config::SacCritic::BatchRenorm;
+    published_from_checkpoint(&crossq_loop);
+}

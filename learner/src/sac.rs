@@ -96,11 +96,7 @@ impl Sac {
         let critics = match config.critic {
             SacCritic::TargetNetwork => Critics::Target(TwinQ::new(shape, seed, d)?),
             SacCritic::BatchRenorm => {
-                let settings = RenormSettings {
-                    momentum: config.renorm_momentum,
-                    eps: config.renorm_eps,
-                    warmup: config.renorm_warmup,
-                };
+                let settings = RenormSettings::from_config(config);
                 Critics::Renorm(RenormTwinQ::new(shape, settings, seed, d)?)
             }
         };

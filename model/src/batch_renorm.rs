@@ -29,6 +29,17 @@ pub struct RenormSettings {
     pub warmup: u64,
 }
 
+impl RenormSettings {
+    /// The `[sac]` section's `renorm_*` fields.
+    pub fn from_config(sac: &cash_proto::config::SacConfig) -> Self {
+        Self {
+            momentum: sac.renorm_momentum,
+            eps: sac.renorm_eps,
+            warmup: sac.renorm_warmup,
+        }
+    }
+}
+
 /// One Batch Renormalization layer over `[batch, features]` inputs.
 #[derive(Debug)]
 pub struct BatchRenorm {

@@ -23,6 +23,45 @@ pub fn published<'a>(
         .collect()
 }
 
+/// LOOP's published parameters (in `nets`' layout) from a learner checkpoint: every tensor by
+/// its name, except Q₁ of batch-renormalised critics (`sac.critic = "batch_renorm"`), which the
+/// learner publishes with its normalisation folded into the weights: rebuilt from the
+/// checkpoint's critic and folded the same way.
+pub fn published_from_checkpoint(
+    checkpoint: &crate::checkpoint::Checkpoint,
+    nets: &LoopNetworks,
+    shape: &SacShape,
+    sac: &cash_proto::config::SacConfig,
+) -> Result<Vec<f32>> {
+    let layout = nets.layout();
+    let mut flat = checkpoint.flat(&layout)?;
+    if sac.critic == cash_proto::config::SacCritic::BatchRenorm {
+        let settings = crate::batch_renorm::RenormSettings::from_config(sac);
+        let critics = crate::sac::RenormTwinQ::new(shape, settings, 0, &Device::Cpu)?;
+        let named: Vec<(String, Var)> = critics
+            .named_vars()
+            .map(|(n, v)| (n.to_owned(), v.clone()))
+            .collect();
+        checkpoint.restore_vars(&named)?;
+        let mut folded = Vec::new();
+        crate::flat::export(critics.q1()?.vars(), &mut folded)?;
+        // Q₁'s entries are one run of the layout (policy, Q₁, ensemble).
+        let mut at = 0;
+        let mut start = None;
+        for (name, dims) in layout.entries() {
+            if name.starts_with("q1.") && start.is_none() {
+                start = Some(at);
+            }
+            at += dims.iter().product::<usize>();
+        }
+        let start = start.ok_or_else(|| {
+            crate::ModelError::Layout("LOOP's published layout holds no Q₁".into())
+        })?;
+        flat[start..start + folded.len()].copy_from_slice(&folded);
+    }
+    Ok(flat)
+}
+
 /// A reader's copy of LOOP's published networks.
 #[derive(Debug)]
 pub struct LoopNetworks {
