@@ -346,7 +346,7 @@ impl Cash {
                 if !running[i] {
                     continue;
                 }
-                policy.to_bounds(&unit[i * a..(i + 1) * a], &mut action);
+                self.spec.to_bounds(&unit[i * a..(i + 1) * a], &mut action);
                 simulated += self.repeat;
                 match self.scratch[i].step(&action, &mut next) {
                     Ok(out) => {
@@ -494,7 +494,7 @@ mod tests {
                 if t > 0 {
                     unit = policy.act_unit(&x, 1, true, &mut rng).unwrap();
                 }
-                policy.to_bounds(&unit, &mut action);
+                sim.spec().to_bounds(&unit, &mut action);
                 let mut next = vec![0.0; o];
                 let out = sim.step(&action, &mut next).unwrap();
                 x = next;

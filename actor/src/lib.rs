@@ -738,7 +738,7 @@ fn evaluate(
         let planned = planner
             .map(|client| client.plan(&obs, mask, false, env_steps, &mut unit, PLAN_TIMEOUT));
         match planned {
-            Some(Ok(_)) => policy.to_bounds(&unit, &mut actions),
+            Some(Ok(_)) => spec.to_bounds(&unit, &mut actions),
             Some(Err(e)) => {
                 tracing::warn!(error = %e, "no plan for the evaluation; acting with the policy");
                 policy.act(&obs, n, true, rng, &mut actions)?;

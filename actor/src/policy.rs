@@ -98,7 +98,7 @@ impl ActorPolicy {
         out: &mut [f32],
     ) -> anyhow::Result<()> {
         let unit = self.act_unit(obs, n, deterministic, rng)?;
-        self.to_bounds(&unit, out);
+        self.spec.to_bounds(&unit, out);
         Ok(())
     }
 
@@ -167,11 +167,6 @@ impl ActorPolicy {
             Net::Loop(l) => l.layout_vars(),
         };
         flat::import(&self.layout, vars, &params).unwrap();
-    }
-
-    /// Maps actions in [-1, 1] (the networks' and the planner's) to the environment's bounds.
-    pub(crate) fn to_bounds(&self, unit: &[f32], out: &mut [f32]) {
-        self.spec.to_bounds(unit, out);
     }
 }
 

@@ -10,9 +10,9 @@ use std::time::{Duration, Instant};
 use cash_proto::config::Algorithm;
 use cash_proto::services::{self, Ipc, MetricsIn, Sizing};
 use cash_proto::{MetricKind, MetricsSample, RunScope};
+use iceoryx2::prelude::*;
 
 use crate::tensorboard::EventWriter;
-use iceoryx2::prelude::*;
 
 /// metrics.csv's columns before the algorithm's own.
 const LEADING_COLUMNS: &str = "wall_s,kind,source,env_steps,updates,episode_return,episode_length";
@@ -253,11 +253,6 @@ impl MetricsWriter {
             started: Instant::now(),
             named: algorithm.train_columns().len(),
         })
-    }
-
-    /// The event file written to, if any.
-    pub fn event_file(&self) -> Option<&Path> {
-        self.events.as_ref().map(EventWriter::path)
     }
 
     /// Appends one accepted record; `env_steps` is the run's total at that moment.

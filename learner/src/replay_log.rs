@@ -171,43 +171,48 @@ fn read_segment(
         layout.obs_dim,
         layout.act_dim
     );
+    let mut each = |head, records| {
+        each(Entry {
+            head,
+            records,
+            env_bounds,
+        })
+    };
+    let (valid, what) = read_entries(&bytes, layout, &mut each, recovery);
+    Ok(SegmentRead {
+        valid,
+        damage: what.and_then(|(at, what)| damage(at, &what)),
+        env_bounds,
+    })
+}
+
+/// Reads the entries of a segment's `bytes` (header checked) into `each`; returns the length of
+/// the valid prefix and, where reading stopped early, the offset and what was wrong there.
+fn read_entries(
+    bytes: &[u8],
+    layout: TransitionLayout,
+    each: &mut dyn FnMut(SampleHead, Vec<f32>),
+    recovery: &mut Recovery,
+) -> (u64, Option<(usize, String)>) {
     let stride_bytes = layout.stride() * 4;
     let mut at = HEADER_BYTES as usize;
     while at < bytes.len() {
         if bytes.len() - at < ENTRY_HEAD {
-            return Ok(SegmentRead {
-                valid: at as u64,
-                damage: damage(at, "torn entry header"),
-                env_bounds,
-            });
+            return (at as u64, Some((at, "torn entry header".into())));
         }
-        let len = u32_at(&bytes, at) as usize;
-        let crc = u32_at(&bytes, at + 4);
+        let len = u32_at(bytes, at) as usize;
+        let crc = u32_at(bytes, at + 4);
         let body = at + ENTRY_HEAD;
         if len < PAYLOAD_HEAD || !(len - PAYLOAD_HEAD).is_multiple_of(stride_bytes) {
-            return Ok(SegmentRead {
-                valid: at as u64,
-                damage: damage(
-                    at,
-                    &format!("entry length {len} is not a whole number of records"),
-                ),
-                env_bounds,
-            });
+            let what = format!("entry length {len} is not a whole number of records");
+            return (at as u64, Some((at, what)));
         }
         if bytes.len() - body < len {
-            return Ok(SegmentRead {
-                valid: at as u64,
-                damage: damage(at, "torn entry"),
-                env_bounds,
-            });
+            return (at as u64, Some((at, "torn entry".into())));
         }
         let payload = &bytes[body..body + len];
         if crc32fast::hash(payload) != crc {
-            return Ok(SegmentRead {
-                valid: at as u64,
-                damage: damage(at, "checksum mismatch"),
-                env_bounds,
-            });
+            return (at as u64, Some((at, "checksum mismatch".into())));
         }
         let records = payload[PAYLOAD_HEAD..]
             .chunks_exact(4)
@@ -215,24 +220,15 @@ fn read_segment(
             .collect::<Vec<_>>();
         recovery.entries += 1;
         recovery.records += (records.len() / layout.stride()) as u64;
-        each(Entry {
-            head: SampleHead {
-                actor: u32_at(payload, 0),
-                skipped: u32_at(payload, 4),
-                actor_env_steps: u64::from_le_bytes(
-                    payload[8..16].try_into().expect("eight bytes"),
-                ),
-            },
-            records,
-            env_bounds,
-        });
+        let head = SampleHead {
+            actor: u32_at(payload, 0),
+            skipped: u32_at(payload, 4),
+            actor_env_steps: u64::from_le_bytes(payload[8..16].try_into().expect("eight bytes")),
+        };
+        each(head, records);
         at = body + len;
     }
-    Ok(SegmentRead {
-        valid: at as u64,
-        damage: None,
-        env_bounds,
-    })
+    (at as u64, None)
 }
 
 impl ReplayLog {

@@ -3,8 +3,10 @@
 //! to the actors ([`crate::service`]); `cash-video` plans with it directly.
 
 use anyhow::Context;
-use cash_model::flat::FlatLayout;
-use cash_model::loop_sac::{FrozenLoop, LoopNetworks};
+use cash_model::checkpoint::Checkpoint;
+use cash_model::flat::{self, FlatLayout};
+use cash_model::loop_sac::{published_from_checkpoint, FrozenLoop, LoopNetworks};
+use cash_model::sac::SacShape;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor, Var};
 use cash_proto::config::Algorithm;
@@ -86,6 +88,27 @@ impl Method {
             Self::Mppi { model, .. } => model.layout_vars(),
             Self::Arc { nets, .. } => nets.layout_vars(),
         }
+    }
+
+    /// Takes the parameters the learner would publish from one of its checkpoints (`cash-video`):
+    /// each tensor by its name, LOOP's folded Q₁ rebuilt from the checkpoint's critic
+    /// ([`published_from_checkpoint`]).
+    pub fn load_checkpoint(
+        &mut self,
+        config: &RunConfig,
+        spec: &cash_sim::EnvSpec,
+        checkpoint: &Checkpoint,
+    ) -> anyhow::Result<()> {
+        let layout = self.layout();
+        let values = match self {
+            Self::Arc { nets, .. } => {
+                let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
+                published_from_checkpoint(checkpoint, nets, &shape, &config.sac)?
+            }
+            Self::Mppi { .. } => checkpoint.flat(&layout)?,
+        };
+        flat::import(&layout, self.layout_vars(), &values)?;
+        Ok(self.loaded()?)
     }
 
     /// After a parameter set was imported: ARC's plain copies follow it.

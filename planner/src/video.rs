@@ -11,7 +11,6 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use anyhow::Context;
 use cash_model::checkpoint::{self, Checkpoint};
 use cash_model::flat;
-use cash_model::loop_sac::published_from_checkpoint;
 use cash_model::sac::{Policy, SacShape};
 use cash_model::{Device, Tensor};
 use cash_proto::config::{Algorithm, EnvId};
@@ -102,16 +101,7 @@ impl Acting {
             }
             Algorithm::Tdmpc | Algorithm::Loop => {
                 let mut method = Method::new(config, spec)?;
-                let layout = method.layout();
-                let values = match &method {
-                    Method::Arc { nets, .. } => {
-                        let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
-                        published_from_checkpoint(ckpt, nets, &shape, &config.sac)?
-                    }
-                    Method::Mppi { .. } => ckpt.flat(&layout)?,
-                };
-                flat::import(&layout, method.layout_vars(), &values)?;
-                method.loaded()?;
+                method.load_checkpoint(config, spec, ckpt)?;
                 let warm = vec![WarmStart::new(
                     method.horizon(config),
                     spec.act_dim,
