@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use cash_proto::config::HostRole;
 use cash_proto::{RunConfig, RunScope};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;
@@ -69,19 +70,33 @@ enum Role {
     CacheServer,
     /// Actor `index` of `actor.count`.
     Actor(usize),
+    /// The host-to-host link of a multi-host run (`[link]`).
+    Link,
 }
 
 impl Role {
-    /// The processes `config` runs, learner first.
+    /// The processes `config` runs on this host, learner first: the learner unless this is an
+    /// actors host; the planner and cache-server where actors run (plans and cache queries do not
+    /// cross hosts); this host's actors; the link in a multi-host run.
     fn all(config: &RunConfig) -> Vec<Role> {
-        let mut roles = vec![Role::Learner];
-        if config.plans() {
-            roles.push(Role::Planner);
+        let link = &config.link;
+        let mut roles = Vec::new();
+        if link.role != HostRole::Actors {
+            roles.push(Role::Learner);
         }
-        if config.cache.serve {
-            roles.push(Role::CacheServer);
+        let actors = link.local_actors(config.actor.count);
+        if !actors.is_empty() {
+            if config.plans() {
+                roles.push(Role::Planner);
+            }
+            if config.cache.serve {
+                roles.push(Role::CacheServer);
+            }
         }
-        roles.extend((0..config.actor.count).map(Role::Actor));
+        roles.extend(actors.into_iter().map(Role::Actor));
+        if link.enabled() {
+            roles.push(Role::Link);
+        }
         roles
     }
 
@@ -92,6 +107,7 @@ impl Role {
             Role::Planner => "planner".into(),
             Role::CacheServer => "cache-server".into(),
             Role::Actor(i) => format!("actor-{i}"),
+            Role::Link => "link".into(),
         }
     }
 
@@ -101,6 +117,7 @@ impl Role {
             Role::Planner => "cash-planner",
             Role::CacheServer => "cash-cache-server",
             Role::Actor(_) => "cash-actor",
+            Role::Link => "cash-link",
         }
     }
 
@@ -108,7 +125,7 @@ impl Role {
     fn extra_args(self) -> Vec<String> {
         match self {
             Role::Actor(i) => vec!["--index".into(), i.to_string()],
-            Role::Learner | Role::Planner | Role::CacheServer => Vec::new(),
+            Role::Learner | Role::Planner | Role::CacheServer | Role::Link => Vec::new(),
         }
     }
 
@@ -122,7 +139,7 @@ impl Role {
     fn threads(self, config: &RunConfig) -> usize {
         match self {
             Role::Learner => config.learner.threads,
-            Role::Planner | Role::CacheServer | Role::Actor(_) => 1,
+            Role::Planner | Role::CacheServer | Role::Actor(_) | Role::Link => 1,
         }
     }
 }
@@ -145,9 +162,14 @@ impl Proc {
     /// A process not started yet, of `role`, its binary in `bin_dir` (checked to exist).
     fn new(role: Role, config: &RunConfig, bin_dir: &Path) -> anyhow::Result<Self> {
         let path = bin_dir.join(role.binary());
+        let build = match role {
+            // A workspace of its own (zenoh): see the root Cargo.toml.
+            Role::Link => "deploy/cash build-link",
+            _ => "cargo build --release",
+        };
         anyhow::ensure!(
             path.is_file(),
-            "{}: binary not found (build with `cargo build --release`)",
+            "{}: binary not found (build with `{build}`)",
             path.display()
         );
         Ok(Self {

@@ -11,14 +11,21 @@ fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The workspace's members: directory → package name.
+/// The workspace's members, and the crates it excludes to build on their own (the link):
+/// directory → package name.
 fn members() -> BTreeMap<String, String> {
     let root: toml::Value =
         toml::from_str(&std::fs::read_to_string(workspace().join("Cargo.toml")).unwrap()).unwrap();
-    root["workspace"]["members"]
-        .as_array()
+    let listed = |key: &str| {
+        root["workspace"]
+            .get(key)
+            .and_then(|v| v.as_array())
+            .cloned()
+    };
+    listed("members")
         .unwrap()
-        .iter()
+        .into_iter()
+        .chain(listed("exclude").unwrap_or_default())
         .map(|m| {
             let dir = m.as_str().unwrap().to_owned();
             let manifest: toml::Value = toml::from_str(

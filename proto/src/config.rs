@@ -47,12 +47,14 @@ pub enum ConfigError {
 }
 
 mod cash;
+mod link;
 mod loop_sac;
 mod planner;
 mod preset;
 mod sac;
 mod tdmpc;
 pub use cash::{CashConfig, OnlineActs};
+pub use link::{HostRole, LinkConfig, LINKABLE};
 pub use loop_sac::LoopConfig;
 pub use planner::PlannerConfig;
 pub use preset::Preset;
@@ -96,6 +98,8 @@ pub struct RunConfig {
     pub cash: CashConfig,
     /// The process supervisor.
     pub supervisor: SupervisorConfig,
+    /// This host's part in a run across machines (none: the whole run here).
+    pub link: LinkConfig,
 }
 
 /// Run-wide settings.
@@ -643,6 +647,7 @@ impl RunConfig {
             "is not a loopback address; set cache.http_allow_remote = true to serve beyond this machine",
         )?;
         self.cash.validate(c.max_candidates)?;
+        self.link.validate(self.actor.count)?;
         let v = &self.supervisor;
         check(
             v.restart_window_s >= 1,

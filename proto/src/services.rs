@@ -25,9 +25,11 @@ use crate::messages::{
 use crate::scope::RunScope;
 
 mod cache;
+mod link;
 mod plan;
 mod rpc;
 pub use cache::{CacheAnswer, CacheClient, CacheRequest, CacheServer, CACHE};
+pub use link::{LinkPorts, LinkWakeNotifier, LINK_WAKE};
 pub use plan::{PlanAnswer, PlanClient, PlanRequest, PlanServer, PLAN};
 
 /// The iceoryx2 service flavour of every process (inter-process, single-threaded ports).
@@ -55,6 +57,11 @@ const RESEND_AFTER_PUBLICATIONS: u64 = 2;
 const SPARE_BUFFERS: usize = 64;
 /// Unread metrics records a subscriber keeps (the newest win on overflow).
 const METRICS_BUFFER: usize = 1024;
+/// Ports a host-to-host link (`cash-link`) holds of each kind on every service it carries:
+/// iceoryx2's link opens one publisher and one subscriber on each bridged publish-subscribe
+/// service (it relays both ways); `cash-link` itself one notifier and one listener on the event
+/// beside each (proto/src/services/link.rs); one port of each kind more for a restarted link.
+const LINK_PORTS: usize = 2;
 
 /// A failure to open or use a service, with what was being done.
 #[derive(Debug, thiserror::Error)]
@@ -94,11 +101,33 @@ impl Sizing {
         2 * n + 2
     }
     fn max_nodes(self) -> usize {
-        Self::with_restarts(self.actors) + 8
+        Self::with_restarts(self.actors) + 8 + LINK_PORTS
     }
     /// Subscribers of the params service: actors plus learner-side readers (planner, cache-server, tools).
     fn params_subscribers(self) -> usize {
-        Self::with_restarts(self.actors) + 4
+        Self::with_restarts(self.actors) + 4 + LINK_PORTS
+    }
+    /// Writers of the transitions stream: the actors (restarts included) and a link.
+    fn transition_writers(self) -> usize {
+        Self::with_restarts(self.actors) + LINK_PORTS
+    }
+    /// Readers of the transitions stream: the learner, one spare for a restarted learner or a
+    /// recording tool, and a link.
+    fn transition_readers(self) -> usize {
+        2 + LINK_PORTS
+    }
+    /// Writers of the parameter broadcast: the learner, a restarted learner while its dead
+    /// predecessor is not yet cleaned, and a link.
+    fn params_writers(self) -> usize {
+        2 + LINK_PORTS
+    }
+    /// Writers of the metrics stream: every process (restarts included) and a link.
+    fn metrics_writers(self) -> usize {
+        Self::with_restarts(self.actors + 3) + LINK_PORTS
+    }
+    /// Readers of the metrics stream: the supervisor, spares for dashboards and tests, a link.
+    fn metrics_readers(self) -> usize {
+        4 + LINK_PORTS
     }
 }
 
@@ -295,9 +324,8 @@ fn transitions_service(
         .publish_subscribe::<[f32]>()
         .user_header::<TransitionHeader>()
         .max_nodes(sizing.max_nodes())
-        .max_publishers(Sizing::with_restarts(sizing.actors))
-        // The learner, plus one spare for a restarted learner or a recording tool.
-        .max_subscribers(2)
+        .max_publishers(sizing.transition_writers())
+        .max_subscribers(sizing.transition_readers())
         .subscriber_max_buffer_size(TRANSITION_BUFFER)
         .subscriber_max_borrowed_samples(2)
         .history_size(0)
@@ -343,8 +371,8 @@ impl TransitionsOut {
             node,
             TRANSITIONS,
             sizing,
-            Sizing::with_restarts(sizing.actors),
-            2,
+            sizing.transition_writers(),
+            sizing.transition_readers(),
         )?
         .notifier_builder()
         .create()
@@ -519,8 +547,8 @@ impl TransitionsIn {
             node,
             TRANSITIONS,
             sizing,
-            Sizing::with_restarts(sizing.actors),
-            2,
+            sizing.transition_writers(),
+            sizing.transition_readers(),
         )?
         .listener_builder()
         .create()
@@ -578,8 +606,7 @@ fn params_service(node: &Node<Ipc>, sizing: Sizing) -> Result<ParamsFactory, Ser
         .publish_subscribe::<[f32]>()
         .user_header::<ParamsHeader>()
         .max_nodes(sizing.max_nodes())
-        // The learner, and a restarted learner while its dead predecessor is not yet cleaned.
-        .max_publishers(2)
+        .max_publishers(sizing.params_writers())
         .max_subscribers(sizing.params_subscribers())
         // Only the newest parameters matter: one slot, overwritten, and kept for late joiners.
         .subscriber_max_buffer_size(1)
@@ -607,7 +634,7 @@ impl ParamsOut {
             .override_sample_preallocation(move |_| subscribers / 2 + 3)
             .create()
             .map_err(ctx("creating params publisher"))?;
-        let notifier = ready_event(node, PARAMS, sizing, 2, subscribers)?
+        let notifier = ready_event(node, PARAMS, sizing, sizing.params_writers(), subscribers)?
             .notifier_builder()
             .create()
             .map_err(ctx("creating params notifier"))?;
@@ -668,10 +695,16 @@ impl ParamsIn {
             .history_request(1)
             .create()
             .map_err(ctx("creating params subscriber"))?;
-        let listener = ready_event(node, PARAMS, sizing, 2, sizing.params_subscribers())?
-            .listener_builder()
-            .create()
-            .map_err(ctx("creating params listener"))?;
+        let listener = ready_event(
+            node,
+            PARAMS,
+            sizing,
+            sizing.params_writers(),
+            sizing.params_subscribers(),
+        )?
+        .listener_builder()
+        .create()
+        .map_err(ctx("creating params listener"))?;
         Ok(Self {
             subscriber,
             ready: WakeListener { listener },
@@ -704,19 +737,15 @@ pub struct MetricsIn {
     pub ready: WakeListener,
 }
 
-fn metrics_service(
-    node: &Node<Ipc>,
-    sizing: Sizing,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, MetricsSample, ()>,
-    ServiceError,
-> {
+type MetricsFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, MetricsSample, ()>;
+
+fn metrics_service(node: &Node<Ipc>, sizing: Sizing) -> Result<MetricsFactory, ServiceError> {
     node.service_builder(&service_name(METRICS)?)
         .publish_subscribe::<MetricsSample>()
         .max_nodes(sizing.max_nodes())
-        .max_publishers(Sizing::with_restarts(sizing.actors + 3))
-        // The supervisor, plus spares for dashboards and tests.
-        .max_subscribers(4)
+        .max_publishers(sizing.metrics_writers())
+        .max_subscribers(sizing.metrics_readers())
         .subscriber_max_buffer_size(METRICS_BUFFER)
         .subscriber_max_borrowed_samples(1)
         .history_size(0)
@@ -737,8 +766,8 @@ impl MetricsOut {
             node,
             METRICS,
             sizing,
-            Sizing::with_restarts(sizing.actors + 3),
-            4,
+            sizing.metrics_writers(),
+            sizing.metrics_readers(),
         )?
         .notifier_builder()
         .create()
@@ -770,8 +799,8 @@ impl MetricsIn {
             node,
             METRICS,
             sizing,
-            Sizing::with_restarts(sizing.actors + 3),
-            4,
+            sizing.metrics_writers(),
+            sizing.metrics_readers(),
         )?
         .listener_builder()
         .create()
