@@ -53,36 +53,28 @@ pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
 /// names (no default listener on every interface), multicast scouting as configured, and every
 /// key under the run's namespace.
 pub fn zenoh_config(link: &LinkConfig, run_name: &str) -> anyhow::Result<zenoh::Config> {
+    let settings = [
+        ("mode", "\"peer\"".to_string()),
+        ("listen/endpoints", serde_json::to_string(&link.listen)?),
+        ("connect/endpoints", serde_json::to_string(&link.connect)?),
+        // Keep reconnecting to the endpoints for as long as the run lasts (a host that starts
+        // later or comes back after a cut is reached), and do not give up on startup.
+        ("connect/timeout_ms", "-1".into()),
+        ("connect/exit_on_failure", "false".into()),
+        (
+            "scouting/multicast/enabled",
+            link.multicast_scouting.to_string(),
+        ),
+        (
+            "namespace",
+            serde_json::to_string(&link.namespace_for(run_name))?,
+        ),
+    ];
     let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, key: &str, value: String| {
+    for (key, value) in settings {
         c.insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("zenoh setting {key} = {value}: {e}"))
-    };
-    set(&mut c, "mode", "\"peer\"".into())?;
-    set(
-        &mut c,
-        "listen/endpoints",
-        serde_json::to_string(&link.listen)?,
-    )?;
-    set(
-        &mut c,
-        "connect/endpoints",
-        serde_json::to_string(&link.connect)?,
-    )?;
-    // Keep reconnecting to the endpoints for as long as the run lasts (a host that starts later
-    // or comes back after a cut is reached), and do not give up on startup.
-    set(&mut c, "connect/timeout_ms", "-1".into())?;
-    set(&mut c, "connect/exit_on_failure", "false".into())?;
-    set(
-        &mut c,
-        "scouting/multicast/enabled",
-        link.multicast_scouting.to_string(),
-    )?;
-    set(
-        &mut c,
-        "namespace",
-        serde_json::to_string(&link.namespace_for(run_name))?,
-    )?;
+            .map_err(|e| anyhow::anyhow!("zenoh setting {key} = {value}: {e}"))?;
+    }
     Ok(c)
 }
 
@@ -127,7 +119,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<LinkSummary> 
     );
     let mut summary = LinkSummary::default();
     loop {
-        let (_local, remote) = ports.take_wakes()?;
+        let remote = ports.take_wakes()?;
         summary.cycles += 1;
         if let Err(e) = link.discover() {
             summary.failed_discoveries += 1;

@@ -185,7 +185,7 @@ fn ready_event(
     sizing: Sizing,
     notifiers: usize,
     listeners: usize,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, ServiceError> {
+) -> Result<EventFactory, ServiceError> {
     let full = format!("{name}{READY}");
     node.service_builder(&service_name(&full)?)
         .event()
@@ -194,6 +194,26 @@ fn ready_event(
         .max_listeners(listeners)
         .open_or_create()
         .map_err(ctx(format!("opening event service {full}")))
+}
+
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+
+/// The event beside `cash/transitions`, bounded as the stream is.
+fn transitions_ready(node: &Node<Ipc>, sizing: Sizing) -> Result<EventFactory, ServiceError> {
+    let (writers, readers) = (sizing.transition_writers(), sizing.transition_readers());
+    ready_event(node, TRANSITIONS, sizing, writers, readers)
+}
+
+/// The event beside `cash/params`, bounded as the broadcast is.
+fn params_ready(node: &Node<Ipc>, sizing: Sizing) -> Result<EventFactory, ServiceError> {
+    let (writers, readers) = (sizing.params_writers(), sizing.params_subscribers());
+    ready_event(node, PARAMS, sizing, writers, readers)
+}
+
+/// The event beside `cash/metrics`, bounded as the stream is.
+fn metrics_ready(node: &Node<Ipc>, sizing: Sizing) -> Result<EventFactory, ServiceError> {
+    let (writers, readers) = (sizing.metrics_writers(), sizing.metrics_readers());
+    ready_event(node, METRICS, sizing, writers, readers)
 }
 
 /// Set once a stop signal was seen, and never cleared.
@@ -367,16 +387,10 @@ impl TransitionsOut {
             })
             .create()
             .map_err(ctx("creating transitions publisher"))?;
-        let notifier = ready_event(
-            node,
-            TRANSITIONS,
-            sizing,
-            sizing.transition_writers(),
-            sizing.transition_readers(),
-        )?
-        .notifier_builder()
-        .create()
-        .map_err(ctx("creating transitions notifier"))?;
+        let notifier = transitions_ready(node, sizing)?
+            .notifier_builder()
+            .create()
+            .map_err(ctx("creating transitions notifier"))?;
         Ok(Self {
             service,
             publisher,
@@ -543,16 +557,10 @@ impl TransitionsIn {
             .buffer_size(TRANSITION_BUFFER)
             .create()
             .map_err(ctx("creating transitions subscriber"))?;
-        let listener = ready_event(
-            node,
-            TRANSITIONS,
-            sizing,
-            sizing.transition_writers(),
-            sizing.transition_readers(),
-        )?
-        .listener_builder()
-        .create()
-        .map_err(ctx("creating transitions listener"))?;
+        let listener = transitions_ready(node, sizing)?
+            .listener_builder()
+            .create()
+            .map_err(ctx("creating transitions listener"))?;
         Ok(Self {
             subscriber,
             ready: WakeListener { listener },
@@ -634,7 +642,7 @@ impl ParamsOut {
             .override_sample_preallocation(move |_| subscribers / 2 + 3)
             .create()
             .map_err(ctx("creating params publisher"))?;
-        let notifier = ready_event(node, PARAMS, sizing, sizing.params_writers(), subscribers)?
+        let notifier = params_ready(node, sizing)?
             .notifier_builder()
             .create()
             .map_err(ctx("creating params notifier"))?;
@@ -695,16 +703,10 @@ impl ParamsIn {
             .history_request(1)
             .create()
             .map_err(ctx("creating params subscriber"))?;
-        let listener = ready_event(
-            node,
-            PARAMS,
-            sizing,
-            sizing.params_writers(),
-            sizing.params_subscribers(),
-        )?
-        .listener_builder()
-        .create()
-        .map_err(ctx("creating params listener"))?;
+        let listener = params_ready(node, sizing)?
+            .listener_builder()
+            .create()
+            .map_err(ctx("creating params listener"))?;
         Ok(Self {
             subscriber,
             ready: WakeListener { listener },
@@ -762,16 +764,10 @@ impl MetricsOut {
             .max_loaned_samples(1)
             .create()
             .map_err(ctx("creating metrics publisher"))?;
-        let notifier = ready_event(
-            node,
-            METRICS,
-            sizing,
-            sizing.metrics_writers(),
-            sizing.metrics_readers(),
-        )?
-        .notifier_builder()
-        .create()
-        .map_err(ctx("creating metrics notifier"))?;
+        let notifier = metrics_ready(node, sizing)?
+            .notifier_builder()
+            .create()
+            .map_err(ctx("creating metrics notifier"))?;
         Ok(Self {
             publisher,
             wake: Wake { notifier },
@@ -795,16 +791,10 @@ impl MetricsIn {
             .buffer_size(METRICS_BUFFER)
             .create()
             .map_err(ctx("creating metrics subscriber"))?;
-        let listener = ready_event(
-            node,
-            METRICS,
-            sizing,
-            sizing.metrics_writers(),
-            sizing.metrics_readers(),
-        )?
-        .listener_builder()
-        .create()
-        .map_err(ctx("creating metrics listener"))?;
+        let listener = metrics_ready(node, sizing)?
+            .listener_builder()
+            .create()
+            .map_err(ctx("creating metrics listener"))?;
         Ok(Self {
             subscriber,
             ready: WakeListener { listener },

@@ -8,22 +8,21 @@
 //! after it delivered samples from another host, so that this host's readers wake. The events
 //! themselves do not cross: a wake-up that overtook its sample on the way would find nothing.
 
+use std::any::Any;
+
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 
 use super::{
-    ctx, metrics_service, params_service, ready_event, service_name, transitions_service, Ipc,
-    ServiceError, Sizing, METRICS, PARAMS, TRANSITIONS,
+    ctx, metrics_ready, metrics_service, params_ready, params_service, service_name,
+    transitions_ready, transitions_service, EventFactory, Ipc, ServiceError, Sizing, METRICS,
+    PARAMS, TRANSITIONS,
 };
 
 /// Service of the wake-up from the link's zenoh side (a sample or an offer arrived from another
 /// host), forwarded to the link's wait set by its own thread.
 pub const LINK_WAKE: &str = "cash/link/wake";
-
-/// Event id of the notifications the link sends itself, so that its own wake-ups of this
-/// host's readers do not wake it again. Processes notify with the default id 0.
-const LINK_EVENT: usize = 1;
 
 /// One carried service's event, as the link uses it.
 struct CarriedEvent {
@@ -31,17 +30,11 @@ struct CarriedEvent {
     notifier: Notifier<Ipc>,
 }
 
-/// The port factories of the services a link carries; they keep each service open with the
-/// run's settings for as long as the link runs.
-enum Carried {
-    Transitions(#[allow(dead_code)] super::TransitionsFactory),
-    Params(#[allow(dead_code)] super::ParamsFactory),
-    Metrics(#[allow(dead_code)] super::MetricsFactory),
-}
-
 /// The link's hold on its host's side of the carried services.
 pub struct LinkPorts {
-    _services: Vec<Carried>,
+    /// The port factories of the carried services, held only to keep each open with the run's
+    /// settings for as long as the link runs.
+    _services: Vec<Box<dyn Any>>,
     events: Vec<CarriedEvent>,
     remote_wake: Listener<Ipc>,
 }
@@ -57,21 +50,18 @@ impl LinkPorts {
         let mut carried = Vec::new();
         let mut events = Vec::new();
         for name in services {
-            let (service, writers, readers) = match name.as_str() {
+            let (service, event): (Box<dyn Any>, EventFactory) = match name.as_str() {
                 TRANSITIONS => (
-                    Carried::Transitions(transitions_service(node, sizing)?),
-                    sizing.transition_writers(),
-                    sizing.transition_readers(),
+                    Box::new(transitions_service(node, sizing)?),
+                    transitions_ready(node, sizing)?,
                 ),
                 PARAMS => (
-                    Carried::Params(params_service(node, sizing)?),
-                    sizing.params_writers(),
-                    sizing.params_subscribers(),
+                    Box::new(params_service(node, sizing)?),
+                    params_ready(node, sizing)?,
                 ),
                 METRICS => (
-                    Carried::Metrics(metrics_service(node, sizing)?),
-                    sizing.metrics_writers(),
-                    sizing.metrics_readers(),
+                    Box::new(metrics_service(node, sizing)?),
+                    metrics_ready(node, sizing)?,
                 ),
                 other => {
                     return Err(ServiceError::Iceoryx {
@@ -82,7 +72,6 @@ impl LinkPorts {
                     })
                 }
             };
-            let event = ready_event(node, name, sizing, writers, readers)?;
             events.push(CarriedEvent {
                 listener: event
                     .listener_builder()
@@ -90,7 +79,6 @@ impl LinkPorts {
                     .map_err(ctx(format!("creating the link's listener on {name}")))?,
                 notifier: event
                     .notifier_builder()
-                    .default_event_id(EventId::new(LINK_EVENT))
                     .create()
                     .map_err(ctx(format!("creating the link's notifier on {name}")))?,
             });
@@ -116,24 +104,24 @@ impl LinkPorts {
             .chain(std::iter::once(&self.remote_wake))
     }
 
-    /// Consumes every pending notification; returns whether a process of this host published
-    /// (a notification the link did not send itself) and whether the zenoh side woke the link.
-    pub fn take_wakes(&self) -> Result<(bool, bool), ServiceError> {
-        let mut local = false;
+    /// Consumes every pending notification; returns whether the zenoh side woke the link (so
+    /// that samples from another host may have come in).
+    pub fn take_wakes(&self) -> Result<bool, ServiceError> {
         for e in &self.events {
             e.listener
-                .try_wait(|activation| local |= activation.id != EventId::new(LINK_EVENT))
+                .try_wait(|_| {})
                 .map_err(ctx("reading the link's notifications"))?;
         }
         let mut remote = false;
         self.remote_wake
             .try_wait(|_| remote = true)
             .map_err(ctx("reading the link's wake"))?;
-        Ok((local, remote))
+        Ok(remote)
     }
 
     /// Wakes this host's readers of every carried service (after the link delivered samples
-    /// from another host).
+    /// from another host). The link's own listeners hear it too: one more cycle, which finds
+    /// nothing from the zenoh side and so wakes no one again.
     pub fn wake_readers(&self) {
         for e in &self.events {
             if let Err(e) = e.notifier.notify() {
@@ -143,9 +131,7 @@ impl LinkPorts {
     }
 }
 
-fn open_link_wake(
-    node: &Node<Ipc>,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, ServiceError> {
+fn open_link_wake(node: &Node<Ipc>) -> Result<EventFactory, ServiceError> {
     node.service_builder(&service_name(LINK_WAKE)?)
         .event()
         .max_notifiers(2)
