@@ -14,14 +14,14 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
-use cash_proto::config::ActorMode;
+use cash_proto::config::{ActorMode, HostRole};
 use cash_proto::messages::MAX_ACTORS;
 use cash_proto::process::{share, ProcessArgs};
 use cash_proto::services::{
     self, CacheClient, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut,
 };
 use cash_proto::{
-    MetricKind, MetricsSample, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
+    MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
 };
 use cash_sim::Env;
 use iceoryx2::prelude::*;
@@ -256,9 +256,9 @@ impl<'a> Actor<'a> {
     /// Finds where this actor stands (a restarted actor resumes its count from what the learner
     /// received from it), seeds its generator and resets its environments.
     fn resume(&mut self) -> anyhow::Result<()> {
-        services::sleep_until_woken(self.waitset, RESUME_WAIT)?;
-        self.params.ready.clear();
-        self.policy.take_latest(self.params)?;
+        if !self.await_first_publication()? {
+            return Ok(());
+        }
         if self
             .policy
             .header
@@ -287,6 +287,34 @@ impl<'a> Actor<'a> {
         let every = self.config.actor.eval_every;
         self.next_eval = (steps / every.max(1) + 1) * every;
         Ok(())
+    }
+
+    /// Takes the learner's first publication, waiting for it up to `RESUME_WAIT` where the
+    /// learner runs on this host (a fresh run's actors start their seed phase meanwhile), and for
+    /// as long as it takes on an actors host (`link.role = "actors"`): there the count of env
+    /// steps this actor already contributed lives only on the learner host, which may still be
+    /// connecting or restarting, and an actor that started from zero would redo its share.
+    /// `Ok(false)` when told to stop while waiting.
+    fn await_first_publication(&mut self) -> anyhow::Result<bool> {
+        let remote_learner = self.config.link.role == HostRole::Actors;
+        let deadline = std::time::Instant::now() + RESUME_WAIT;
+        let mut announced = false;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            let timeout = if remote_learner { BUDGET_WAIT } else { left };
+            if !services::sleep_until_woken(self.waitset, timeout)? {
+                return Ok(false);
+            }
+            self.params.ready.clear();
+            self.policy.take_latest(self.params)?;
+            if self.policy.header.is_some() || !remote_learner && left.is_zero() {
+                return Ok(true);
+            }
+            if remote_learner && !announced && left.is_zero() {
+                tracing::info!("waiting for the learner host's parameters");
+                announced = true;
+            }
+        }
     }
 
     /// Acts, steps and publishes until this actor's share is done or it is told to stop.
@@ -338,6 +366,12 @@ impl<'a> Actor<'a> {
     fn budget(&self) -> u64 {
         let (count, index) = (self.config.actor.count, self.index);
         match self.policy.header {
+            // Across hosts, hosts come and go: the present actors take up an absent one's part.
+            // On one host the supervisor starts and restarts every actor, and each keeps its
+            // fixed share (so that no actor finishes its share of the run long before another).
+            Some(h) if self.config.link.enabled() => {
+                budget_share(&h, count, index).max(self.seed_steps)
+            }
             Some(h) => share(h.env_steps_budget, count, index).max(self.seed_steps),
             None => self.seed_steps,
         }
@@ -451,6 +485,21 @@ impl<'a> Actor<'a> {
         summary.cash = self.cash.map(|(c, _)| c.totals);
         Ok(summary)
     }
+}
+
+/// The env steps actor `index` of `count` of a multi-host run may have taken by the next
+/// publication: what it has
+/// delivered plus its part of the budget not yet used, split among the actors the learner hears
+/// from (this one counted), so that the present actors take up the part of one that is absent
+/// (an actors host that joins later, an actor that has finished its share) and the actors
+/// together stay within the budget. With every actor present and level, each gets its fixed
+/// share, `budget / count`.
+fn budget_share(h: &ParamsHeader, count: usize, index: usize) -> u64 {
+    let count = count.min(MAX_ACTORS);
+    let delivered: u64 = h.actor_env_steps[..count].iter().sum();
+    let present = (h.active_actors | 1 << index) & ((1u64 << count) - 1);
+    let unused = h.env_steps_budget.saturating_sub(delivered);
+    h.actor_env_steps[index] + unused.div_ceil(u64::from(present.count_ones()))
 }
 
 /// Takes the latest parameters; a new publication confirms this actor's samples up to the
@@ -773,6 +822,35 @@ fn evaluate(
 mod tests {
     use super::*;
     use cash_proto::config::EnvId;
+
+    fn header(budget: u64, steps: &[u64], active: u64) -> ParamsHeader {
+        let mut h = ParamsHeader {
+            env_steps_budget: budget,
+            active_actors: active,
+            ..Default::default()
+        };
+        h.actor_env_steps[..steps.len()].copy_from_slice(steps);
+        h
+    }
+
+    #[test]
+    fn present_actors_take_up_the_budget_of_an_absent_one() {
+        // Two actors, both present and level: each its half, as with fixed shares.
+        let level = header(4000, &[1000, 1000], 0b11);
+        assert_eq!(budget_share(&level, 2, 0), 2000);
+        assert_eq!(budget_share(&level, 2, 1), 2000);
+        // Actor 1 absent (its host not up yet): actor 0 may take all that is unused.
+        let alone = header(4000, &[2000, 0], 0b01);
+        assert_eq!(budget_share(&alone, 2, 0), 4000);
+        // Actor 1 joins: each gets half of what is left, and the two stay within the budget.
+        let joined = header(6000, &[4000, 0], 0b11);
+        assert_eq!(budget_share(&joined, 2, 0), 5000);
+        assert_eq!(budget_share(&joined, 2, 1), 1000);
+        // An actor not yet heard from counts itself present.
+        assert_eq!(budget_share(&header(4000, &[2000, 0], 0b01), 2, 1), 1000);
+        // One actor: the whole budget, whatever the mask says.
+        assert_eq!(budget_share(&header(900, &[300], 0), 1, 0), 900);
+    }
 
     #[test]
     fn a_diverged_environment_is_reset_and_its_step_not_recorded() {

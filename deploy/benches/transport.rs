@@ -25,24 +25,9 @@ const LAYOUT: TransitionLayout = TransitionLayout {
 const REPEATS: usize = 3;
 const BROADCAST_ROUNDS: usize = 15;
 
-/// What the socket reference sends: the same header fields and records.
-#[derive(bincode::Encode, bincode::Decode)]
-struct Frame {
-    actor: u32,
-    count: u32,
-    actor_env_steps: u64,
-    records: Vec<f32>,
-}
-
-#[derive(bincode::Encode, bincode::Decode)]
-struct ParamsFrame {
-    version: u64,
-    params: Vec<f32>,
-}
-
-fn cfg() -> bincode::config::Configuration {
-    bincode::config::standard()
-}
+#[path = "shared/reference_wire.rs"]
+mod reference_wire;
+use reference_wire::{bench_line, broadcast_reader, broadcast_rounds, cfg, median, Frame};
 
 /// Starts a child role. Its stdin is a pipe that the parent closes (by dropping `Child::stdin`)
 /// once it has everything: a publisher that exits while its samples are still unread would take
@@ -64,20 +49,6 @@ fn wait_for_parent() {
 fn release(c: &mut Child) {
     drop(c.stdin.take());
     assert!(c.wait().unwrap().success());
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
-fn bench_line(name: &str, ours: f64, reference: f64, higher_is_better: bool, unit: &str) {
-    let ratio = if higher_is_better {
-        ours / reference
-    } else {
-        reference / ours
-    };
-    println!("BENCH {name} ours={ours:.4} ref={reference:.4} ratio={ratio:.2} unit={unit}");
 }
 
 fn scope(tag: &str) -> RunScope {
@@ -333,44 +304,15 @@ fn socket_broadcast(floats: usize, subscribers: usize) -> f64 {
     let streams: Vec<UnixStream> = (0..subscribers)
         .map(|_| listener.accept().unwrap().0)
         .collect();
-    let params: Vec<f32> = (0..floats).map(|i| i as f32).collect();
-    let mut times = Vec::new();
-    for round in 1..=BROADCAST_ROUNDS as u64 + 1 {
-        let start = Instant::now();
-        // One writer thread per subscriber, as a socket broadcast would do it.
-        std::thread::scope(|s| {
-            for stream in &streams {
-                let params = &params;
-                s.spawn(move || {
-                    let mut w = BufWriter::with_capacity(1 << 20, stream);
-                    let frame = ParamsFrame {
-                        version: round,
-                        params: params.clone(),
-                    };
-                    bincode::encode_into_std_write(&frame, &mut w, cfg()).unwrap();
-                    w.flush().unwrap();
-                    let mut ack = [0u8; 1];
-                    (&*stream).read_exact(&mut ack).unwrap();
-                });
-            }
-        });
-        if round > 1 {
-            times.push(start.elapsed().as_secs_f64() * 1e3);
-        }
-    }
+    let ms = broadcast_rounds(&streams, floats, BROADCAST_ROUNDS as u64);
     drop(streams);
     children.iter_mut().for_each(release);
     let _ = std::fs::remove_file(&path);
-    median(times)
+    ms
 }
 
 fn socket_reader(path: &str) {
-    let stream = UnixStream::connect(path).unwrap();
-    let mut reader = BufReader::with_capacity(1 << 20, &stream);
-    while let Ok(frame) = bincode::decode_from_std_read::<ParamsFrame, _, _>(&mut reader, cfg()) {
-        assert!(frame.version > 0);
-        (&stream).write_all(&[1]).unwrap();
-    }
+    broadcast_reader(&UnixStream::connect(path).unwrap());
 }
 
 fn main() {

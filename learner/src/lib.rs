@@ -45,6 +45,11 @@ pub const REPLAY_DIR: &str = "replay";
 const IDLE_WAIT: Duration = Duration::from_millis(500);
 /// An idle learner republishes its parameters this often (see the idle branch of `run`).
 const REPUBLISH_IDLE: Duration = Duration::from_secs(1);
+/// An actor heard from within this time counts as active: the budget that the actors have not
+/// used yet is split among the active ones. Actors waiting for budget report every 0.5 s, so
+/// only an actor that has finished, died or not yet started (an actors host joining later)
+/// falls out.
+const ACTIVE_WINDOW: Duration = Duration::from_secs(3);
 
 /// Counters a checkpoint keeps beside the tensors.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -130,6 +135,8 @@ struct Learner<'a> {
     /// Env steps received as of the last publication (actors wait for it before exiting).
     confirmed: u64,
     last_publish: Instant,
+    /// When each actor's last live sample (an empty one included) arrived.
+    heard: Vec<Option<Instant>>,
 }
 
 /// The generator of update number `updates` of a run seeded `seed`: a pure function of the two,
@@ -299,6 +306,7 @@ impl<'a> Learner<'a> {
             granted: 0,
             confirmed: 0,
             last_publish: Instant::now(),
+            heard: vec![None; config.actor.count],
         })
     }
 }
@@ -357,6 +365,9 @@ impl Learner<'_> {
             );
             return Ok(());
         };
+        if now.is_some() {
+            self.heard[actor] = now;
+        }
         let before = self.counters.actor_env_steps[actor];
         let mut position = StreamPosition {
             steps: before,
@@ -443,6 +454,7 @@ impl Learner<'_> {
             version: self.counters.publications,
             updates: self.counters.updates,
             env_steps_budget: budget,
+            active_actors: self.active_actors(),
             ..Default::default()
         };
         for (slot, steps) in header
@@ -463,6 +475,18 @@ impl Learner<'_> {
         self.confirmed = self.received();
         self.last_publish = Instant::now();
         Ok(())
+    }
+
+    /// The actors heard from within `ACTIVE_WINDOW`, as [`ParamsHeader::active_actors`]'s bits.
+    fn active_actors(&self) -> u64 {
+        self.heard.iter().enumerate().fold(0, |mask, (i, at)| {
+            let active = at.is_some_and(|t| t.elapsed() <= ACTIVE_WINDOW);
+            if active {
+                mask | 1 << i
+            } else {
+                mask
+            }
+        })
     }
 
     fn checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {

@@ -5,16 +5,17 @@
 //! `link.services` with the run's settings ([`LinkPorts`]), admits only those to the link, and
 //! then sleeps on one wait set until a process of this host published on one of them or the
 //! zenoh side woke it (a sample or an offer from another host; a thread of its own forwards that
-//! wake, since the zenoh side signals an in-process event). Each wake-up discovers (offers come
-//! and go as hosts join and leave), propagates what is pending both ways, and wakes this host's
-//! readers when something may have come in. Nothing here polls.
+//! wake, since the zenoh side signals an in-process event). Each wake-up propagates what is
+//! pending both ways and wakes this host's readers when something may have come in; discovery
+//! (offers come and go as hosts join and leave) runs at most every `DISCOVERY_GAP` and at least
+//! every `DISCOVERY_PERIOD`. Nothing here polls.
 //!
 //! What crosses is what iceoryx2's link carries: publish-subscribe samples as the bytes they are
 //! (header and payload). Reliability is the run's own: actors keep each transition until the
 //! learner's parameters confirm it and send again what was not confirmed
 //! (`cash_proto::services::TransitionsOut`), so a cut link delays transitions and loses none.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use cash_proto::config::{LinkConfig, RunConfig};
@@ -29,6 +30,8 @@ use iceoryx2_link_tunnel::Tunnel;
 /// Longest sleep between discoveries when nothing wakes the link: a host whose services appear
 /// without a wake-up (a restarted process re-opening them) is seen within this time.
 const DISCOVERY_PERIOD: Duration = Duration::from_secs(1);
+/// Shortest time between two discoveries (see the main loop).
+const DISCOVERY_GAP: Duration = Duration::from_millis(100);
 
 /// What a link did, logged when it stops.
 #[derive(Debug, Default, Clone, Copy)]
@@ -68,6 +71,16 @@ pub fn zenoh_config(link: &LinkConfig, run_name: &str) -> anyhow::Result<zenoh::
         (
             "namespace",
             serde_json::to_string(&link.namespace_for(run_name))?,
+        ),
+        // The carrier's publishers put with zenoh's default congestion control, which drops a
+        // sample when the transmission queue is full: a burst of large samples (measured: 0.35 %
+        // of 11 KB transitions with 32 in flight, `deploy/cash bench link`) was lost on the way.
+        // Blocking instead makes the link wait for the network; a link blocked for longer than
+        // zenoh's `wait_before_close` (5 s) is closed and reconnected, and the actors resend
+        // what did not arrive.
+        (
+            "qos/publication",
+            r#"[{ key_exprs: ["**"], config: { congestion_control: "block" } }]"#.into(),
         ),
     ];
     let mut c = zenoh::Config::default();
@@ -118,12 +131,21 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<LinkSummary> 
         "link running"
     );
     let mut summary = LinkSummary::default();
+    let mut last_discovery: Option<Instant> = None;
     loop {
         let remote = ports.take_wakes()?;
         summary.cycles += 1;
-        if let Err(e) = link.discover() {
-            summary.failed_discoveries += 1;
-            tracing::warn!(error = ?e, "link discovery failed; retried at the next wake-up");
+        // Discovery lists every iceoryx2 service of this host, which costs far more than moving a
+        // sample; samples flow through bridges already open without it (the carried services are
+        // held open above, so their bridges stay), so a burst of samples is not slowed down by
+        // one listing per wake-up. Offers that arrive meanwhile are seen within the gap.
+        let due = last_discovery.is_none_or(|t| t.elapsed() >= DISCOVERY_GAP);
+        if due {
+            if let Err(e) = link.discover() {
+                summary.failed_discoveries += 1;
+                tracing::warn!(error = ?e, "link discovery failed; retried at the next wake-up");
+            }
+            last_discovery = Some(Instant::now());
         }
         if let Err(e) = link.propagate() {
             summary.failed_propagations += 1;
@@ -132,7 +154,13 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<LinkSummary> 
         if remote {
             ports.wake_readers();
         }
-        if !services::sleep_until_woken(&waitset, DISCOVERY_PERIOD)? {
+        // A wake-up that found discovery not yet due comes back for it when the gap is over.
+        let sleep = if due {
+            DISCOVERY_PERIOD
+        } else {
+            DISCOVERY_GAP.saturating_sub(last_discovery.map_or(Duration::ZERO, |t| t.elapsed()))
+        };
+        if !services::sleep_until_woken(&waitset, sleep)? {
             break;
         }
     }

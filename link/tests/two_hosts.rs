@@ -42,12 +42,14 @@ struct TwoHosts {
 }
 
 impl TwoHosts {
-    fn make() -> Result<Self, String> {
+    /// Names carry `tag` (two letters) and this process's id, so that tests running at once
+    /// make namespaces of their own.
+    fn make(tag: &str) -> Result<Self, String> {
         let pid = std::process::id();
         let subnet = 20 + pid % 200;
         let hosts = Self {
-            names: [format!("cashl{pid}"), format!("casha{pid}")],
-            veth: [format!("cvl{pid}"), format!("cva{pid}")],
+            names: [format!("cash{tag}l{pid}"), format!("cash{tag}a{pid}")],
+            veth: [format!("cv{tag}l{pid}"), format!("cv{tag}a{pid}")],
             addresses: [format!("10.213.{subnet}.1"), format!("10.213.{subnet}.2")],
         };
         for n in &hosts.names {
@@ -185,72 +187,139 @@ fn text(out: &Output) -> String {
     )
 }
 
-#[test]
-fn sac_learns_pendulum_with_every_env_step_made_on_the_other_host() {
-    if !is_root() {
-        println!("skipped: network namespaces need root");
-        return;
-    }
-    let hosts = match TwoHosts::make() {
-        Ok(h) => h,
-        Err(e) => {
-            println!("skipped: network namespaces cannot be made here ({e})");
-            return;
+/// A two-host run of the shipped SAC Pendulum config at `total` env steps: its namespaces, its
+/// configs and run ids, and where each host keeps its runs.
+struct TwoHostRun {
+    hosts: TwoHosts,
+    tmp: TempDir,
+    supervisor: PathBuf,
+    configs: [PathBuf; 2],
+    ids: [String; 2],
+}
+
+/// Index of the learner host and of the actors host in a [`TwoHostRun`]'s arrays.
+const LEARNER: usize = 0;
+const ACTORS: usize = 1;
+const RUNS: [&str; 2] = ["learner-runs", "actor-runs"];
+
+impl TwoHostRun {
+    /// The run's namespaces and configs; `Err` with the reason where namespaces cannot be made.
+    fn make(tag: &str, total: u64) -> Result<Self, String> {
+        if !is_root() {
+            return Err("network namespaces need root".into());
         }
-    };
-    let supervisor = bin_dir().join("cash-supervisor");
-    assert!(
-        supervisor.is_file() && bin_dir().join("cash-link").is_file(),
-        "{}: cash-supervisor and cash-link must be built into one target directory (deploy/cash test does)",
-        bin_dir().display()
-    );
-    let tmp = TempDir::new("two-hosts");
-    let endpoint = format!("tcp/{}:7447", hosts.addresses[0]);
-    let total = 5000;
-    let learner = host_config(
-        tmp.path(),
-        "learner",
-        &tmp.path().join("learner-runs"),
-        total,
-        &format!("\n[link]\nrole = \"learner\"\nlisten = [\"{endpoint}\"]\nactors = []\n"),
-    );
-    let actors = host_config(
-        tmp.path(),
-        "actors",
-        &tmp.path().join("actor-runs"),
-        total,
-        &format!("\n[link]\nrole = \"actors\"\nconnect = [\"{endpoint}\"]\nactors = [0]\n"),
-    );
-    let pid = std::process::id();
-    let (learner_id, actors_id) = (format!("tlkl{pid}"), format!("tlka{pid}"));
-    let run = |config: &Path, id: &str| -> Vec<String> {
-        vec![
+        let hosts = TwoHosts::make(tag)
+            .map_err(|e| format!("network namespaces cannot be made here ({e})"))?;
+        let supervisor = bin_dir().join("cash-supervisor");
+        assert!(
+            supervisor.is_file() && bin_dir().join("cash-link").is_file(),
+            "{}: cash-supervisor and cash-link must be built into one target directory (deploy/cash test does)",
+            bin_dir().display()
+        );
+        let tmp = TempDir::new(tag);
+        let endpoint = format!("tcp/{}:7447", hosts.addresses[LEARNER]);
+        let links = [
+            format!("\n[link]\nrole = \"learner\"\nlisten = [\"{endpoint}\"]\nactors = []\n"),
+            format!("\n[link]\nrole = \"actors\"\nconnect = [\"{endpoint}\"]\nactors = [0]\n"),
+        ];
+        let configs = [LEARNER, ACTORS].map(|h| {
+            let runs = tmp.path().join(RUNS[h]);
+            host_config(tmp.path(), RUNS[h], &runs, total, &links[h])
+        });
+        let pid = std::process::id();
+        let ids = [format!("t{tag}l{pid}"), format!("t{tag}a{pid}")];
+        Ok(Self {
+            hosts,
+            tmp,
+            supervisor,
+            configs,
+            ids,
+        })
+    }
+
+    /// Starts host `h`'s supervisor (a second start of the actors host resumes its run).
+    fn start(&self, h: usize) -> Child {
+        let args = [
             "run".into(),
             "--config".into(),
-            config.display().to_string(),
+            self.configs[h].display().to_string(),
             "--run-id".into(),
-            id.into(),
-        ]
-    };
-    let learner_host = hosts.spawn(0, &supervisor, &run(&learner, &learner_id));
-    let actors_host = hosts.spawn(1, &supervisor, &run(&actors, &actors_id));
+            self.ids[h].clone(),
+        ];
+        self.hosts.spawn(h, &self.supervisor, &args)
+    }
+
+    /// A file of host `h`'s run directory.
+    fn file(&self, h: usize, name: &str) -> PathBuf {
+        self.tmp.path().join(RUNS[h]).join(&self.ids[h]).join(name)
+    }
+
+    /// The env steps the learner host's metrics.csv records so far.
+    fn learner_env_steps(&self) -> u64 {
+        let csv = std::fs::read_to_string(self.file(LEARNER, "metrics.csv")).unwrap_or_default();
+        metric_rows(&csv).map(|(_, steps)| steps).max().unwrap_or(0)
+    }
+
+    /// Waits (the harness, not the system, polls) until the learner host has `steps` env steps.
+    fn await_learner_env_steps(&self, steps: u64, deadline: Instant) {
+        while self.learner_env_steps() < steps {
+            assert!(
+                Instant::now() < deadline,
+                "the learner host never reached {steps} env steps"
+            );
+            std::thread::sleep(Duration::from_millis(250));
+        }
+    }
+
+    /// Brings the actors host's end of the veth pair down or up.
+    fn set_link(&self, up: bool) {
+        let (ns, dev) = (&self.hosts.names[ACTORS], &self.hosts.veth[ACTORS]);
+        ip(&["-n", ns, "link", "set", dev, if up { "up" } else { "down" }]).unwrap();
+    }
+}
+
+/// `(wall_s, env_steps)` of each row of a run's metrics.csv.
+fn metric_rows(csv: &str) -> impl Iterator<Item = (f64, u64)> + '_ {
+    csv.lines().skip(1).filter_map(|l| {
+        let cols: Vec<&str> = l.split(',').collect();
+        Some((cols.first()?.parse().ok()?, cols.get(3)?.parse().ok()?))
+    })
+}
+
+/// Waits for both hosts' supervisors and asserts that both finished.
+fn await_both(learner: Child, actors: Child) -> [String; 2] {
     let deadline = Instant::now() + Duration::from_secs(600);
-    let (learner_out, learner_late) = wait(learner_host, deadline);
-    let (actors_out, actors_late) = wait(actors_host, deadline);
+    let (learner_out, learner_late) = wait(learner, deadline);
+    let (actors_out, actors_late) = wait(actors, deadline);
     let (l_text, a_text) = (text(&learner_out), text(&actors_out));
     assert!(
         !learner_late && !actors_late && learner_out.status.success() && actors_out.status.success(),
         "learner host (late: {learner_late}):\n{l_text}\nactors host (late: {actors_late}):\n{a_text}"
     );
+    [l_text, a_text]
+}
+
+/// `"key":<number>` in a JSON log line.
+fn json_number(line: &str, key: &str) -> Option<u64> {
+    let rest = line.split(&format!("\"{key}\":")).nth(1)?;
+    rest.split([',', '}']).next()?.trim().parse().ok()
+}
+
+#[test]
+fn sac_learns_pendulum_with_every_env_step_made_on_the_other_host() {
+    let total = 5000;
+    let run = match TwoHostRun::make("lk", total) {
+        Ok(r) => r,
+        Err(reason) => {
+            println!("skipped: {reason}");
+            return;
+        }
+    };
+    let [l_text, _] = await_both(run.start(LEARNER), run.start(ACTORS));
 
     // Which processes ran where.
-    let processes = |runs: &str, id: &str| {
-        std::fs::read_to_string(tmp.path().join(runs).join(id).join("processes.json")).unwrap()
-    };
-    let (l_procs, a_procs) = (
-        processes("learner-runs", &learner_id),
-        processes("actor-runs", &actors_id),
-    );
+    let processes = |h: usize| std::fs::read_to_string(run.file(h, "processes.json")).unwrap();
+    let (l_procs, a_procs) = (processes(LEARNER), processes(ACTORS));
     assert!(
         l_procs.contains("learner") && !l_procs.contains("actor-") && l_procs.contains("link"),
         "learner host ran {l_procs}"
@@ -274,5 +343,88 @@ fn sac_learns_pendulum_with_every_env_step_made_on_the_other_host() {
     assert!(
         l_text.contains(&format!(": {total} env steps")),
         "the learner host does not report {total} env steps: {l_text}"
+    );
+}
+
+/// The actors host's supervisor killed (SIGKILL) and started again, then the veth cut for 10 s:
+/// the run goes on from where the learner stands, and the learner's exact counts show every
+/// env step taken once, none lost.
+#[test]
+fn an_actors_host_killed_and_restarted_and_a_cut_link_lose_no_transition() {
+    let total = 6000;
+    let run = match TwoHostRun::make("kc", total) {
+        Ok(r) => r,
+        Err(reason) => {
+            println!("skipped: {reason}");
+            return;
+        }
+    };
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let learner = run.start(LEARNER);
+    let mut actors = run.start(ACTORS);
+    run.await_learner_env_steps(1500, deadline);
+    actors.kill().unwrap();
+    let killed = actors.wait_with_output().unwrap();
+    let before_kill = run.learner_env_steps();
+    let actors = run.start(ACTORS);
+    run.await_learner_env_steps(before_kill + 1000, deadline);
+    let cut_at = run.learner_env_steps();
+    run.set_link(false);
+    std::thread::sleep(Duration::from_secs(10));
+    run.set_link(true);
+    let [l_text, a_text] = await_both(learner, actors);
+    let context = format!(
+        "learner host:\n{l_text}\nactors host, first start:\n{}\nsecond start:\n{a_text}",
+        text(&killed)
+    );
+
+    // The restarted actor resumed from the learner's count instead of starting again from zero.
+    let actor_log = std::fs::read_to_string(run.file(ACTORS, "logs/actor-0.jsonl")).unwrap();
+    let resumed = actor_log
+        .lines()
+        .find(|l| l.contains("resuming after a restart"))
+        .and_then(|l| json_number(l, "env_steps"))
+        .unwrap_or_else(|| panic!("the restarted actor did not resume: {actor_log}\n{context}"));
+    // Its predecessor's last count (it stopped at the supervisor's death, and said so).
+    let killed_at = actor_log
+        .lines()
+        .find(|l| l.contains("actor finished"))
+        .and_then(|l| l.split("env_steps: ").nth(1))
+        .and_then(|s| s.split(',').next())
+        .and_then(|s| s.trim().parse::<u64>().ok())
+        .unwrap_or_else(|| panic!("the killed actor left no summary: {actor_log}\n{context}"));
+    assert!(
+        resumed > 0 && resumed <= killed_at,
+        "resumed at {resumed} after the first actor stopped at {killed_at}: {actor_log}\n{context}"
+    );
+    // The cut stalled the stream (the learner's records pause for most of it), and after it
+    // every env step arrived exactly once.
+    let csv = std::fs::read_to_string(run.file(LEARNER, "metrics.csv")).unwrap();
+    let rows: Vec<(f64, u64)> = metric_rows(&csv).collect();
+    let stall = rows
+        .windows(2)
+        .filter(|w| w[0].1 >= cut_at)
+        .map(|w| w[1].0 - w[0].0)
+        .fold(0.0, f64::max);
+    assert!(
+        stall >= 8.0,
+        "no pause of the learner's records after {cut_at} env steps: {csv}"
+    );
+    let learner_log = std::fs::read_to_string(run.file(LEARNER, "logs/learner.jsonl")).unwrap();
+    let finished = learner_log
+        .lines()
+        .find(|l| l.contains("learner finished"))
+        .unwrap_or_else(|| panic!("no learner summary: {learner_log}\n{context}"));
+    let count =
+        |key: &str| json_number(finished, key).unwrap_or_else(|| panic!("{key}: {finished}"));
+    assert_eq!(
+        (
+            count("env_steps"),
+            count("replay"),
+            count("lost"),
+            count("taken_twice")
+        ),
+        (total, total, 0, 0),
+        "{finished}\n{context}"
     );
 }

@@ -233,6 +233,10 @@ pub struct ParamsHeader {
     pub env_steps_budget: u64,
     /// Env steps the learner has received from each actor.
     pub actor_env_steps: [u64; MAX_ACTORS],
+    /// Bit `i` set: the learner heard from actor `i` in the last few seconds. The budget not yet
+    /// used is split among these, so that an actor absent (an actors host that joins later,
+    /// or an actor that has finished its share) does not hold back the others.
+    pub active_actors: u64,
 }
 
 impl Default for ParamsHeader {
@@ -245,6 +249,7 @@ impl Default for ParamsHeader {
             updates: 0,
             env_steps_budget: 0,
             actor_env_steps: [0; MAX_ACTORS],
+            active_actors: 0,
         }
     }
 }
