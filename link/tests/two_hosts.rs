@@ -346,11 +346,12 @@ fn sac_learns_pendulum_with_every_env_step_made_on_the_other_host() {
     );
 }
 
-/// The actors host's supervisor killed (SIGKILL) and started again, then the veth cut for 10 s:
-/// the run goes on from where the learner stands, and the learner's exact counts show every
-/// env step taken once, none lost.
+/// The actors host's supervisor killed (SIGKILL) and started again, the veth cut for 10 s, then
+/// the learner host's supervisor killed and started again: the run goes on from where the
+/// learner stands, the restarted learner resumes from its checkpoint and replay log while the
+/// actors wait, and the learner's exact counts show every env step taken once, none lost.
 #[test]
-fn an_actors_host_killed_and_restarted_and_a_cut_link_lose_no_transition() {
+fn hosts_killed_and_restarted_and_a_cut_link_lose_no_transition() {
     let total = 6000;
     let run = match TwoHostRun::make("kc", total) {
         Ok(r) => r,
@@ -372,9 +373,15 @@ fn an_actors_host_killed_and_restarted_and_a_cut_link_lose_no_transition() {
     run.set_link(false);
     std::thread::sleep(Duration::from_secs(10));
     run.set_link(true);
-    let [l_text, a_text] = await_both(learner, actors);
+    run.await_learner_env_steps(cut_at + 1000, deadline);
+    let mut learner = learner;
+    learner.kill().unwrap();
+    let learner_killed = learner.wait_with_output().unwrap();
+    let learner_killed_at = run.learner_env_steps();
+    let [l_text, a_text] = await_both(run.start(LEARNER), actors);
     let context = format!(
-        "learner host:\n{l_text}\nactors host, first start:\n{}\nsecond start:\n{a_text}",
+        "learner host, first start:\n{}\nsecond start:\n{l_text}\nactors host, first start:\n{}\nsecond start:\n{a_text}",
+        text(&learner_killed),
         text(&killed)
     );
 
@@ -403,7 +410,7 @@ fn an_actors_host_killed_and_restarted_and_a_cut_link_lose_no_transition() {
     let rows: Vec<(f64, u64)> = metric_rows(&csv).collect();
     let stall = rows
         .windows(2)
-        .filter(|w| w[0].1 >= cut_at)
+        .filter(|w| w[0].1 >= cut_at && w[1].1 <= learner_killed_at)
         .map(|w| w[1].0 - w[0].0)
         .fold(0.0, f64::max);
     assert!(
@@ -411,9 +418,14 @@ fn an_actors_host_killed_and_restarted_and_a_cut_link_lose_no_transition() {
         "no pause of the learner's records after {cut_at} env steps: {csv}"
     );
     let learner_log = std::fs::read_to_string(run.file(LEARNER, "logs/learner.jsonl")).unwrap();
+    assert!(
+        learner_log.contains("resumed from checkpoint") && learner_log.contains("replay restored"),
+        "the restarted learner did not resume: {learner_log}\n{context}"
+    );
+    // The restarted learner's summary: the last one.
     let finished = learner_log
         .lines()
-        .find(|l| l.contains("learner finished"))
+        .rfind(|l| l.contains("learner finished"))
         .unwrap_or_else(|| panic!("no learner summary: {learner_log}\n{context}"));
     let count =
         |key: &str| json_number(finished, key).unwrap_or_else(|| panic!("{key}: {finished}"));
