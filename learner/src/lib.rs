@@ -479,14 +479,11 @@ impl Learner<'_> {
 
     /// The actors heard from within `ACTIVE_WINDOW`, as [`ParamsHeader::active_actors`]'s bits.
     fn active_actors(&self) -> u64 {
-        self.heard.iter().enumerate().fold(0, |mask, (i, at)| {
-            let active = at.is_some_and(|t| t.elapsed() <= ACTIVE_WINDOW);
-            if active {
-                mask | 1 << i
-            } else {
-                mask
-            }
-        })
+        self.heard
+            .iter()
+            .enumerate()
+            .filter(|(_, at)| at.is_some_and(|t| t.elapsed() <= ACTIVE_WINDOW))
+            .fold(0, |mask, (i, _)| mask | 1 << i)
     }
 
     fn checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {

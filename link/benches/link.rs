@@ -42,64 +42,30 @@ const DATA_PORT: u16 = 7501;
 mod reference_wire;
 use reference_wire::{bench_line, broadcast_reader, broadcast_rounds, cfg, median, Frame};
 
-fn ip(args: &[&str]) {
-    let out = Command::new("ip").args(args).output().expect("running ip");
-    assert!(
-        out.status.success(),
-        "ip {}: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr).trim()
-    );
-}
+#[path = "../tests/common/netns.rs"]
+mod netns;
+use netns::Namespaces;
 
-/// The learner namespace (index 0) and two actor namespaces, actor host `h` (1 or 2) joined to
-/// the learner's by its own veth pair on subnet 10.215.h.0/24. Removed when dropped.
-struct Hosts {
-    names: [String; 3],
-}
+/// The subnets of this bench's namespaces: 10.215.<host>.0/24.
+const NET: u8 = 215;
+
+/// The learner namespace (index 0) and two actor namespaces, as the bench's processes use them.
+struct Hosts(Namespaces);
 
 impl Hosts {
+    /// The namespaces the launching process made.
     fn named() -> Self {
-        let id = bench_id();
-        Self {
-            names: [0, 1, 2].map(|h| format!("cbh{h}x{id}")),
-        }
+        Self(Namespaces::named("bl", bench_id(), 2))
     }
 
     fn make() -> Self {
-        let pid = bench_id();
-        let hosts = Self::named();
-        for n in &hosts.names {
-            ip(&["netns", "add", n]);
-        }
-        for h in 1..=2 {
-            let (l_dev, a_dev) = (format!("cbv{h}l{pid}"), format!("cbv{h}a{pid}"));
-            ip(&[
-                "link", "add", &l_dev, "type", "veth", "peer", "name", &a_dev,
-            ]);
-            for (ns, dev, end) in [(&hosts.names[0], &l_dev, 1), (&hosts.names[h], &a_dev, 2)] {
-                ip(&["link", "set", dev, "netns", ns]);
-                ip(&[
-                    "-n",
-                    ns,
-                    "addr",
-                    "add",
-                    &format!("10.215.{h}.{end}/24"),
-                    "dev",
-                    dev,
-                ]);
-                ip(&["-n", ns, "link", "set", dev, "up"]);
-                ip(&["-n", ns, "link", "set", "lo", "up"]);
-            }
-        }
-        hosts
+        Self(Namespaces::make("bl", bench_id(), 2, NET).expect("making the namespaces"))
     }
 
     /// Runs `program args` in namespace `ns`, its stdin a pipe the parent closes to release it.
     fn spawn(&self, ns: usize, program: &Path, args: &[String]) -> Child {
-        Command::new("ip")
-            .args(["netns", "exec", &self.names[ns]])
-            .arg(program)
+        self.0
+            .command(ns, program)
             .args(args)
             .env("CASH_BENCH_ID", bench_id().to_string())
             .stdin(Stdio::piped())
@@ -115,17 +81,9 @@ impl Hosts {
     }
 }
 
-impl Drop for Hosts {
-    fn drop(&mut self) {
-        for n in &self.names {
-            let _ = Command::new("ip").args(["netns", "del", n]).output();
-        }
-    }
-}
-
 /// The learner namespace's address on actor host `h`'s subnet.
 fn learner_address(h: usize) -> String {
-    format!("10.215.{h}.1")
+    netns::learner_address(NET, h)
 }
 
 /// Where the run's binaries are: this bench's target directory.
@@ -553,7 +511,7 @@ fn run_gains_a_host(hosts: &Hosts, dir: &Path) -> (f64, f64) {
             "ip",
             "netns",
             "exec",
-            &hosts.names[ns],
+            &hosts.0.names[ns],
         ])
         .arg(bin_dir().join("cash-supervisor"))
         .args(args)
@@ -612,11 +570,7 @@ fn main() {
         }
         return;
     }
-    let is_root = std::fs::read_to_string("/proc/self/status").is_ok_and(|s| {
-        s.lines()
-            .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
-    });
-    if !is_root {
+    if !netns::is_root() {
         eprintln!("cash bench link: making network namespaces needs root");
         std::process::exit(1);
     }
@@ -725,6 +679,4 @@ fn measure() {
         "env steps/s",
     );
     let _ = std::fs::remove_dir_all(&dir);
-    // The namespaces are the launching process's to remove.
-    std::mem::forget(hosts);
 }

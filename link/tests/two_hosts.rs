@@ -8,111 +8,22 @@
 //! one target directory). Skipped, with the reason printed, where namespaces cannot be made.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
+
+mod common {
+    pub(crate) mod netns;
+}
+use common::netns::{is_root, learner_address, Namespaces};
+
+/// The subnets of this test's namespaces: 10.213.<host>.0/24.
+const NET: u8 = 213;
 
 /// The directory of the run's binaries: this test's own target directory (tests run from
 /// `<target>/release/deps`).
 fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     exe.parent().and_then(Path::parent).unwrap().to_path_buf()
-}
-
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("ip: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
-}
-
-/// Two namespaces joined by a veth pair, `addresses[i]` in `names[i]`; removed when dropped.
-struct TwoHosts {
-    names: [String; 2],
-    veth: [String; 2],
-    addresses: [String; 2],
-}
-
-impl TwoHosts {
-    /// Names carry `tag` (two letters) and this process's id, so that tests running at once
-    /// make namespaces of their own.
-    fn make(tag: &str) -> Result<Self, String> {
-        let pid = std::process::id();
-        let subnet = 20 + pid % 200;
-        let hosts = Self {
-            names: [format!("cash{tag}l{pid}"), format!("cash{tag}a{pid}")],
-            veth: [format!("cv{tag}l{pid}"), format!("cv{tag}a{pid}")],
-            addresses: [format!("10.213.{subnet}.1"), format!("10.213.{subnet}.2")],
-        };
-        for n in &hosts.names {
-            ip(&["netns", "add", n])?;
-        }
-        ip(&[
-            "link",
-            "add",
-            &hosts.veth[0],
-            "type",
-            "veth",
-            "peer",
-            "name",
-            &hosts.veth[1],
-        ])?;
-        for i in 0..2 {
-            let (ns, dev) = (&hosts.names[i], &hosts.veth[i]);
-            ip(&["link", "set", dev, "netns", ns])?;
-            ip(&[
-                "-n",
-                ns,
-                "addr",
-                "add",
-                &format!("{}/24", hosts.addresses[i]),
-                "dev",
-                dev,
-            ])?;
-            ip(&["-n", ns, "link", "set", dev, "up"])?;
-            ip(&["-n", ns, "link", "set", "lo", "up"])?;
-        }
-        Ok(hosts)
-    }
-
-    /// Starts `program args` in namespace `i`.
-    fn spawn(&self, i: usize, program: &Path, args: &[String]) -> Child {
-        Command::new("ip")
-            .args(["netns", "exec", &self.names[i]])
-            .arg(program)
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap()
-    }
-}
-
-impl Drop for TwoHosts {
-    fn drop(&mut self) {
-        // Deleting a namespace deletes the veth end inside it, and with it the pair.
-        for n in &self.names {
-            let _ = ip(&["netns", "del", n]);
-        }
-    }
-}
-
-/// Whether this process runs as root (uid 0), read from /proc.
-fn is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status").is_ok_and(|s| {
-        s.lines()
-            .find(|l| l.starts_with("Uid:"))
-            .and_then(|l| l.split_whitespace().nth(1))
-            == Some("0")
-    })
 }
 
 /// A directory of this test's own, removed when dropped.
@@ -190,7 +101,7 @@ fn text(out: &Output) -> String {
 /// A two-host run of the shipped SAC Pendulum config at `total` env steps: its namespaces, its
 /// configs and run ids, and where each host keeps its runs.
 struct TwoHostRun {
-    hosts: TwoHosts,
+    hosts: Namespaces,
     tmp: TempDir,
     supervisor: PathBuf,
     configs: [PathBuf; 2],
@@ -208,7 +119,7 @@ impl TwoHostRun {
         if !is_root() {
             return Err("network namespaces need root".into());
         }
-        let hosts = TwoHosts::make(tag)
+        let hosts = Namespaces::make(tag, std::process::id(), 1, NET)
             .map_err(|e| format!("network namespaces cannot be made here ({e})"))?;
         let supervisor = bin_dir().join("cash-supervisor");
         assert!(
@@ -217,7 +128,7 @@ impl TwoHostRun {
             bin_dir().display()
         );
         let tmp = TempDir::new(tag);
-        let endpoint = format!("tcp/{}:7447", hosts.addresses[LEARNER]);
+        let endpoint = format!("tcp/{}:7447", learner_address(NET, ACTORS));
         let links = [
             format!("\n[link]\nrole = \"learner\"\nlisten = [\"{endpoint}\"]\nactors = []\n"),
             format!("\n[link]\nrole = \"actors\"\nconnect = [\"{endpoint}\"]\nactors = [0]\n"),
@@ -246,7 +157,13 @@ impl TwoHostRun {
             "--run-id".into(),
             self.ids[h].clone(),
         ];
-        self.hosts.spawn(h, &self.supervisor, &args)
+        self.hosts
+            .command(h, &self.supervisor)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
     }
 
     /// A file of host `h`'s run directory.
@@ -273,8 +190,7 @@ impl TwoHostRun {
 
     /// Brings the actors host's end of the veth pair down or up.
     fn set_link(&self, up: bool) {
-        let (ns, dev) = (&self.hosts.names[ACTORS], &self.hosts.veth[ACTORS]);
-        ip(&["-n", ns, "link", "set", dev, if up { "up" } else { "down" }]).unwrap();
+        self.hosts.set_link(ACTORS, up).unwrap();
     }
 }
 
