@@ -13,6 +13,7 @@
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Storage, Tensor,
 };
+use multiversion::multiversion;
 
 use crate::blas::{self, Op};
 
@@ -46,7 +47,7 @@ fn row_width(shape: &Shape) -> usize {
 /// `eˣ` in a form the compiler vectorises (libm's `expf` is one call per element): Cephes'
 /// range reduction `x = n·ln 2 + r` and a degree-7 polynomial for `eʳ`, within 2 ulp of `expf`
 /// on the range that matters (tested); NaN stays NaN, the ends saturate to f32's range.
-#[inline]
+#[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
@@ -71,43 +72,38 @@ pub fn exp(x: f32) -> f32 {
     f32::from_bits(biased << 23) * er
 }
 
-/// Runs `f` compiled for the widest vector unit the CPU has, chosen at run time: the baseline
-/// x86-64 target vectorises loops such as [`exp`]'s 4 lanes wide, AVX-512 16 (a planner's
-/// prediction spent as long in its Swish as in its matrix products at 4 lanes). `f` must be a
-/// small closure the compiler inlines (its loops are then compiled with the wider features).
+// The elementwise kernels below are compiled three times, for AVX-512, for AVX2 + FMA and for
+// the baseline x86-64 target, and the widest the CPU has is chosen at run time (`multiversion`):
+// the baseline vectorises loops such as [`exp`]'s 4 lanes wide, AVX2 8 and AVX-512 16 (a
+// planner's prediction spent as long in its Swish as in its matrix products at 4 lanes). Every
+// helper they call is `#[inline(always)]`, so that it is compiled with the kernel's features.
+// No FMA contraction happens without fast-math, so each version computes the same bits.
+
+/// `f(aᵢ, bᵢ)` for every i, into a new vector, as one loop in its caller's kernel. (A `collect`
+/// stays a call compiled outside the kernel's features; a copy or a zeroed vector to overwrite
+/// would be one more pass over memory.)
 #[inline(always)]
-pub fn widest_simd<R>(f: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f")]
-        fn avx512<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        #[target_feature(enable = "avx2,fma")]
-        fn avx2<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU was just checked to have AVX-512F.
-            return unsafe { avx512(f) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU was just checked to have AVX2 and FMA.
-            return unsafe { avx2(f) };
-        }
+fn map_into(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> Vec<f32> {
+    let n = a.len().min(b.len());
+    let mut y = Vec::with_capacity(n);
+    for ((out, &a), &b) in y.spare_capacity_mut().iter_mut().zip(a).zip(b) {
+        out.write(f(a, b));
     }
-    f()
+    // SAFETY: the loop above wrote the first n values (the capacity is n, and both inputs have
+    // at least n values).
+    unsafe { y.set_len(n) };
+    y
 }
 
-/// Swish, `x·σ(x)`, in place ([`widest_simd`]).
+/// Swish, `x·σ(x)`, in place.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 pub fn swish_in_place(v: &mut [f32]) {
-    widest_simd(|| v.iter_mut().for_each(|x| *x /= 1.0 + exp(-*x)));
+    v.iter_mut().for_each(|x| *x /= 1.0 + exp(-*x));
 }
 
 /// `Σ f(vᵢ)` over 16 accumulators, so that the compiler vectorises it (a single running sum is a
 /// sequential dependency it may not reorder).
-#[inline]
+#[inline(always)]
 fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0.0f32; 16];
     let chunks = v.chunks_exact(16);
@@ -120,16 +116,48 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc.iter().sum::<f32>() + rest
 }
 
+/// `Σ aᵢ·bᵢ` over 16 accumulators, as [`lane_sum`].
+#[inline(always)]
+fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let rest: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest
+}
+
 /// `exp(x)`, the one transcendental of Mish and its derivative, and what follows from it:
 /// `tanh(softplus(x)) = n / (n + 2)` with `n = eˣ(eˣ + 2)`. Above 20, Mish is x to f32 precision.
-#[inline]
+/// Branch-free, so that its callers' loops vectorise: at 20 both parts already round to 1.0 in
+/// f32, so clamping there gives exactly the values above it.
+#[inline(always)]
 fn mish_parts(x: f32) -> (f32, f32) {
-    if x > 20.0 {
-        return (1.0, 1.0);
-    }
-    let e = exp(x);
+    let e = exp(x.min(20.0));
     let n = e * (e + 2.0);
     (n / (n + 2.0), e / (1.0 + e))
+}
+
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn mish_forward(x: &[f32]) -> Vec<f32> {
+    map_into(x, x, |x, _| x * mish_parts(x).0)
+}
+
+/// d/dx x·tanh(sp(x)) = tanh(sp) + x·sech²(sp)·σ(x), times the output's gradient `g`.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn mish_backward(x: &[f32], g: &[f32]) -> Vec<f32> {
+    map_into(x, g, |x, g| {
+        let (t, sigmoid) = mish_parts(x);
+        g * (t + x * (1.0 - t * t) * sigmoid)
+    })
 }
 
 struct MishOp;
@@ -141,22 +169,13 @@ impl CustomOp1 for MishOp {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
         let x = values(storage, layout, "mish")?;
-        let y = x.iter().map(|&x| x * mish_parts(x).0).collect();
+        let y = mish_forward(x);
         Ok((CpuStorage::F32(y), layout.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
-        // d/dx x·tanh(sp(x)) = tanh(sp) + x·sech²(sp)·σ(x).
         let dx = with_values(arg, "mish", |x| {
-            with_values(grad, "mish", |g| {
-                Ok(x.iter()
-                    .zip(g)
-                    .map(|(&x, &g)| {
-                        let (t, sigmoid) = mish_parts(x);
-                        g * (t + x * (1.0 - t * t) * sigmoid)
-                    })
-                    .collect::<Vec<f32>>())
-            })
+            with_values(grad, "mish", |g| Ok(mish_backward(x, g)))
         })?;
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
@@ -201,7 +220,9 @@ impl CustomOp3 for LinearOp {
         }
         let rows = xl.dims()[0];
         // y = b (every row), then y += x·Wᵀ.
-        let mut y: Vec<f32> = bias.iter().copied().cycle().take(rows * fan_out).collect();
+        // (Row by row as copies: a cycled iterator is filled one value at a time.)
+        let mut y: Vec<f32> = Vec::with_capacity(rows * fan_out);
+        (0..rows).for_each(|_| y.extend_from_slice(bias));
         blas::sgemm(
             Op::Plain,
             Op::Transposed,
@@ -272,7 +293,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> CResult<Tensor> {
 pub const LN_EPS: f32 = 1e-5;
 
 /// Mean and 1/std of one row.
-#[inline]
+#[inline(always)]
 fn moments(row: &[f32]) -> (f32, f32) {
     let n = row.len() as f32;
     let mean = lane_sum(row, |v| v) / n;
@@ -302,15 +323,7 @@ impl CustomOp3 for LayerNormOp {
         if gamma.len() != width || beta.len() != width {
             bail!("layer_norm: scale and shift must have the row's {width} values");
         }
-        let mut y = Vec::with_capacity(x.len());
-        for row in x.chunks_exact(width) {
-            let (mean, rstd) = moments(row);
-            y.extend(
-                row.iter()
-                    .zip(gamma.iter().zip(beta))
-                    .map(|(v, (g, b))| (v - mean) * rstd * g + b),
-            );
-        }
+        let y = layer_norm_forward(x, gamma, beta, width);
         Ok((CpuStorage::F32(y), xl.shape().clone()))
     }
 
@@ -326,26 +339,7 @@ impl CustomOp3 for LayerNormOp {
         let (dx, dgamma, dbeta) = with_values(x, "layer_norm", |x| {
             with_values(gamma, "layer_norm", |gamma| {
                 with_values(grad, "layer_norm", |grad| {
-                    let mut dx = Vec::with_capacity(x.len());
-                    let (mut dgamma, mut dbeta) = (vec![0.0f32; width], vec![0.0f32; width]);
-                    let mut gy = vec![0.0f32; width];
-                    for (row, g) in x.chunks_exact(width).zip(grad.chunks_exact(width)) {
-                        let (mean, rstd) = moments(row);
-                        let (mut sum_gy, mut sum_gy_xhat) = (0.0f32, 0.0f32);
-                        for i in 0..width {
-                            let xhat = (row[i] - mean) * rstd;
-                            dgamma[i] += g[i] * xhat;
-                            dbeta[i] += g[i];
-                            gy[i] = g[i] * gamma[i];
-                            sum_gy += gy[i];
-                            sum_gy_xhat += gy[i] * xhat;
-                        }
-                        let (m1, m2) = (sum_gy / width as f32, sum_gy_xhat / width as f32);
-                        dx.extend(
-                            (0..width).map(|i| rstd * (gy[i] - m1 - (row[i] - mean) * rstd * m2)),
-                        );
-                    }
-                    Ok((dx, dgamma, dbeta))
+                    Ok(layer_norm_backward(x, gamma, grad, width))
                 })
             })
         })?;
@@ -356,6 +350,60 @@ impl CustomOp3 for LayerNormOp {
             Some(Tensor::from_vec(dbeta, beta.shape(), device)?),
         ))
     }
+}
+
+/// LayerNorm of rows of `width` values with scale `gamma` and shift `beta`.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn layer_norm_forward(x: &[f32], gamma: &[f32], beta: &[f32], width: usize) -> Vec<f32> {
+    assert!(
+        gamma.len() == width && beta.len() == width,
+        "checked by the caller"
+    );
+    let rows = x.len() / width;
+    let mut y = Vec::with_capacity(rows * width);
+    let out = y.spare_capacity_mut().chunks_exact_mut(width);
+    for (out, row) in out.zip(x.chunks_exact(width)) {
+        let (mean, rstd) = moments(row);
+        for (o, (v, (g, b))) in out.iter_mut().zip(row.iter().zip(gamma.iter().zip(beta))) {
+            o.write((v - mean) * rstd * g + b);
+        }
+    }
+    // SAFETY: the loop wrote all `rows` rows of `width` values (`gamma` and `beta` have `width`
+    // values, asserted above).
+    unsafe { y.set_len(rows * width) };
+    y
+}
+
+/// LayerNorm's gradients `(dx, dγ, dβ)` from its input rows `x` of `width` values, its scale and
+/// the output's gradient. Every row's sums are lane sums over the products kept in two row
+/// buffers, so that the loops vectorise (a running sum is a dependency the compiler keeps).
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn layer_norm_backward(
+    x: &[f32],
+    gamma: &[f32],
+    grad: &[f32],
+    width: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut dx = Vec::with_capacity(x.len());
+    let (mut dgamma, mut dbeta) = (vec![0.0f32; width], vec![0.0f32; width]);
+    let (mut gy, mut xhat) = (vec![0.0f32; width], vec![0.0f32; width]);
+    for (row, g) in x.chunks_exact(width).zip(grad.chunks_exact(width)) {
+        let (mean, rstd) = moments(row);
+        for i in 0..width {
+            xhat[i] = (row[i] - mean) * rstd;
+            dgamma[i] += g[i] * xhat[i];
+            dbeta[i] += g[i];
+            gy[i] = g[i] * gamma[i];
+        }
+        let m1 = lane_sum(&gy, |v| v) / width as f32;
+        let m2 = lane_dot(&gy, &xhat) / width as f32;
+        dx.extend(
+            gy.iter()
+                .zip(&xhat)
+                .map(|(gy, xhat)| rstd * (gy - m1 - xhat * m2)),
+        );
+    }
+    (dx, dgamma, dbeta)
 }
 
 /// `(x − mean) / sqrt(var + ε) · γ + β` over the last dimension, fused.
@@ -489,17 +537,40 @@ pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> CResul
         .apply_op3(gamma, beta, BatchNormOp { eps: eps as f32 })
 }
 
-/// Softmax of one group in place (max subtracted first).
-#[inline]
-fn softmax_in_place(v: &mut [f32]) {
-    let max = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0f32;
-    for x in v.iter_mut() {
-        *x = exp(*x - max);
-        sum += *x;
+/// The largest of `v` over 8 running maxima (NaN-ignoring `max` is a dependency the compiler
+/// will not reorder by itself).
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let chunks = v.chunks_exact(8);
+    let rest = chunks
+        .remainder()
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a = a.max(x);
+        }
     }
-    let inv = 1.0 / sum;
+    acc.iter().copied().fold(rest, f32::max)
+}
+
+/// Softmax of one group in place (max subtracted first), each pass a vectorisable loop.
+#[inline(always)]
+fn softmax_in_place(v: &mut [f32]) {
+    let max = lane_max(v);
+    v.iter_mut().for_each(|x| *x = exp(*x - max));
+    let inv = 1.0 / lane_sum(v, |x| x);
     v.iter_mut().for_each(|x| *x *= inv);
+}
+
+/// Softmax within each group of `group` consecutive values, in place.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn softmax_groups(v: &mut [f32], group: usize) {
+    for g in v.chunks_exact_mut(group) {
+        softmax_in_place(g);
+    }
 }
 
 struct SimNormOp(usize);
@@ -518,7 +589,7 @@ impl CustomOp1 for SimNormOp {
                 self.0
             );
         }
-        y.chunks_exact_mut(self.0).for_each(softmax_in_place);
+        softmax_groups(&mut y, self.0);
         Ok((CpuStorage::F32(y), layout.shape().clone()))
     }
 
@@ -576,6 +647,34 @@ impl Bins {
     }
 }
 
+/// −Σ two_hot·log_softmax = logsumexp − Σ two_hot·logit, for each row of logits and its target.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn two_hot_loss_rows(logits: &[f32], targets: &[f32], bins: Bins) -> Vec<f32> {
+    let mut loss = Vec::with_capacity(targets.len());
+    for (row, &t) in logits.chunks_exact(bins.count).zip(targets) {
+        let max = lane_max(row);
+        let lse = max + lane_sum(row, |l| exp(l - max)).ln();
+        let (low, w_low, w_high) = bins.two_hot(t);
+        let high = row.get(low + 1).copied().unwrap_or(0.0);
+        loss.push(lse - w_low * row[low] - w_high * high);
+    }
+    loss
+}
+
+/// The loss's gradient, `g · (softmax − two_hot)`, over the logits `d` in place.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn two_hot_loss_backward_rows(d: &mut [f32], targets: &[f32], grad: &[f32], bins: Bins) {
+    for ((row, &t), &g) in d.chunks_exact_mut(bins.count).zip(targets).zip(grad) {
+        softmax_in_place(row);
+        let (low, w_low, w_high) = bins.two_hot(t);
+        row[low] -= w_low;
+        if let Some(h) = row.get_mut(low + 1) {
+            *h -= w_high;
+        }
+        row.iter_mut().for_each(|v| *v *= g);
+    }
+}
+
 struct TwoHotCrossEntropyOp(Bins);
 
 impl TwoHotCrossEntropyOp {
@@ -602,19 +701,7 @@ impl CustomOp2 for TwoHotCrossEntropyOp {
     ) -> CResult<(CpuStorage, Shape)> {
         let (logits, targets) = (values(ls, ll, "two_hot")?, values(ts, tl, "two_hot")?);
         self.check(logits.len(), targets.len())?;
-        let bins = self.0.count;
-        let loss = logits
-            .chunks_exact(bins)
-            .zip(targets)
-            .map(|(row, &t)| {
-                // −Σ two_hot·log_softmax = logsumexp − Σ two_hot·logit.
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let lse = max + lane_sum(row, |l| exp(l - max)).ln();
-                let (low, w_low, w_high) = self.0.two_hot(t);
-                let high = row.get(low + 1).copied().unwrap_or(0.0);
-                lse - w_low * row[low] - w_high * high
-            })
-            .collect();
+        let loss = two_hot_loss_rows(logits, targets, self.0);
         Ok((CpuStorage::F32(loss), tl.shape().clone()))
     }
 
@@ -625,20 +712,11 @@ impl CustomOp2 for TwoHotCrossEntropyOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
-        let bins = self.0.count;
         let dlogits = with_values(logits, "two_hot", |logits| {
             with_values(targets, "two_hot", |targets| {
                 with_values(grad, "two_hot", |grad| {
                     let mut d = logits.to_vec();
-                    for ((row, &t), &g) in d.chunks_exact_mut(bins).zip(targets).zip(grad) {
-                        softmax_in_place(row);
-                        let (low, w_low, w_high) = self.0.two_hot(t);
-                        row[low] -= w_low;
-                        if let Some(h) = row.get_mut(low + 1) {
-                            *h -= w_high;
-                        }
-                        row.iter_mut().for_each(|v| *v *= g);
-                    }
+                    two_hot_loss_backward_rows(&mut d, targets, grad, self.0);
                     Ok(d)
                 })
             })
@@ -657,6 +735,32 @@ pub fn two_hot_cross_entropy(logits: &Tensor, targets: &Tensor, bins: Bins) -> C
     logits.apply_op2(targets, TwoHotCrossEntropyOp(bins))
 }
 
+/// Each row's expected bin value under the softmax of its logits.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn expectation_rows(logits: &[f32], bins: Bins) -> Vec<f32> {
+    let values: Vec<f32> = (0..bins.count).map(|i| bins.value(i)).collect();
+    let mut p = vec![0.0f32; bins.count];
+    let mut out = Vec::with_capacity(logits.len() / bins.count);
+    for row in logits.chunks_exact(bins.count) {
+        p.copy_from_slice(row);
+        softmax_in_place(&mut p);
+        out.push(lane_dot(&p, &values));
+    }
+    out
+}
+
+/// ∂E/∂logit_i = p_i·(v_i − E), times the output's gradient, over the logits `d` in place.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn expectation_backward_rows(d: &mut [f32], expected: &[f32], grad: &[f32], bins: Bins) {
+    let values: Vec<f32> = (0..bins.count).map(|i| bins.value(i)).collect();
+    for ((row, &e), &g) in d.chunks_exact_mut(bins.count).zip(expected).zip(grad) {
+        softmax_in_place(row);
+        for (p, v) in row.iter_mut().zip(&values) {
+            *p *= g * (v - e);
+        }
+    }
+}
+
 struct TwoHotExpectationOp(Bins);
 
 impl CustomOp1 for TwoHotExpectationOp {
@@ -673,33 +777,18 @@ impl CustomOp1 for TwoHotExpectationOp {
                 logits.len()
             );
         }
-        let mut p = vec![0.0f32; bins];
-        let out = logits
-            .chunks_exact(bins)
-            .map(|row| {
-                p.copy_from_slice(row);
-                softmax_in_place(&mut p);
-                p.iter().enumerate().map(|(i, p)| p * self.0.value(i)).sum()
-            })
-            .collect();
+        let out = expectation_rows(logits, self.0);
         let mut dims = layout.dims().to_vec();
         *dims.last_mut().expect("logits have a bin dimension") = 1;
         Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
 
     fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
-        // ∂E/∂logit_i = p_i·(v_i − E).
-        let bins = self.0.count;
         let d = with_values(arg, "two_hot_expectation", |logits| {
             with_values(res, "two_hot_expectation", |expected| {
                 with_values(grad, "two_hot_expectation", |grad| {
                     let mut d = logits.to_vec();
-                    for ((row, &e), &g) in d.chunks_exact_mut(bins).zip(expected).zip(grad) {
-                        softmax_in_place(row);
-                        for (i, p) in row.iter_mut().enumerate() {
-                            *p *= g * (self.0.value(i) - e);
-                        }
-                    }
+                    expectation_backward_rows(&mut d, expected, grad, self.0);
                     Ok(d)
                 })
             })
