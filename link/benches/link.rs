@@ -348,8 +348,37 @@ fn tcp_actor(batch: usize, total: usize) {
 
 // ---- parameter broadcast ----
 
-/// Median milliseconds until readers on `readers` actor hosts acknowledged a set of `floats`.
-fn link_broadcast(hosts: &Hosts, floats: usize, readers: usize) -> f64 {
+/// CPU seconds (user and system, all threads) that the processes `pids` have used so far: what
+/// a broadcast costs the machine, beside what it takes in time. (The kernel's work on a veth
+/// transmit runs in the sender's system time, a receive in the reader's.)
+fn cpu_seconds(pids: &[u32]) -> f64 {
+    // USER_HZ, the unit of /proc's times, is 100 on Linux.
+    const TICKS_PER_SECOND: f64 = 100.0;
+    let ticks = |stat: String| -> Option<f64> {
+        // The fields after the command's closing parenthesis: state is the first, utime the
+        // twelfth, stime the thirteenth (proc(5)'s fields 3, 14 and 15).
+        let fields: Vec<&str> = stat[stat.rfind(')')? + 2..].split(' ').collect();
+        Some(fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?)
+    };
+    pids.iter()
+        .filter_map(|p| std::fs::read_to_string(format!("/proc/{p}/stat")).ok())
+        .filter_map(ticks)
+        .sum::<f64>()
+        / TICKS_PER_SECOND
+}
+
+/// A broadcast's median milliseconds until every reader acknowledged, and the CPU milliseconds
+/// one broadcast cost the processes of every host taking part and those of the learner host
+/// alone (the sender's part, which hosts with cores of their own would not share).
+struct Broadcast {
+    ms: f64,
+    cpu_ms: f64,
+    sender_cpu_ms: f64,
+}
+
+/// A set of `floats` to readers on `readers` actor hosts through the links `links` (the
+/// processes of cash-link on the learner host, first, and on each reader's host).
+fn link_broadcast(hosts: &Hosts, floats: usize, readers: usize, links: &[u32]) -> Broadcast {
     let scope = RunScope::new(&run_id(0)).unwrap();
     let node = services::node(&scope, "bench-learner").unwrap();
     let tx = ParamsOut::open(&node, SIZING, floats).unwrap();
@@ -377,6 +406,11 @@ fn link_broadcast(hosts: &Hosts, floats: usize, readers: usize) -> f64 {
     for a in &acks {
         a.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
     }
+    let sender = [std::process::id(), links[0]];
+    let mut pids: Vec<u32> = children.iter().map(Child::id).collect();
+    pids.extend_from_slice(links);
+    pids.push(std::process::id());
+    let (cpu_before, sender_before) = (cpu_seconds(&pids), cpu_seconds(&sender));
     let mut times = Vec::new();
     for round in 2..=BROADCAST_ROUNDS + 1 {
         let start = Instant::now();
@@ -393,11 +427,18 @@ fn link_broadcast(hosts: &Hosts, floats: usize, readers: usize) -> f64 {
         }
         times.push(start.elapsed().as_secs_f64() * 1e3);
     }
+    let per_round = |now: f64, before: f64| (now - before) * 1e3 / BROADCAST_ROUNDS as f64;
+    let cpu_ms = per_round(cpu_seconds(&pids), cpu_before);
+    let sender_cpu_ms = per_round(cpu_seconds(&sender), sender_before);
     drop(acks);
     for mut c in children {
         assert!(c.wait().unwrap().success(), "a bench reader failed");
     }
-    median(times)
+    Broadcast {
+        ms: median(times),
+        cpu_ms,
+        sender_cpu_ms,
+    }
 }
 
 fn header(version: u64) -> ParamsHeader {
@@ -447,18 +488,31 @@ fn link_reader(h: usize) {
     }
 }
 
-fn tcp_broadcast(hosts: &Hosts, floats: usize, readers: usize) -> f64 {
+/// The same bytes with bincode over a TCP connection to each reader.
+fn tcp_broadcast(hosts: &Hosts, floats: usize, readers: usize) -> Broadcast {
     let listeners: Vec<TcpListener> = (1..=readers).map(|h| listen(h, DATA_PORT)).collect();
     let children: Vec<Child> = (1..=readers)
         .map(|h| hosts.child(h, &["tcp-reader".into(), h.to_string()]))
         .collect();
     let streams: Vec<TcpStream> = listeners.iter().flat_map(|l| accept(l, 1)).collect();
+    let mut pids: Vec<u32> = children.iter().map(Child::id).collect();
+    pids.push(std::process::id());
+    let sender = [std::process::id()];
+    let (cpu_before, sender_before) = (cpu_seconds(&pids), cpu_seconds(&sender));
     let ms = broadcast_rounds(&streams, floats, BROADCAST_ROUNDS);
+    // broadcast_rounds sends one untimed round before the timed ones.
+    let per_round = |now: f64, before: f64| (now - before) * 1e3 / (BROADCAST_ROUNDS + 1) as f64;
+    let cpu_ms = per_round(cpu_seconds(&pids), cpu_before);
+    let sender_cpu_ms = per_round(cpu_seconds(&sender), sender_before);
     drop(streams);
     for mut c in children {
         assert!(c.wait().unwrap().success(), "a bench reader failed");
     }
-    ms
+    Broadcast {
+        ms,
+        cpu_ms,
+        sender_cpu_ms,
+    }
 }
 
 fn tcp_reader(h: usize) {
@@ -626,39 +680,57 @@ fn measure() {
         );
     }
     let sizes = [(4usize, 1usize << 20), (20, 5 << 20)];
+    let mut pids: Vec<u32> = links.iter().map(Child::id).collect();
     let mut one_host = Vec::new();
     for (mb, floats) in sizes {
         let (ours, reference) = (
-            link_broadcast(&hosts, floats, 1),
+            link_broadcast(&hosts, floats, 1, &pids),
             tcp_broadcast(&hosts, floats, 1),
         );
         bench_line(
             &format!("link_params_{mb}MB_1host"),
-            ours,
-            reference,
+            ours.ms,
+            reference.ms,
             false,
             "ms",
         );
         one_host.push((ours, reference));
     }
     let third = start_link(&hosts, &dir, 2);
+    pids.push(third.id());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     for ((mb, floats), (ours_1, ref_1)) in sizes.into_iter().zip(one_host) {
         let (ours, reference) = (
-            link_broadcast(&hosts, floats, 2),
+            link_broadcast(&hosts, floats, 2, &pids),
             tcp_broadcast(&hosts, floats, 2),
         );
         bench_line(
             &format!("link_params_{mb}MB_2hosts"),
-            ours,
-            reference,
+            ours.ms,
+            reference.ms,
             false,
             "ms",
+        );
+        // What bounds the ratio below where the hosts share one machine's cores: the CPU time a
+        // broadcast costs all of them, which a second host adds to, spread over `cores`.
+        println!(
+            "# {mb} MB: CPU ms per broadcast, all hosts' processes (the learner host's): to 1 host ours {:.0} ({:.0}) ref {:.0} ({:.0}), to 2 hosts ours {:.0} ({:.0}) ref {:.0} ({:.0}); on {cores} cores the time to 2 hosts is at least ours {:.0} ms ref {:.0} ms",
+            ours_1.cpu_ms,
+            ours_1.sender_cpu_ms,
+            ref_1.cpu_ms,
+            ref_1.sender_cpu_ms,
+            ours.cpu_ms,
+            ours.sender_cpu_ms,
+            reference.cpu_ms,
+            reference.sender_cpu_ms,
+            ours.cpu_ms / cores as f64,
+            reference.cpu_ms / cores as f64,
         );
         // Time to 2 hosts over time to 1: 1.0 is perfectly flat.
         bench_line(
             &format!("link_params_{mb}MB_2hosts_over_1host"),
-            ours / ours_1,
-            reference / ref_1,
+            ours.ms / ours_1.ms,
+            reference.ms / ref_1.ms,
             false,
             "x",
         );
