@@ -1,8 +1,9 @@
 """PyTorch reference of cash-rl's TD-MPC computations, for `deploy/cash bench learner|planner`.
 
 Usage:
-  bench_tdmpc_reference.py update <cpu|paper> <seconds>          -> updates/s
-  bench_tdmpc_reference.py plan <cpu|paper> <batch> <seconds>    -> env plans/s
+  bench_tdmpc_reference.py update <cpu|paper> <seconds> [eager|compiled]        -> updates/s
+  bench_tdmpc_reference.py plan <cpu|paper> <batch> <seconds> [eager|compiled]  -> env plans/s
+  bench_tdmpc_reference.py agent <cpu|paper> <seconds> [eager|compiled]         -> agent steps/s
   bench_tdmpc_reference.py query <policies> <K> <seconds>        -> p50 p99 (µs) queries/s
 
 It is the same computation as our Rust code, not TD-MPC2's repository: the same shapes (the
@@ -11,7 +12,9 @@ act 6), the same world model (LayerNorm + Mish blocks, SimNorm latents, two-hot 
 101 bins, 5 Qs with dropout, target Qs), the same losses and ρ weighting, Adam and global-norm
 clipping as learner/src/tdmpc.rs, and the same MPPI as planner/src/mppi.rs (policy-guided
 samples, elites, temperature-weighted moments, std bounds). One thread (torch.set_num_threads(1)),
-eager mode. Prints one number (`query`: three).
+eager mode, or with `compiled` every network of the world model through `torch.compile` (the
+inductor backend, which generates and compiles C++ for the CPU; forward and backward), the
+loops and losses around them as they are. Prints one number (`query`: three).
 
 `query` is the cache-server's query (cash/src/query.rs) done in one Python process: each
 of <policies> `cpu`-preset world models encodes the state and scores K candidate actions by the
@@ -214,20 +217,57 @@ class Learner:
                 t.lerp_(o, TAU)
 
 
-def bench_update(preset, seconds):
-    learner = Learner(PRESETS[preset])
-    H = HORIZON
-    obs = torch.rand(H + 1, BATCH, OBS) * 2 - 1
-    actions = torch.rand(H, BATCH, ACT) * 2 - 1
-    rewards = torch.rand(H, BATCH, 1) * 2 - 1
-    terminated = torch.zeros(H, BATCH, 1)
-    for _ in range(2):
-        learner.update(obs, actions, rewards, terminated)
+def compile_networks(m):
+    """Each network of `m` through torch.compile (its parameters stay the same objects, so the
+    optimisers built on them still train them)."""
+    # All of them share Net.forward's code, which dynamo compiles once per network and per
+    # requires-grad pattern of its inputs: more graphs than its default limit of 8, past which it
+    # would silently run the rest eagerly.
+    for limit in ["recompile_limit", "cache_size_limit"]:
+        if hasattr(torch._dynamo.config, limit):
+            setattr(torch._dynamo.config, limit, 256)
+    torch._dynamo.config.accumulated_cache_size_limit = 4096
+    for name in ["encoder", "dynamics", "reward", "policy"]:
+        setattr(m, name, torch.compile(getattr(m, name)))
+    m.qs = nn.ModuleList([torch.compile(q) for q in m.qs])
+    m.target_qs = nn.ModuleList([torch.compile(q) for q in m.target_qs])
+
+
+# Calls before timing: two for eager; compiled graphs are built (and rebuilt for each guard,
+# e.g. the Qs' parameters toggled to constants in the policy loss) during the first few.
+WARMUP = {"eager": 2, "compiled": 6}
+
+
+def calls_per_second(call, mode, seconds):
+    """Calls of `call` per second over `seconds`, after the mode's warm-up calls."""
+    for _ in range(WARMUP[mode]):
+        call()
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        learner.update(obs, actions, rewards, terminated)
+        call()
         n += 1
     return n / (time.perf_counter() - start)
+
+
+def learner_and_batch(preset, mode):
+    """A learner of `preset` (its networks compiled in `compiled` mode) and a batch of random
+    sub-trajectories (obs, actions, rewards, terminated) to update it on."""
+    learner = Learner(PRESETS[preset])
+    if mode == "compiled":
+        compile_networks(learner.m)
+    H = HORIZON
+    batch = (
+        torch.rand(H + 1, BATCH, OBS) * 2 - 1,
+        torch.rand(H, BATCH, ACT) * 2 - 1,
+        torch.rand(H, BATCH, 1) * 2 - 1,
+        torch.zeros(H, BATCH, 1),
+    )
+    return learner, batch
+
+
+def bench_update(preset, seconds, mode="eager"):
+    learner, batch = learner_and_batch(preset, mode)
+    return calls_per_second(lambda: learner.update(*batch), mode, seconds)
 
 
 @torch.no_grad()
@@ -280,20 +320,35 @@ def plan(m, obs, warm_mean, explore=True):
     return chosen, warm
 
 
-def bench_plan(preset, batch, seconds):
+def bench_plan(preset, batch, seconds, mode="eager"):
     m = WorldModel(PRESETS[preset])
     for p_ in m.parameters():
         # Non-zero heads, so that the scores differ as in a trained model.
         p_.data.normal_(0, 0.02)
+    if mode == "compiled":
+        compile_networks(m)
     obs = torch.rand(batch, OBS) * 2 - 1
-    warm = torch.zeros(HORIZON, batch, ACT)
-    for _ in range(2):
-        _, warm = plan(m, obs, warm)
-    n, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        _, warm = plan(m, obs, warm)
-        n += 1
-    return n * batch / (time.perf_counter() - start)
+    state = {"warm": torch.zeros(HORIZON, batch, ACT)}
+
+    def call():
+        _, state["warm"] = plan(m, obs, state["warm"])
+
+    return batch * calls_per_second(call, mode, seconds)
+
+
+def bench_agent(preset, seconds, mode="eager"):
+    """A training loop's agent steps as TD-MPC2's own runs them, one after the other in one
+    process: plan the action of one environment, then one update (the environment's own step,
+    a fraction of a millisecond, left out)."""
+    learner, batch = learner_and_batch(preset, mode)
+    obs = torch.rand(1, OBS) * 2 - 1
+    state = {"warm": torch.zeros(HORIZON, 1, ACT)}
+
+    def step():
+        _, state["warm"] = plan(learner.m, obs, state["warm"])
+        learner.update(*batch)
+
+    return calls_per_second(step, mode, seconds)
 
 
 def bench_query(policies, k, seconds):
@@ -334,11 +389,16 @@ def bench_query(policies, k, seconds):
 
 if __name__ == "__main__":
     what = sys.argv[1]
+    if what in ("update", "plan", "agent") and len(sys.argv) > {"update": 4, "plan": 5, "agent": 4}[what]:
+        if sys.argv[-1] not in WARMUP:
+            sys.exit(f"unknown mode {sys.argv[-1]!r}: name eager or compiled")
     if what == "update":
-        print(f"{bench_update(sys.argv[2], float(sys.argv[3])):.4f}")
+        print(f"{bench_update(sys.argv[2], float(sys.argv[3]), *sys.argv[4:5]):.4f}")
     elif what == "plan":
-        print(f"{bench_plan(sys.argv[2], int(sys.argv[3]), float(sys.argv[4])):.4f}")
+        print(f"{bench_plan(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), *sys.argv[5:6]):.4f}")
+    elif what == "agent":
+        print(f"{bench_agent(sys.argv[2], float(sys.argv[3]), *sys.argv[4:5]):.4f}")
     elif what == "query":
         print(" ".join(f"{v:.4f}" for v in bench_query(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))))
     else:
-        sys.exit(f"unknown benchmark {what!r}: name update, plan or query")
+        sys.exit(f"unknown benchmark {what!r}: name update, plan, agent or query")

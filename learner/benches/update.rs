@@ -1,7 +1,8 @@
 //! `deploy/cash bench learner`: TD-MPC learner updates/s on one thread, ours (candle, the
 //! learner's own `Tdmpc::update`) against `scripts/bench_tdmpc_reference.py` (PyTorch, the same
-//! computation: same shapes, losses, two-hot regression, optimisers and clipping), for both
-//! presets on dm_control walker's dimensions (obs 24, act 6), batch 256, horizon 3.
+//! computation: same shapes, losses, two-hot regression, optimisers and clipping), eager and with
+//! its networks through `torch.compile`, for both presets on dm_control walker's dimensions
+//! (obs 24, act 6), batch 256, horizon 3.
 //!
 //! The two sides alternate over `ROUNDS` rounds and the best round of each counts (this machine
 //! is shared and noisy). Each preset also gets a `…_fraction_of_peak` line: the matrix-product
@@ -80,21 +81,29 @@ fn main() {
     // The peak is measured beside every round, and the best kept, as the figures are.
     let mut peak = 0.0f64;
     for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
-        let (mut best_ours, mut best_ref, mut work) = (0.0f64, 0.0f64, 0.0f64);
+        let (mut best_ours, mut work) = (0.0f64, 0.0f64);
+        let (mut best_eager, mut best_compiled) = (0.0f64, 0.0f64);
         for _ in 0..ROUNDS {
             let (rate, flops) = ours(&config, SECONDS);
             best_ours = best_ours.max(rate);
             work = flops;
             peak = peak.max(blas::measured_peak_gflops(2048, 2));
             if !only_ours {
-                best_ref = best_ref.max(pytorch_reference(&["update", name, &SECONDS.to_string()]));
+                let reference =
+                    |mode| pytorch_reference(&["update", name, &SECONDS.to_string(), mode]);
+                best_eager = best_eager.max(reference("eager"));
+                best_compiled = best_compiled.max(reference("compiled"));
             }
-            eprintln!("{name}: ours {best_ours:.2} ref {best_ref:.2} updates/s so far");
+            eprintln!(
+                "{name}: ours {best_ours:.2} eager {best_eager:.2} compiled {best_compiled:.2} updates/s so far"
+            );
         }
-        println!(
-            "BENCH learner_update_{name}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=updates/s",
-            best_ours / best_ref
-        );
+        for (suffix, best_ref) in [("", best_eager), ("_compiled", best_compiled)] {
+            println!(
+                "BENCH learner_update_{name}_vs_pytorch{suffix} ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=updates/s",
+                best_ours / best_ref
+            );
+        }
         print_fraction_of_peak(&format!("learner_update_{name}"), work, best_ours, peak);
     }
 }

@@ -1,5 +1,6 @@
 //! `deploy/cash bench planner`: MPPI plans on one thread, ours (`mppi::plan`) against
-//! `scripts/bench_tdmpc_reference.py plan` (PyTorch, the same computation), for both model presets
+//! `scripts/bench_tdmpc_reference.py plan` (PyTorch, the same computation; eager and with its
+//! networks through `torch.compile`), for both model presets
 //! and batches of 1 and 16 environments, on dm_control walker's dimensions (obs 24, act 6) with the
 //! default `[planner]` (512 samples, 24 policy trajectories, 6 iterations, horizon 3, 64 elites).
 //! Figures are environment plans per second (a batch of 16 counts 16).
@@ -226,25 +227,28 @@ fn main() {
     for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
         let m = model(&config);
         for batch in [1, 16] {
-            let (mut best_ours, mut best_ref, mut work) = (0.0f64, 0.0f64, 0.0f64);
+            let (mut best_ours, mut work) = (0.0f64, 0.0f64);
+            let (mut best_eager, mut best_compiled) = (0.0f64, 0.0f64);
             for _ in 0..ROUNDS {
                 let (rate, flops) = ours(&m, batch, SECONDS);
                 best_ours = best_ours.max(rate);
                 work = flops;
                 peak = peak.max(blas::measured_peak_gflops(2048, 2));
                 if !only_ours {
-                    best_ref = best_ref.max(pytorch_reference(&[
-                        "plan",
-                        name,
-                        &batch.to_string(),
-                        &SECONDS.to_string(),
-                    ]));
+                    let reference = |mode| {
+                        let (batch, seconds) = (batch.to_string(), SECONDS.to_string());
+                        pytorch_reference(&["plan", name, &batch, &seconds, mode])
+                    };
+                    best_eager = best_eager.max(reference("eager"));
+                    best_compiled = best_compiled.max(reference("compiled"));
                 }
             }
-            println!(
-                "BENCH plan_{name}_batch{batch}_vs_pytorch ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=env_plans/s",
-                best_ours / best_ref
-            );
+            for (suffix, best_ref) in [("", best_eager), ("_compiled", best_compiled)] {
+                println!(
+                    "BENCH plan_{name}_batch{batch}_vs_pytorch{suffix} ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=env_plans/s",
+                    best_ours / best_ref
+                );
+            }
             print_fraction_of_peak(&format!("plan_{name}_batch{batch}"), work, best_ours, peak);
             if (name, batch) == ("cpu", 16) {
                 cpu_batch16 = best_ours;
