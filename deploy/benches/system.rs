@@ -11,7 +11,7 @@ use std::process::Command;
 
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
-use pytorch::pytorch_reference;
+use pytorch::{print_vs_modes, pytorch_reference, MODES};
 
 /// Random agent steps before the first update (the shipped 5 000 env steps would only lengthen
 /// the bench: the seed phase is not what it measures).
@@ -111,18 +111,12 @@ fn main() {
     // About 90 s after the seed phase for each preset on this 2-core machine.
     for (preset, agent_steps) in [("cpu", 400), ("paper", 150)] {
         let rate = ours(&dir, preset, agent_steps);
-        for mode in ["eager", "compiled"] {
-            let reference = if only_ours {
-                f64::NAN
-            } else {
-                pytorch_reference(&["agent", preset, &REFERENCE_SECONDS.to_string(), mode])
-            };
-            let suffix = if mode == "eager" { "" } else { "_compiled" };
-            println!(
-                "BENCH system_{preset}_agent_steps_vs_pytorch_loop{suffix} ours={rate:.3} ref={reference:.3} ratio={:.3} unit=agent_steps/s",
-                rate / reference
-            );
-        }
+        let refs = MODES.map(|(mode, _)| match only_ours {
+            true => f64::NAN,
+            false => pytorch_reference(&["agent", preset, &REFERENCE_SECONDS.to_string(), mode]),
+        });
+        let line = format!("system_{preset}_agent_steps_vs_pytorch_loop");
+        print_vs_modes(&line, rate, refs, "agent_steps/s", 3);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

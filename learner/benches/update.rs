@@ -16,7 +16,7 @@ mod peak;
 #[path = "common/pytorch.rs"]
 mod pytorch;
 use peak::print_fraction_of_peak;
-use pytorch::pytorch_reference;
+use pytorch::{print_vs_modes, pytorch_reference, MODES};
 
 use cash_learner::tdmpc::{SubTrajectories, Tdmpc};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
@@ -82,28 +82,25 @@ fn main() {
     let mut peak = 0.0f64;
     for (name, config) in [("cpu", TdmpcConfig::cpu()), ("paper", TdmpcConfig::paper())] {
         let (mut best_ours, mut work) = (0.0f64, 0.0f64);
-        let (mut best_eager, mut best_compiled) = (0.0f64, 0.0f64);
+        let mut best_refs = [0.0f64; 2];
         for _ in 0..ROUNDS {
             let (rate, flops) = ours(&config, SECONDS);
             best_ours = best_ours.max(rate);
             work = flops;
             peak = peak.max(blas::measured_peak_gflops(2048, 2));
             if !only_ours {
-                let reference =
-                    |mode| pytorch_reference(&["update", name, &SECONDS.to_string(), mode]);
-                best_eager = best_eager.max(reference("eager"));
-                best_compiled = best_compiled.max(reference("compiled"));
+                for (best, (mode, _)) in best_refs.iter_mut().zip(MODES) {
+                    let rate = pytorch_reference(&["update", name, &SECONDS.to_string(), mode]);
+                    *best = best.max(rate);
+                }
             }
+            let [eager, compiled] = best_refs;
             eprintln!(
-                "{name}: ours {best_ours:.2} eager {best_eager:.2} compiled {best_compiled:.2} updates/s so far"
+                "{name}: ours {best_ours:.2} eager {eager:.2} compiled {compiled:.2} updates/s so far"
             );
         }
-        for (suffix, best_ref) in [("", best_eager), ("_compiled", best_compiled)] {
-            println!(
-                "BENCH learner_update_{name}_vs_pytorch{suffix} ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=updates/s",
-                best_ours / best_ref
-            );
-        }
+        let line = format!("learner_update_{name}_vs_pytorch");
+        print_vs_modes(&line, best_ours, best_refs, "updates/s", 2);
         print_fraction_of_peak(&format!("learner_update_{name}"), work, best_ours, peak);
     }
 }

@@ -19,7 +19,7 @@ mod peak;
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
 use peak::print_fraction_of_peak;
-use pytorch::pytorch_reference;
+use pytorch::{print_vs_modes, pytorch_reference, MODES};
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{blas, flat};
@@ -228,27 +228,22 @@ fn main() {
         let m = model(&config);
         for batch in [1, 16] {
             let (mut best_ours, mut work) = (0.0f64, 0.0f64);
-            let (mut best_eager, mut best_compiled) = (0.0f64, 0.0f64);
+            let mut best_refs = [0.0f64; 2];
             for _ in 0..ROUNDS {
                 let (rate, flops) = ours(&m, batch, SECONDS);
                 best_ours = best_ours.max(rate);
                 work = flops;
                 peak = peak.max(blas::measured_peak_gflops(2048, 2));
                 if !only_ours {
-                    let reference = |mode| {
-                        let (batch, seconds) = (batch.to_string(), SECONDS.to_string());
-                        pytorch_reference(&["plan", name, &batch, &seconds, mode])
-                    };
-                    best_eager = best_eager.max(reference("eager"));
-                    best_compiled = best_compiled.max(reference("compiled"));
+                    let (batch, seconds) = (batch.to_string(), SECONDS.to_string());
+                    for (best, (mode, _)) in best_refs.iter_mut().zip(MODES) {
+                        let rate = pytorch_reference(&["plan", name, &batch, &seconds, mode]);
+                        *best = best.max(rate);
+                    }
                 }
             }
-            for (suffix, best_ref) in [("", best_eager), ("_compiled", best_compiled)] {
-                println!(
-                    "BENCH plan_{name}_batch{batch}_vs_pytorch{suffix} ours={best_ours:.2} ref={best_ref:.2} ratio={:.3} unit=env_plans/s",
-                    best_ours / best_ref
-                );
-            }
+            let line = format!("plan_{name}_batch{batch}_vs_pytorch");
+            print_vs_modes(&line, best_ours, best_refs, "env_plans/s", 2);
             print_fraction_of_peak(&format!("plan_{name}_batch{batch}"), work, best_ours, peak);
             if (name, batch) == ("cpu", 16) {
                 cpu_batch16 = best_ours;

@@ -49,3 +49,20 @@ pub(crate) fn script_values(script: &str, args: &[&str], n: usize) -> Vec<f64> {
         }
     }
 }
+
+/// The reference's modes (`scripts/bench_tdmpc_reference.py`'s last argument) and the suffix
+/// each one's BENCH line carries: eager PyTorch, then every network through `torch.compile`.
+#[allow(dead_code)] // not every bench that includes this file compares against both modes
+pub(crate) const MODES: [(&str, &str); 2] = [("eager", ""), ("compiled", "_compiled")];
+
+/// One `BENCH <name><suffix>` line per mode of [`MODES`], ours against that mode's best figure,
+/// the figures with `digits` decimals.
+#[allow(dead_code)] // not every bench that includes this file compares against both modes
+pub(crate) fn print_vs_modes(name: &str, ours: f64, refs: [f64; 2], unit: &str, digits: usize) {
+    for ((_, suffix), reference) in MODES.iter().zip(refs) {
+        println!(
+            "BENCH {name}{suffix} ours={ours:.digits$} ref={reference:.digits$} ratio={:.3} unit={unit}",
+            ours / reference
+        );
+    }
+}
