@@ -220,9 +220,8 @@ impl CustomOp3 for LinearOp {
         }
         let rows = xl.dims()[0];
         // y = b (every row), then y += x·Wᵀ.
-        // (Row by row as copies: a cycled iterator is filled one value at a time.)
-        let mut y: Vec<f32> = Vec::with_capacity(rows * fan_out);
-        (0..rows).for_each(|_| y.extend_from_slice(bias));
+        // (By copies of the row, not a cycled iterator, which is filled one value at a time.)
+        let mut y: Vec<f32> = bias.repeat(rows);
         blas::sgemm(
             Op::Plain,
             Op::Transposed,
@@ -630,6 +629,11 @@ impl Bins {
         (self.vmax - self.vmin) / (self.count - 1) as f32
     }
 
+    /// Every bin's value, lowest first.
+    fn values(&self) -> Vec<f32> {
+        (0..self.count).map(|i| self.value(i)).collect()
+    }
+
     /// The value of bin `i`.
     #[inline]
     fn value(&self, i: usize) -> f32 {
@@ -738,7 +742,7 @@ pub fn two_hot_cross_entropy(logits: &Tensor, targets: &Tensor, bins: Bins) -> C
 /// Each row's expected bin value under the softmax of its logits.
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 fn expectation_rows(logits: &[f32], bins: Bins) -> Vec<f32> {
-    let values: Vec<f32> = (0..bins.count).map(|i| bins.value(i)).collect();
+    let values = bins.values();
     let mut p = vec![0.0f32; bins.count];
     let mut out = Vec::with_capacity(logits.len() / bins.count);
     for row in logits.chunks_exact(bins.count) {
@@ -752,7 +756,7 @@ fn expectation_rows(logits: &[f32], bins: Bins) -> Vec<f32> {
 /// ∂E/∂logit_i = p_i·(v_i − E), times the output's gradient, over the logits `d` in place.
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 fn expectation_backward_rows(d: &mut [f32], expected: &[f32], grad: &[f32], bins: Bins) {
-    let values: Vec<f32> = (0..bins.count).map(|i| bins.value(i)).collect();
+    let values = bins.values();
     for ((row, &e), &g) in d.chunks_exact_mut(bins.count).zip(expected).zip(grad) {
         softmax_in_place(row);
         for (p, v) in row.iter_mut().zip(&values) {
