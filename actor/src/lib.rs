@@ -8,7 +8,6 @@
 //! that reaches its share flushes what it holds and sleeps on the params event until the next one.
 
 mod cash_mode;
-mod evaluation;
 mod policy;
 
 use std::path::Path;
@@ -31,7 +30,6 @@ use rand::{Rng, SeedableRng};
 
 use cash_mode::Cash;
 pub use cash_mode::CashTotals;
-use evaluation::Evaluation;
 use policy::ActorPolicy;
 
 /// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor
@@ -45,7 +43,7 @@ const FRESH_COUNT_WAIT: Duration = Duration::from_secs(10);
 /// Longest sleep while waiting for budget, after which the actor checks for termination again.
 const BUDGET_WAIT: Duration = Duration::from_millis(500);
 /// Longest wait for the planner's answer before the actor acts with the policy network instead.
-pub(crate) const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
+const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// What an actor did, returned when it finishes.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -175,8 +173,6 @@ struct Actor<'a> {
     rng: StdRng,
     eval_rng: StdRng,
     next_eval: u64,
-    /// The evaluation in progress, stepped beside training (`actor.eval_beside_training`).
-    evaluation: Option<Evaluation>,
 }
 
 impl<'a> Actor<'a> {
@@ -254,7 +250,6 @@ impl<'a> Actor<'a> {
             rng: StdRng::seed_from_u64(base_seed),
             eval_rng: StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1),
             next_eval: 0,
-            evaluation: None,
         })
     }
 
@@ -338,7 +333,7 @@ impl<'a> Actor<'a> {
             )?;
             self.transitions.resend_stale()?;
             if self.summary.env_steps >= self.total {
-                return self.finish_evaluation();
+                return Ok(());
             }
             let limit = self.budget();
             if self.summary.env_steps >= limit {
@@ -348,15 +343,6 @@ impl<'a> Actor<'a> {
                     version = self.policy.header.map(|h| h.version),
                     "waiting for budget"
                 );
-                if self.evaluation.is_some() {
-                    // The wait for budget is the evaluation's time: a step of it (a plan or a
-                    // forward pass: work, not a poll) in place of the sleep.
-                    if !self.recorder.records.is_empty() {
-                        self.flush()?;
-                    }
-                    self.step_evaluation()?;
-                    continue;
-                }
                 // Even an empty sample carries this actor's step count: a restarted learner
                 // learns where the actor is and grants budget from there.
                 self.flush()?;
@@ -372,7 +358,6 @@ impl<'a> Actor<'a> {
                 self.flush()?;
             }
             self.evaluate_if_due()?;
-            self.step_evaluation()?;
         }
     }
 
@@ -451,73 +436,40 @@ impl<'a> Actor<'a> {
         }
     }
 
-    /// Actor 0 starts an evaluation every `actor.eval_every` env steps once it holds a policy
-    /// (one still running is finished first); without `actor.eval_beside_training`, or when it
-    /// does not plan, the evaluation runs in one go.
+    /// Actor 0 evaluates every `actor.eval_every` env steps once it holds a policy.
     fn evaluate_if_due(&mut self) -> anyhow::Result<()> {
         let every = self.config.actor.eval_every;
         let due = self.index == 0 && every > 0 && self.summary.env_steps >= self.next_eval;
-        let Some(header) = self.policy.header.filter(|_| due) else {
+        if !due || self.policy.header.is_none() {
             return Ok(());
-        };
-        self.finish_evaluation()?;
+        }
         self.next_eval += every;
-        let at = (self.summary.env_steps, header.updates);
-        let evaluation = Evaluation::start(self.config, at, &mut self.eval_rng)?;
-        self.evaluation = Some(evaluation);
-        if !(self.config.actor.eval_beside_training && self.planner.is_some()) {
-            self.finish_evaluation()?;
-        }
-        Ok(())
-    }
-
-    /// One step of the evaluation in progress, if any; reported when it ends.
-    fn step_evaluation(&mut self) -> anyhow::Result<()> {
-        self.advance_evaluation(false)
-    }
-
-    /// Steps the evaluation in progress, if any, to its end and reports it.
-    fn finish_evaluation(&mut self) -> anyhow::Result<()> {
-        self.advance_evaluation(true)
-    }
-
-    fn advance_evaluation(&mut self, to_end: bool) -> anyhow::Result<()> {
-        let Some(evaluation) = &mut self.evaluation else {
-            return Ok(());
-        };
-        let (policy, planner, rng) = (&self.policy, self.planner.as_ref(), &mut self.eval_rng);
-        let outcome = if to_end {
-            evaluation.finish(policy, planner, rng).map(Some)
-        } else {
-            evaluation.step(policy, planner, rng)
-        };
-        if let Some(outcome) = outcome.context("evaluation")? {
-            self.report_evaluation(outcome);
-        }
-        Ok(())
-    }
-
-    fn report_evaluation(&mut self, outcome: evaluation::Outcome) {
-        let Some(evaluation) = self.evaluation.take() else {
-            return;
-        };
+        let env_steps = self.summary.env_steps;
+        let (mean, length) = evaluate(
+            self.config,
+            &self.policy,
+            self.planner.as_ref(),
+            env_steps,
+            &mut self.eval_rng,
+        )
+        .context("evaluation")?;
         self.metrics.send(MetricsSample {
             layout_version: LAYOUT_VERSION,
             kind: MetricKind::Eval as u32,
             source: self.index as u32,
-            episode_length: outcome.mean_length,
-            env_steps: evaluation.env_steps,
-            updates: evaluation.updates,
-            episode_return: outcome.mean_return as f32,
+            episode_length: length,
+            env_steps,
+            updates: self.policy.header.map_or(0, |h| h.updates),
+            episode_return: mean as f32,
             ..Default::default()
         });
         tracing::info!(
-            env_steps = evaluation.env_steps,
-            finished_at = self.summary.env_steps,
-            eval_return = outcome.mean_return,
+            env_steps,
+            eval_return = mean,
             cash = ?self.cash.as_ref().map(|(c, _)| &c.totals),
             "evaluation"
         );
+        Ok(())
     }
 
     /// Sends what is left and waits for the learner to confirm it; the actor's summary.
@@ -797,6 +749,73 @@ impl Batch {
         // physics ran too.
         summary.env_steps += self.envs.len() as u64 * self.repeat;
     }
+}
+
+/// Mean return and mean length of `actor.eval_episodes` episodes with the deterministic policy, on
+/// environments of its own (their steps are not counted as training steps). The episodes run side
+/// by side, so that in planner mode each step is one plan request for all of them (evaluation
+/// costs as many plans as the episodes have steps, and batching them keeps it one call per step);
+/// `env_steps` (the actor's training steps so far) sets the planner's schedules.
+fn evaluate(
+    config: &RunConfig,
+    policy: &ActorPolicy,
+    planner: Option<&PlanClient>,
+    env_steps: u64,
+    rng: &mut StdRng,
+) -> anyhow::Result<(f64, u32)> {
+    let n = config.actor.eval_episodes;
+    let mut envs = (0..n)
+        .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)?;
+    let spec = envs[0].spec().clone();
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+    let mut obs = vec![0.0; n * o];
+    for (e, env) in envs.iter_mut().enumerate() {
+        env.reset(rng.random(), &mut obs[e * o..(e + 1) * o]);
+    }
+    let mut actions = vec![0.0; n * a];
+    let mut unit = vec![0.0f32; n * a];
+    let (mut returns, mut lengths) = (vec![0.0f64; n], vec![0u64; n]);
+    let mut running = vec![true; n];
+    // Every environment has just been reset (n ≤ 32, checked by the config).
+    let mut mask = u32::MAX >> (32 - n);
+    while running.iter().any(|&r| r) {
+        // In planner mode the evaluation acts on the plan without exploration noise; a finished
+        // episode's environment stays in the request (frozen) so that every environment keeps its
+        // warm start, and its plan is ignored.
+        let planned = planner
+            .map(|client| client.plan(&obs, mask, false, env_steps, &mut unit, PLAN_TIMEOUT));
+        match planned {
+            Some(Ok(_)) => spec.to_bounds(&unit, &mut actions),
+            Some(Err(e)) => {
+                tracing::warn!(error = %e, "no plan for the evaluation; acting with the policy");
+                policy.act(&obs, n, true, rng, &mut actions)?;
+            }
+            None => policy.act(&obs, n, true, rng, &mut actions)?,
+        }
+        mask = 0;
+        for (e, env) in envs.iter_mut().enumerate() {
+            if !running[e] {
+                continue;
+            }
+            let (action, next) = (&actions[e * a..(e + 1) * a], &mut obs[e * o..(e + 1) * o]);
+            match env.step(action, next) {
+                Ok(out) => {
+                    returns[e] += out.reward;
+                    lengths[e] += 1;
+                    running[e] = !(out.terminated || out.truncated);
+                }
+                Err(err @ cash_sim::EnvError::Diverged { .. }) => {
+                    tracing::warn!(error = %err, "evaluation episode cut short");
+                    running[e] = false;
+                }
+                Err(err) => return Err(err.into()),
+            }
+        }
+    }
+    let mean = returns.iter().sum::<f64>() / n as f64;
+    Ok((mean, (lengths.iter().sum::<u64>() / n as u64) as u32))
 }
 
 #[cfg(test)]

@@ -112,6 +112,17 @@ impl RunStats {
             .max(self.learner_env_steps)
     }
 
+    /// The run's env steps that an accepted record is filed under: where the run stands as it
+    /// arrives, except for an evaluation, which is filed where it began — its actor's count then
+    /// times the actors, who share the run evenly (the other actors train on while actor 0
+    /// evaluates, and the learner's count may be ahead of actor 0's when its report arrives).
+    pub fn filed_at(&self, kind: MetricKind, r: &MetricsSample) -> u64 {
+        match kind {
+            MetricKind::Eval => r.env_steps * self.actor_steps.len() as u64,
+            MetricKind::Episode | MetricKind::Train => self.env_steps(),
+        }
+    }
+
     /// Mean return of the last `n` training episodes.
     pub fn recent_return(&self, n: usize) -> Option<f64> {
         let tail = &self.episodes[self.episodes.len().saturating_sub(n)..];
@@ -137,7 +148,7 @@ impl RunStats {
                     return None;
                 };
                 *slot = (*slot).max(r.env_steps);
-                let at = self.env_steps();
+                let at = self.filed_at(kind, r);
                 let v = f64::from(r.episode_return);
                 if kind == MetricKind::Episode {
                     self.episodes.push((at, v));
@@ -213,7 +224,7 @@ pub fn ingest(
     record: &MetricsSample,
 ) -> std::io::Result<()> {
     match stats.add(record) {
-        Some(kind) => csv.write(kind, record, stats.env_steps()),
+        Some(kind) => csv.write(kind, record, stats.filed_at(kind, record)),
         None => Ok(()),
     }
 }
@@ -438,6 +449,19 @@ mod tests {
         bad.kind = MetricKind::Eval as u32;
         bad.layout_version = 0;
         assert_eq!(s.add(&bad), None);
+    }
+
+    #[test]
+    fn an_evaluation_is_filed_where_it_began() {
+        let mut s = RunStats::new(2, Algorithm::Sac);
+        s.add(&record(MetricKind::Episode, 0, 1200, -1.0));
+        s.add(&record(MetricKind::Episode, 1, 1100, -1.0));
+        // Actor 0 began it at 1 000 of its env steps and reports it at 1 200, the run at 2 300.
+        let eval = record(MetricKind::Eval, 0, 1000, -5.0);
+        assert_eq!(s.add(&eval), Some(MetricKind::Eval));
+        assert_eq!(s.filed_at(MetricKind::Eval, &eval), 2000);
+        assert_eq!(s.evals.last(), Some(&(2000, -5.0)));
+        assert_eq!(s.env_steps(), 2300, "the run's count stays where it is");
     }
 
     #[test]

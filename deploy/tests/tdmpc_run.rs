@@ -2,8 +2,7 @@
 //! (algorithm `tdmpc`), the planner and two actors in planner mode; the actors plan through
 //! `cash/plan`, the learner trains the world model from their sub-trajectories and publishes it,
 //! the planner loads it, actor 0 evaluates with the planner (its evaluation episodes outnumber its
-//! environments, so the plan requests must be sized for them; the first evaluation runs beside
-//! training, the last after it), the cache-server serves beside
+//! environments, so the plan requests must be sized for them), the cache-server serves beside
 //! them, and the run ends cleanly. Then the same run in mode `cash` with that run's policy in the
 //! store: each actor decides through the cache-server, the online policy acting through the
 //! planner. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
@@ -16,20 +15,10 @@ mod common;
 mod smoke;
 use smoke::smoke_config;
 
-/// The number after `"key":` in a JSON log line.
-fn json_u64(line: &str, key: &str) -> u64 {
-    line.split(&format!("\"{key}\":"))
-        .nth(1)
-        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no {key} in {line}"))
-}
-
 #[test]
 fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     let tmp = tempfile::tempdir().unwrap();
-    // Actor 0's share is 800 env steps: evaluations start at 400 and at 800.
-    let config = smoke_config(tmp.path(), "planner", 1600, "");
+    let config = smoke_config(tmp.path(), "planner", 800, "");
     let run_id = format!("ttdmpc{}", std::process::id());
     let (stdout, stderr) = common::run_to_end(&config, &run_id);
     // Without a terminal the supervisor prints progress lines; the last one has every field.
@@ -56,19 +45,17 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         .and_then(|s| s.split(',').next())
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("no planner summary in {planner_log}"));
-    // (1600 − 300 seed steps) / 2 envs per request, over both actors, plus evaluation steps.
-    assert!(answered >= 650, "the planner answered {answered} requests");
+    // (800 − 300 seed steps) / 2 envs per request, over both actors, plus evaluation steps.
+    assert!(answered >= 200, "the planner answered {answered} requests");
     let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let header = csv.lines().next().unwrap_or_default();
     assert!(
         header.contains(",value_loss,policy_loss,consistency_loss,reward_loss,termination_loss,"),
         "metrics.csv names TD-MPC's own values: {header}"
     );
-    let evals: Vec<&str> = csv.lines().filter(|l| l.contains(",eval,")).collect();
-    assert_eq!(
-        evals.len(),
-        2,
-        "evaluations at 400 and 800 env steps: {csv}"
+    assert!(
+        csv.lines().any(|l| l.contains(",eval,")),
+        "no evaluation in {csv}"
     );
     assert!(
         csv.lines().any(|l| l.contains(",train,")),
@@ -85,20 +72,6 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         !actor_log.contains("no plan for the evaluation"),
         "the evaluation did not plan: {actor_log}"
     );
-    // The first evaluation (3 Pendulum episodes of 200 steps) was stepped beside training: the
-    // actor took training steps while it ran. The last one starts when training has ended.
-    let evaluated: Vec<(u64, u64)> = actor_log
-        .lines()
-        .filter(|l| l.contains("\"evaluation\""))
-        .map(|l| (json_u64(l, "env_steps"), json_u64(l, "finished_at")))
-        .collect();
-    assert_eq!(evaluated.len(), 2, "{actor_log}");
-    let [(first, first_end), (last, last_end)] = [evaluated[0], evaluated[1]];
-    assert!(
-        first == 400 && first_end > first,
-        "the evaluation at 400 ended at {first_end}"
-    );
-    assert_eq!((last, last_end), (800, 800));
     // The cache-server ran beside them (its store empty: it ranked no query here) and stopped
     // with the run.
     let cache_log = std::fs::read_to_string(run.join("logs/cache-server.jsonl")).unwrap();

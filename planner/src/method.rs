@@ -128,14 +128,15 @@ impl Method {
     }
 
     /// First actions `[rows · act_dim]` for the observations `obs` (`[rows · obs_dim]`), one warm
-    /// start per row; `run_steps` are the run's env steps so far (TD-MPC's schedules).
+    /// start per row; `run_steps` are the run's env steps so far (TD-MPC's schedules). The rows
+    /// are planned in up to `threads` shares at once ([`plan_in_shares`]).
     pub fn plan(
         &mut self,
         config: &RunConfig,
         obs: Vec<f32>,
         warm: &mut [WarmStart],
-        run_steps: u64,
-        explore: bool,
+        (run_steps, explore): (u64, bool),
+        threads: usize,
     ) -> anyhow::Result<Vec<f32>> {
         match self {
             Self::Mppi { model, q_pair } => {
@@ -146,11 +147,17 @@ impl Method {
                     discount: config.tdmpc.discount,
                     explore,
                 };
-                let rows = warm.len();
-                let obs = Tensor::from_vec(obs, (rows, model.shape.obs_dim), &Device::Cpu)?;
-                let (actions, _) = mppi::plan(model, &obs, warm, &config.planner, step, q_pair)
-                    .context("planning a batch")?;
-                Ok(actions)
+                // One pair for every share, as for one call.
+                let pair = mppi::draw_q_pair(model, q_pair);
+                let model: &WorldModel = model;
+                let obs_dim = model.shape.obs_dim;
+                plan_in_shares(threads, (&obs, obs_dim), warm, |obs, warm| {
+                    let obs = Tensor::from_slice(obs, (warm.len(), obs_dim), &Device::Cpu)?;
+                    let (actions, _) =
+                        mppi::plan_with_pair(model, &obs, warm, &config.planner, step, pair)
+                            .context("planning a batch")?;
+                    Ok(actions)
+                })
             }
             Self::Arc {
                 frozen, terminal, ..
@@ -160,8 +167,53 @@ impl Method {
                     explore,
                     terminal: *terminal,
                 };
-                Ok(arc::plan(frozen, &obs, warm, &config.loop_sac, step).actions)
+                let frozen: &FrozenLoop = frozen;
+                let obs_dim = frozen.obs_dim();
+                plan_in_shares(threads, (&obs, obs_dim), warm, |obs, warm| {
+                    Ok(arc::plan(frozen, obs, warm, &config.loop_sac, step).actions)
+                })
             }
         }
     }
+}
+
+/// Plans the rows of `obs` (`obs_dim` values each, one per warm start) in up to `threads`
+/// contiguous shares, each on a thread of its own, `plan_rows` planning a share, and returns
+/// their actions in row order. A row's plan depends only on its observation and warm start, so
+/// the shares plan what one call would, up to the products' rounding (batching never changes a
+/// plan: tests/mppi.rs, tests/arc.rs). Each thread's products run on that thread alone: the
+/// process's BLAS and candle keep one thread each, since their own worker threads spin between
+/// the small products of a plan (measured in docs/results.md: two threads made the learner's
+/// update 2.3× slower), while a share is a whole plan of its rows.
+pub fn plan_in_shares<F>(
+    threads: usize,
+    (obs, obs_dim): (&[f32], usize),
+    warm: &mut [WarmStart],
+    plan_rows: F,
+) -> anyhow::Result<Vec<f32>>
+where
+    F: Fn(&[f32], &mut [WarmStart]) -> anyhow::Result<Vec<f32>> + Sync,
+{
+    let rows = warm.len();
+    let threads = threads.clamp(1, rows.max(1));
+    if threads == 1 {
+        return plan_rows(obs, warm);
+    }
+    let per_share = rows.div_ceil(threads);
+    let plan_rows = &plan_rows;
+    std::thread::scope(|scope| {
+        let shares: Vec<_> = obs
+            .chunks(per_share * obs_dim)
+            .zip(warm.chunks_mut(per_share))
+            .map(|(obs, warm)| scope.spawn(move || plan_rows(obs, warm)))
+            .collect();
+        let mut actions = Vec::new();
+        for share in shares {
+            let planned = share
+                .join()
+                .map_err(|_| anyhow::anyhow!("a planning thread panicked"))?;
+            actions.extend(planned?);
+        }
+        Ok(actions)
+    })
 }

@@ -55,6 +55,27 @@ pub fn plan(
     step: PlanStep,
     q_pair: &mut StdRng,
 ) -> cash_model::Result<(Vec<f32>, Vec<f32>)> {
+    let pair = draw_q_pair(model, q_pair);
+    plan_with_pair(model, obs, warm, config, step, pair)
+}
+
+/// The two of the ensemble's Qs that a plan's value estimate averages (TD-MPC2 draws them
+/// anew for each plan).
+pub fn draw_q_pair(model: &WorldModel, q_pair: &mut StdRng) -> [usize; 2] {
+    let pair = sample(q_pair, model.shape.config.num_q, 2);
+    [pair.index(0), pair.index(1)]
+}
+
+/// [`plan`] with the value estimate's two Qs given (`pair`): the batch's environments may then
+/// be planned in shares, each share's plans those of the whole batch.
+pub fn plan_with_pair(
+    model: &WorldModel,
+    obs: &Tensor,
+    warm: &mut [WarmStart],
+    config: &PlannerConfig,
+    step: PlanStep,
+    pair: [usize; 2],
+) -> cash_model::Result<(Vec<f32>, Vec<f32>)> {
     let b = warm.len();
     let a = model.shape.act_dim;
     let h = step.horizon;
@@ -67,8 +88,6 @@ pub fn plan(
         .unsqueeze(1)?
         .broadcast_as((b, per_env, latent_dim))?
         .reshape((b * per_env, latent_dim))?;
-    let pair = sample(q_pair, model.shape.config.num_q, 2);
-    let pair = [pair.index(0), pair.index(1)];
 
     // Policy-guided sequences (the same for every iteration).
     let mut pi_actions = vec![0.0f32; h * b * p * a];

@@ -224,9 +224,15 @@ impl Batcher<'_> {
         let actor_steps = group.iter().map(|r| r.user_header().env_steps).max();
         let run_steps = actor_steps.unwrap_or(0) * self.config.actor.count as u64;
         let rows = keys.len();
-        let actions = self
-            .method
-            .plan(self.config, obs, &mut batch, run_steps, explore)?;
+        // Evaluation requests may use every core: see `planner.eval_threads`.
+        let threads = if explore {
+            1
+        } else {
+            self.config.planner.evaluation_threads()
+        };
+        let actions =
+            self.method
+                .plan(self.config, obs, &mut batch, (run_steps, explore), threads)?;
         self.warm.extend(keys.iter().copied().zip(batch));
         self.summary.batches += 1;
         self.summary.envs_planned += rows as u64;

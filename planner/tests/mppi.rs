@@ -5,7 +5,8 @@
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{standard_normal, Device, Tensor};
-use cash_planner::mppi::{estimate_value, plan, PlanStep};
+use cash_planner::method::plan_in_shares;
+use cash_planner::mppi::{draw_q_pair, estimate_value, plan, plan_with_pair, PlanStep};
 use cash_planner::sampling::WarmStart;
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
 use rand::rngs::StdRng;
@@ -83,6 +84,47 @@ const STEP: PlanStep = PlanStep {
 #[test]
 fn a_plan_does_not_depend_on_the_batch_it_is_in() {
     batching_never_changes_a_plan(&model(1));
+}
+
+#[test]
+fn planning_in_shares_on_threads_plans_what_one_call_does() {
+    let m = model(3);
+    let states: Vec<f32> = (0..5)
+        .flat_map(|e| [0.2 * e as f32, -0.1, 0.3 - 0.1 * e as f32, 0.5])
+        .collect();
+    let pair = draw_q_pair(&m, &mut StdRng::seed_from_u64(9));
+    let plan_rows = |obs: &[f32], warm: &mut [WarmStart]| {
+        let obs = Tensor::from_slice(obs, (warm.len(), 4), &Device::Cpu)?;
+        Ok(plan_with_pair(&m, &obs, warm, &config(), STEP, pair)?.0)
+    };
+    let fresh = || {
+        (0..5)
+            .map(|e| WarmStart::new(H, 2, 40 + e))
+            .collect::<Vec<_>>()
+    };
+    let mut one_call = fresh();
+    let expected = plan_in_shares(1, (&states, 4), &mut one_call, plan_rows).unwrap();
+    assert_eq!(expected.len(), 5 * 2);
+    // 2 threads: shares of 3 and 2 rows; 3: 2, 2 and 1; 8: one row each.
+    for threads in [2, 3, 8] {
+        let mut warm = fresh();
+        let actions = plan_in_shares(threads, (&states, 4), &mut warm, plan_rows).unwrap();
+        assert_eq!(actions.len(), expected.len());
+        for (x, y) in actions.iter().zip(&expected) {
+            assert!(
+                (x - y).abs() < 1e-4,
+                "{threads} threads: {actions:?} vs {expected:?}"
+            );
+        }
+        for (w, v) in warm.iter().zip(&one_call) {
+            for (x, y) in w.mean.iter().zip(&v.mean) {
+                assert!(
+                    (x - y).abs() < 1e-4,
+                    "{threads} threads: warm starts differ"
+                );
+            }
+        }
+    }
 }
 
 #[test]

@@ -237,14 +237,6 @@ pub struct ActorConfig {
     pub eval_every: u64,
     /// Episodes per evaluation.
     pub eval_episodes: usize,
-    /// A planned evaluation is stepped beside training (one evaluation step after each training
-    /// step, and evaluation steps alone while the actor waits for budget) instead of in one go,
-    /// so that the learner keeps learning while it runs: it then acts with the parameters
-    /// published during it (those of its start env steps to about that plus its length; at the
-    /// end of the run, the final ones alone). `false`: every evaluation in one go, while the
-    /// transitions stop and the learner soon waits for them. An evaluation by the policy network costs little and always
-    /// runs in one go.
-    pub eval_beside_training: bool,
     /// How the actor chooses actions after the seed phase: `"policy"` (the learner's policy
     /// network alone), `"planner"` (ask the planner process; learner algorithm `tdmpc`) or
     /// `"cash"` (CASH over the policy cache, settings in `[cash]`; `tdmpc` and `cache.serve`).
@@ -295,7 +287,6 @@ impl Default for ActorConfig {
             publish_batch: 64,
             eval_every: 2000,
             eval_episodes: 5,
-            eval_beside_training: true,
             mode: ActorMode::Policy,
         }
     }

@@ -37,9 +37,22 @@ pub struct PlannerConfig {
     pub horizon_start: usize,
     /// First lower std bound of the schedule.
     pub min_std_start: f64,
+    /// Threads of the planner process that plan a request of evaluation episodes (TD-MPC's
+    /// MPPI and LOOP's ARC), each a share of its environments; 0 (default): one per core of the
+    /// machine. An evaluation in one go stops the transitions, so the learner's core waits
+    /// while it runs; training requests plan on one thread, the learner's core being busy.
+    pub eval_threads: usize,
 }
 
 impl PlannerConfig {
+    /// [`PlannerConfig::eval_threads`] resolved: 0 is the machine's cores.
+    pub fn evaluation_threads(&self) -> usize {
+        match self.eval_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
+
     /// The horizon and lower std bound after `env_steps` env steps of the run, planning up to
     /// `horizon` steps (`tdmpc.horizon`).
     pub fn scheduled(&self, horizon: usize, env_steps: u64) -> (usize, f64) {
@@ -68,6 +81,7 @@ impl Default for PlannerConfig {
             schedule_steps: 0,
             horizon_start: 1,
             min_std_start: 0.5,
+            eval_threads: 0,
         }
     }
 }
@@ -112,6 +126,11 @@ impl PlannerConfig {
             p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
             "planner.min_std_start",
             "must be positive and ≤ planner.max_std",
+        )?;
+        check(
+            p.eval_threads <= 256,
+            "planner.eval_threads",
+            "must be 0 (one per core) to 256",
         )?;
         Ok(())
     }
