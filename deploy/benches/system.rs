@@ -11,7 +11,7 @@ use std::process::Command;
 
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
-use pytorch::{print_vs_modes, pytorch_reference, MODES};
+use pytorch::{print_vs_modes, pytorch_reference_modes};
 
 /// Random agent steps before the first update (the shipped 5 000 env steps would only lengthen
 /// the bench: the seed phase is not what it measures).
@@ -111,10 +111,10 @@ fn main() {
     // About 90 s after the seed phase for each preset on this 2-core machine.
     for (preset, agent_steps) in [("cpu", 400), ("paper", 150)] {
         let rate = ours(&dir, preset, agent_steps);
-        let refs = MODES.map(|(mode, _)| match only_ours {
-            true => f64::NAN,
-            false => pytorch_reference(&["agent", preset, &REFERENCE_SECONDS.to_string(), mode]),
-        });
+        let refs = match only_ours {
+            true => [f64::NAN; 2],
+            false => pytorch_reference_modes(&["agent", preset, &REFERENCE_SECONDS.to_string()]),
+        };
         let line = format!("system_{preset}_agent_steps_vs_pytorch_loop");
         print_vs_modes(&line, rate, refs, "agent_steps/s", 3);
     }

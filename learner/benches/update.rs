@@ -16,7 +16,7 @@ mod peak;
 #[path = "common/pytorch.rs"]
 mod pytorch;
 use peak::print_fraction_of_peak;
-use pytorch::{print_vs_modes, pytorch_reference, MODES};
+use pytorch::{print_vs_modes, pytorch_reference_modes};
 
 use cash_learner::tdmpc::{SubTrajectories, Tdmpc};
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
@@ -89,8 +89,8 @@ fn main() {
             work = flops;
             peak = peak.max(blas::measured_peak_gflops(2048, 2));
             if !only_ours {
-                for (best, (mode, _)) in best_refs.iter_mut().zip(MODES) {
-                    let rate = pytorch_reference(&["update", name, &SECONDS.to_string(), mode]);
+                let refs = pytorch_reference_modes(&["update", name, &SECONDS.to_string()]);
+                for (best, rate) in best_refs.iter_mut().zip(refs) {
                     *best = best.max(rate);
                 }
             }

@@ -19,7 +19,7 @@ mod peak;
 #[path = "../../learner/benches/common/pytorch.rs"]
 mod pytorch;
 use peak::print_fraction_of_peak;
-use pytorch::{print_vs_modes, pytorch_reference, MODES};
+use pytorch::{print_vs_modes, pytorch_reference_modes};
 
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{blas, flat};
@@ -236,8 +236,8 @@ fn main() {
                 peak = peak.max(blas::measured_peak_gflops(2048, 2));
                 if !only_ours {
                     let (batch, seconds) = (batch.to_string(), SECONDS.to_string());
-                    for (best, (mode, _)) in best_refs.iter_mut().zip(MODES) {
-                        let rate = pytorch_reference(&["plan", name, &batch, &seconds, mode]);
+                    let refs = pytorch_reference_modes(&["plan", name, &batch, &seconds]);
+                    for (best, rate) in best_refs.iter_mut().zip(refs) {
                         *best = best.max(rate);
                     }
                 }

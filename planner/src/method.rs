@@ -133,7 +133,7 @@ impl Method {
     pub fn plan(
         &mut self,
         config: &RunConfig,
-        obs: Vec<f32>,
+        obs: &[f32],
         warm: &mut [WarmStart],
         (run_steps, explore): (u64, bool),
         threads: usize,
@@ -151,7 +151,7 @@ impl Method {
                 let pair = mppi::draw_q_pair(model, q_pair);
                 let model: &WorldModel = model;
                 let obs_dim = model.shape.obs_dim;
-                plan_in_shares(threads, (&obs, obs_dim), warm, |obs, warm| {
+                plan_in_shares(threads, (obs, obs_dim), warm, |obs, warm| {
                     let obs = Tensor::from_slice(obs, (warm.len(), obs_dim), &Device::Cpu)?;
                     let (actions, _) =
                         mppi::plan_with_pair(model, &obs, warm, &config.planner, step, pair)
@@ -169,7 +169,7 @@ impl Method {
                 };
                 let frozen: &FrozenLoop = frozen;
                 let obs_dim = frozen.obs_dim();
-                plan_in_shares(threads, (&obs, obs_dim), warm, |obs, warm| {
+                plan_in_shares(threads, (obs, obs_dim), warm, |obs, warm| {
                     Ok(arc::plan(frozen, obs, warm, &config.loop_sac, step).actions)
                 })
             }

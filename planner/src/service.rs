@@ -85,6 +85,7 @@ pub fn run(config: &RunConfig, scope: &RunScope) -> anyhow::Result<PlannerSummar
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
         params_version: 0,
+        eval_threads: config.planner.evaluation_threads(),
         warm: HashMap::new(),
         summary: PlannerSummary::default(),
     };
@@ -140,6 +141,8 @@ struct Batcher<'c> {
     act_dim: usize,
     /// Version of the loaded parameters (0: none yet).
     params_version: u64,
+    /// Threads for a group of evaluation requests (`planner.eval_threads` resolved at start).
+    eval_threads: usize,
     /// Warm start of every (actor, environment, exploring) seen: an actor's evaluation episodes
     /// plan apart from its training environments.
     warm: HashMap<(u32, u32, bool), WarmStart>,
@@ -225,14 +228,10 @@ impl Batcher<'_> {
         let run_steps = actor_steps.unwrap_or(0) * self.config.actor.count as u64;
         let rows = keys.len();
         // Evaluation requests may use every core: see `planner.eval_threads`.
-        let threads = if explore {
-            1
-        } else {
-            self.config.planner.evaluation_threads()
-        };
+        let threads = if explore { 1 } else { self.eval_threads };
         let actions =
             self.method
-                .plan(self.config, obs, &mut batch, (run_steps, explore), threads)?;
+                .plan(self.config, &obs, &mut batch, (run_steps, explore), threads)?;
         self.warm.extend(keys.iter().copied().zip(batch));
         self.summary.batches += 1;
         self.summary.envs_planned += rows as u64;

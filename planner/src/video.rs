@@ -123,7 +123,7 @@ impl Acting {
                 method,
                 warm,
                 run_steps,
-            } => method.plan(config, obs.to_vec(), warm, (*run_steps, false), 1),
+            } => method.plan(config, obs, warm, (*run_steps, false), 1),
             Self::Mean(policy) => {
                 let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
                 Ok(policy.mean_action(&obs)?.flatten_all()?.to_vec1()?)

@@ -55,6 +55,12 @@ pub(crate) fn script_values(script: &str, args: &[&str], n: usize) -> Vec<f64> {
 #[allow(dead_code)] // not every bench that includes this file compares against both modes
 pub(crate) const MODES: [(&str, &str); 2] = [("eager", ""), ("compiled", "_compiled")];
 
+/// The TD-MPC reference's figure for `args` followed by each mode of [`MODES`], in their order.
+#[allow(dead_code)] // not every bench that includes this file compares against both modes
+pub(crate) fn pytorch_reference_modes(args: &[&str]) -> [f64; 2] {
+    MODES.map(|(mode, _)| pytorch_reference(&[args, &[mode]].concat()))
+}
+
 /// One `BENCH <name><suffix>` line per mode of [`MODES`], ours against that mode's best figure,
 /// the figures with `digits` decimals.
 #[allow(dead_code)] // not every bench that includes this file compares against both modes

@@ -39,8 +39,8 @@ pub struct PlannerConfig {
     pub min_std_start: f64,
     /// Threads of the planner process that plan a request of evaluation episodes (TD-MPC's
     /// MPPI and LOOP's ARC), each a share of its environments; 0 (default): one per core of the
-    /// machine. An evaluation in one go stops the transitions, so the learner's core waits
-    /// while it runs; training requests plan on one thread, the learner's core being busy.
+    /// machine. While actor 0 evaluates it sends no transitions, so the learner's core waits;
+    /// training requests plan on one thread, the learner's core being busy.
     pub eval_threads: usize,
 }
 
