@@ -6,8 +6,10 @@
 pub mod arc;
 pub mod method;
 pub mod mppi;
+pub mod rollout;
 pub mod sampling;
 pub mod service;
+pub mod values;
 pub mod video;
 
 pub use cash_proto::config::PlannerConfig;

@@ -1,6 +1,4 @@
-//! `cash-video`: a run's policy rolled out as its evaluations do — planned through the model
-//! for TD-MPC (MPPI) and LOOP (ARC), in this process with the planner's own code; SAC's policy
-//! mean — drawn by MuJoCo's offscreen renderer ([`cash_sim::render`]) with the episode, step and
+//! `cash-video`: a run's policy rolled out as its evaluations do ([`crate::rollout`]), drawn by MuJoCo's offscreen renderer ([`cash_sim::render`]) with the episode, step and
 //! return on each frame, and encoded by ffmpeg (Debian's package; H.264 MP4, or a GIF when the
 //! output ends in `.gif`).
 
@@ -9,35 +7,23 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 
 use anyhow::Context;
-use cash_model::checkpoint::{self, Checkpoint};
-use cash_model::flat;
-use cash_model::sac::{Policy, SacShape};
-use cash_model::{Device, Tensor};
-use cash_proto::config::{Algorithm, EnvId};
-use cash_proto::RunConfig;
+use cash_proto::config::EnvId;
 use cash_sim::render::Renderer;
 use plotters::prelude::*;
 
-use crate::method::Method;
-use crate::sampling::WarmStart;
+use crate::rollout::{RolloutArgs, RunPolicy};
 
 /// What to record.
 #[derive(Debug, Clone)]
 pub struct VideoOptions {
-    /// The run directory (its config.toml and checkpoints/).
-    pub run_dir: PathBuf,
-    /// A checkpoint file; the run's newest valid one when `None`.
-    pub checkpoint: Option<PathBuf>,
+    /// The run, checkpoint, episode length and first seed.
+    pub rollout: RolloutArgs,
     /// Episodes, one after the other.
     pub episodes: u32,
-    /// Most env steps per episode (the task's own limit when `None`).
-    pub max_steps: Option<u32>,
     /// The output file; `<run_dir>/videos/learner-<updates>.mp4` when `None`.
     pub out: Option<PathBuf>,
     /// Frame width and height.
     pub size: (usize, usize),
-    /// Seed of the first episode's initial state (the next ones count up).
-    pub seed: u64,
 }
 
 /// What was recorded.
@@ -68,96 +54,13 @@ fn step_seconds(id: EnvId) -> f64 {
 /// Most frames per second written; faster tasks draw every k-th step.
 const MAX_FPS: f64 = 60.0;
 
-/// How the rollout acts.
-enum Acting {
-    /// TD-MPC's MPPI or LOOP's ARC, without exploration noise, warm-started step to step.
-    Planned {
-        method: Box<Method>,
-        warm: Vec<WarmStart>,
-        run_steps: u64,
-    },
-    /// SAC's policy mean.
-    Mean(Policy),
-}
-
-impl Acting {
-    /// The run's acting networks, their values from `checkpoint`.
-    fn load(
-        config: &RunConfig,
-        spec: &cash_sim::EnvSpec,
-        ckpt: &Checkpoint,
-    ) -> anyhow::Result<Self> {
-        // The env steps the checkpoint had seen set TD-MPC's planner schedules, as in the run.
-        let run_steps = ckpt.counters["actor_env_steps"]
-            .as_array()
-            .map_or(0, |a| a.iter().filter_map(serde_json::Value::as_u64).sum());
-        Ok(match config.learner.algorithm {
-            Algorithm::Sac => {
-                let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
-                let policy = Policy::new(&shape, 0, &Device::Cpu)?;
-                let layout = policy.layout();
-                flat::import(&layout, policy.vars(), &ckpt.flat(&layout)?)?;
-                Self::Mean(policy)
-            }
-            Algorithm::Tdmpc | Algorithm::Loop => {
-                let mut method = Method::new(config, spec)?;
-                method.load_checkpoint(config, spec, ckpt)?;
-                let warm = vec![WarmStart::new(
-                    method.horizon(config),
-                    spec.act_dim,
-                    config.run.seed,
-                )];
-                Self::Planned {
-                    method: Box::new(method),
-                    warm,
-                    run_steps,
-                }
-            }
-        })
-    }
-
-    /// The action at `obs`, in [-1, 1].
-    fn act(&mut self, config: &RunConfig, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
-        match self {
-            Self::Planned {
-                method,
-                warm,
-                run_steps,
-            } => method.plan(config, obs, warm, (*run_steps, false), 1),
-            Self::Mean(policy) => {
-                let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
-                Ok(policy.mean_action(&obs)?.flatten_all()?.to_vec1()?)
-            }
-        }
-    }
-
-    fn episode_started(&mut self) {
-        if let Self::Planned { warm, .. } = self {
-            warm.iter_mut().for_each(WarmStart::reset);
-        }
-    }
-}
-
 /// Rolls the run's policy out and writes the video (see the module documentation).
 pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
-    let config_path = options.run_dir.join("config.toml");
-    let config = RunConfig::load(&config_path).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (path, ckpt) = match &options.checkpoint {
-        Some(p) => (p.clone(), checkpoint::load(p)?),
-        None => {
-            let dir = options.run_dir.join("checkpoints");
-            checkpoint::latest_valid(&dir, "learner")
-                .0
-                .with_context(|| format!("{}: no valid learner checkpoint", dir.display()))?
-        }
-    };
-    let mut env =
-        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
+    let (mut policy, mut env) = RunPolicy::open(&options.rollout)?;
+    let (config, path) = (policy.config.clone(), policy.checkpoint.clone());
     let spec = env.spec().clone();
     let mut renderer =
         Renderer::new(config.env.id, options.size.0, options.size.1).map_err(anyhow::Error::msg)?;
-    let mut acting = Acting::load(&config, &spec, &ckpt)
-        .with_context(|| format!("{}: loading the networks", path.display()))?;
 
     let per_step = step_seconds(config.env.id) * f64::from(config.env.action_repeat);
     let stride = (MAX_FPS * per_step).recip().ceil().max(1.0) as u32;
@@ -168,7 +71,11 @@ pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
             let stem = path
                 .file_stem()
                 .map_or("learner".into(), |s| s.to_string_lossy());
-            options.run_dir.join("videos").join(format!("{stem}.mp4"))
+            options
+                .rollout
+                .run_dir
+                .join("videos")
+                .join(format!("{stem}.mp4"))
         }
     };
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -176,20 +83,20 @@ pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
             .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", parent.display()))?;
     }
     let mut encoder = Encoder::start(&out, options.size, fps)?;
-    let limit = options.max_steps.unwrap_or(spec.max_episode_steps);
+    let limit = options.rollout.max_steps.unwrap_or(spec.max_episode_steps);
     let mut obs = vec![0.0f32; spec.obs_dim];
     let mut action = vec![0.0f32; spec.act_dim];
     let mut returns = Vec::new();
     for episode in 0..options.episodes {
-        env.reset(options.seed + u64::from(episode), &mut obs);
-        acting.episode_started();
+        env.reset(options.rollout.seed + u64::from(episode), &mut obs);
+        policy.episode_started();
         let mut ret = 0.0;
         for step in 0..limit {
             if step % stride == 0 {
                 let caption = format!("episode {}  step {step}  return {ret:.1}", episode + 1);
                 draw(&mut encoder, &mut renderer, env.as_ref(), &caption)?;
             }
-            let unit = acting.act(&config, &obs)?;
+            let unit = policy.act(&obs)?;
             spec.to_bounds(&unit, &mut action);
             let outcome = env.step(&action, &mut obs)?;
             ret += outcome.reward;

@@ -308,6 +308,15 @@ pub enum Algorithm {
 }
 
 impl Algorithm {
+    /// The name a config file gives it (`learner.algorithm`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sac => "sac",
+            Self::Tdmpc => "tdmpc",
+            Self::Loop => "loop",
+        }
+    }
+
     /// What this algorithm's learner reports in a train record, in order: the names of
     /// metrics.csv's columns between `episode_length` and `updates_per_s` (at most
     /// [`crate::TRAIN_VALUES`]).

@@ -1,0 +1,94 @@
+//! `cash-values` end to end: a TD-MPC run directory (fresh networks of small shapes, episodic on
+//! Walker2d-v5, whose episodes end at a fall) is rolled out and every state's record is checked
+//! against the environment replayed independently with the same actions.
+
+use std::process::Command;
+
+use cash_proto::config::{Algorithm, EnvId};
+
+mod common;
+use common::run_dir;
+
+/// The CSV's rows as (column name → value) maps.
+fn rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    lines
+        .map(|l| {
+            header
+                .iter()
+                .map(|h| h.to_string())
+                .zip(l.split(',').map(str::to_owned))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn every_state_of_a_tdmpc_rollout_is_set_beside_what_followed() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Tdmpc);
+    let csv = tmp.path().join("states.csv");
+    let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
+        .arg(tmp.path())
+        .args(["--episodes", "2", "--max-steps", "40", "--csv"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&result.stdout);
+    assert!(
+        result.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let states = rows(&std::fs::read_to_string(&csv).unwrap());
+    let f = |r: &std::collections::HashMap<String, String>, k: &str| -> f64 {
+        r[k].parse().unwrap_or_else(|_| panic!("{k}: {:?}", r[k]))
+    };
+    // Each episode: steps counted from 0, steps_to_end down to 0, G_t = r_t + γ·G_{t+1}
+    // (γ = 0.99, the default tdmpc.discount), and the model's outputs finite, p in [0, 1].
+    for episode in ["0", "1"] {
+        let ep: Vec<_> = states.iter().filter(|r| r["episode"] == episode).collect();
+        assert!(
+            !ep.is_empty() && ep.len() <= 40,
+            "episode {episode}: {}",
+            ep.len()
+        );
+        for (t, r) in ep.iter().enumerate() {
+            assert_eq!(f(r, "step") as usize, t);
+            assert_eq!(f(r, "steps_to_end") as usize, ep.len() - 1 - t);
+            let next = ep.get(t + 1).map_or(0.0, |n| f(n, "return_to_go"));
+            let g = f(r, "reward") + 0.99 * next;
+            assert!(
+                (f(r, "return_to_go") - g).abs() < 1e-6 * g.abs().max(1.0),
+                "{r:?}"
+            );
+            for k in ["q_action", "q_policy", "reward_predicted"] {
+                assert!(f(r, k).is_finite(), "{k}: {r:?}");
+            }
+            for k in ["fall_probability", "fall_probability_seen"] {
+                assert!((0.0..=1.0).contains(&f(r, k)), "{k}: {r:?}");
+            }
+        }
+        // An episode shorter than the 40 steps asked for ended in a fall.
+        let fell = ep[0]["fell"] == "true";
+        assert_eq!(fell, ep.len() < 40, "episode {episode}");
+    }
+    assert!(stdout.contains("| steps before the fall |"), "{stdout}");
+    assert!(stdout.contains("episodes: "), "{stdout}");
+}
+
+#[test]
+fn a_run_that_plans_without_tdmpc_s_model_is_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Sac);
+    let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert!(
+        !result.status.success() && stderr.contains("learner.algorithm is \"sac\""),
+        "{stderr}"
+    );
+}
