@@ -223,7 +223,7 @@ impl Tdmpc {
         self.model_opt.step(&grads)?;
 
         // 3. Policy on the detached latents: maximise scaled Q + entropy, ρ-weighted over time.
-        let policy_loss = self.policy_loss(&latents, rng)?;
+        let policy_loss = self.policy_loss(&latents, &batch.actions, rng)?;
         let mut grads = policy_loss.backward()?;
         clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
         self.policy_opt.step(&grads)?;
@@ -298,10 +298,13 @@ impl Tdmpc {
     }
 
     /// `mean_t ρ^t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over detached
-    /// latents (only the policy's optimiser steps on it).
+    /// latents (only the policy's optimiser steps on it), plus `behaviour_coef` times the
+    /// ρ-weighted mean of ‖π(z_t) − a_t‖² over the steps that have a replay action `actions`
+    /// (`[H, B, act]`; `tdmpc.behaviour_coef`).
     pub fn policy_loss(
         &mut self,
         latents: &[Tensor],
+        actions: &Tensor,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let entropy_coef = self.config.entropy_coef;
@@ -315,7 +318,18 @@ impl Tdmpc {
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
         let scale = self.scale.update(&first);
         let per_step = ((pi.log_prob * entropy_coef)? - (q / scale)?)?.mean((1, 2))?;
-        Ok((per_step * self.rho_weights(dims[0])?)?.mean_all()?)
+        let loss = (per_step * self.rho_weights(dims[0])?)?.mean_all()?;
+        let coef = self.config.behaviour_coef;
+        if coef == 0.0 {
+            return Ok(loss);
+        }
+        let steps = actions.dims()[0];
+        let apart = (pi.action.narrow(0, 0, steps)? - actions)?
+            .sqr()?
+            .sum(D::Minus1)?
+            .mean(1)?;
+        let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
+        Ok((loss + (behaviour * coef)?)?)
     }
 
     /// `[ρ^0, …, ρ^{n−1}]`, the weights of the losses over a sub-trajectory.
@@ -515,7 +529,11 @@ mod tests {
             }
             let model_grads = loss.backward().unwrap();
             let policy_grads = learner
-                .policy_loss(&[z.detach()], &mut rng)
+                .policy_loss(
+                    &[z.detach()],
+                    &data.actions.narrow(0, 0, 1).unwrap(),
+                    &mut rng,
+                )
                 .unwrap()
                 .backward()
                 .unwrap();
@@ -539,6 +557,47 @@ mod tests {
                 assert!(norm > 0.0, "{formulation:?}: {name} has a zero gradient");
             }
         }
+    }
+
+    #[test]
+    fn the_behaviour_term_pulls_the_policy_to_the_replay_s_actions() {
+        // The replay's actions are one fixed action everywhere; with the behaviour term the
+        // policy's mean goes to it, without it the policy follows Q alone and stays away.
+        let target = [0.5f32, -0.3];
+        let distance_after = |coef: f64| {
+            let mut rng = StdRng::seed_from_u64(11);
+            let s = shape(TdmpcFormulation::TdMpc2);
+            let config = TdmpcConfig {
+                behaviour_coef: coef,
+                ..s.config.clone()
+            };
+            let model = WorldModel::new(&s, 3, &Device::Cpu).unwrap();
+            let mut learner = Tdmpc::new(model, &config).unwrap();
+            let mut data = batch(&mut rng, 3, 64);
+            data.actions =
+                Tensor::from_vec(target.repeat(3 * 64), (3, 64, 2), &Device::Cpu).unwrap();
+            for _ in 0..150 {
+                learner.update(&data, &mut rng).unwrap();
+            }
+            let z = learner.model.encode(&data.obs.get(0).unwrap()).unwrap();
+            let mean = learner.model.pi_mean(&z).unwrap();
+            let want = Tensor::from_vec(target.repeat(64), (64, 2), &Device::Cpu).unwrap();
+            (mean - want)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum(1)
+                .unwrap()
+                .sqrt()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let (with, without) = (distance_after(10.0), distance_after(0.0));
+        assert!(with < 0.1, "with the term: {with}");
+        assert!(without > 3.0 * with, "without it: {without}, with: {with}");
     }
 
     #[test]

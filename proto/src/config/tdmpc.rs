@@ -80,6 +80,15 @@ pub struct TdmpcConfig {
     pub episodic: Option<bool>,
     /// Weight of the termination loss (TD-MPC2: 1); read only in episodic mode.
     pub termination_coef: f64,
+    /// Weight of a behaviour term in the policy's loss: the ρ-weighted mean over the
+    /// sub-trajectory of ‖π(z_t) − a_t‖², a_t the replay's action (the planner's, as executed).
+    /// After TD-M(PC)² (Lin et al. 2025): the TD targets and the planner's terminal value take Q
+    /// at the policy prior's actions, but the data come from the planner, so where π strays from
+    /// what the planner did Q is read where it was never trained, and overestimates. TD-M(PC)²
+    /// measures π against the planner's own mean and std, which our transitions do not carry;
+    /// the executed action is one draw from that distribution, and its squared distance has the
+    /// same gradient in expectation (its "bc_sac" form). 0 (default): TD-MPC2's policy loss.
+    pub behaviour_coef: f64,
 }
 
 impl TdmpcConfig {
@@ -114,6 +123,7 @@ impl TdmpcConfig {
             entropy_coef: 1e-4,
             episodic: None,
             termination_coef: 1.0,
+            behaviour_coef: 0.0,
         }
     }
 
@@ -189,6 +199,7 @@ impl TdmpcConfig {
             ("value_coef", self.value_coef),
             ("entropy_coef", self.entropy_coef),
             ("termination_coef", self.termination_coef),
+            ("behaviour_coef", self.behaviour_coef),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return fail(field, "must be a non-negative number");
