@@ -48,7 +48,7 @@ fn kind() -> NetworkKind {
     NetworkKind::Tdmpc {
         obs_dim: OBS,
         act_dim: ACT,
-        config: TdmpcConfig::default(),
+        config: Box::new(TdmpcConfig::default()),
     }
 }
 

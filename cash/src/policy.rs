@@ -25,8 +25,9 @@ pub enum NetworkKind {
         obs_dim: usize,
         /// Action length.
         act_dim: usize,
-        /// The `[tdmpc]` section it was trained with (its widths and formulation).
-        config: TdmpcConfig,
+        /// The `[tdmpc]` section it was trained with (its widths and formulation); boxed, as
+        /// the config is many times the size of the other variant.
+        config: Box<TdmpcConfig>,
     },
     /// A table of action values, tensor `q` of shape `[states, actions]`.
     Tabular {
@@ -90,7 +91,7 @@ impl CachedPolicy {
                 let shape = TdmpcShape {
                     obs_dim: *obs_dim,
                     act_dim: *act_dim,
-                    config: config.clone(),
+                    config: (**config).clone(),
                 };
                 let model = WorldModel::new(&shape, 0, &Device::Cpu).map_err(|e| e.to_string())?;
                 Self::Tdmpc(Box::new(model))
@@ -332,7 +333,7 @@ pub fn online_kind_for(
         Algorithm::Tdmpc => Ok(NetworkKind::Tdmpc {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
-            config: config.tdmpc.clone(),
+            config: Box::new(config.tdmpc.clone()),
         }),
         Algorithm::Sac | Algorithm::Loop => anyhow::bail!(
             "learner.algorithm: the cache stores TD-MPC policies so far (it ranks policies by \

@@ -294,7 +294,7 @@ mod tests {
         let kind = NetworkKind::Tdmpc {
             obs_dim: 2,
             act_dim: 1,
-            config: Default::default(),
+            config: Box::default(),
         };
         let check = |state: &[f32], candidates: Vec<f32>| match Checked::new(
             &kind,

@@ -164,7 +164,7 @@ fn world_model_and_its_negation(formulation: TdmpcFormulation) {
     let kind = NetworkKind::Tdmpc {
         obs_dim: 4,
         act_dim: 2,
-        config,
+        config: Box::new(config),
     };
     let dir = tempfile::tempdir().unwrap();
     let (mut store, _) = Store::open(dir.path()).unwrap();
