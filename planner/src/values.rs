@@ -136,6 +136,11 @@ fn predict(
 
 /// Rolls the run's policy out and records every state (see the module documentation).
 pub fn check(options: &ValueOptions) -> anyhow::Result<ValueReport> {
+    anyhow::ensure!(options.episodes >= 1, "--episodes must be at least 1");
+    anyhow::ensure!(
+        options.rollout.max_steps != Some(0),
+        "--max-steps must be at least 1"
+    );
     let (mut policy, mut env) = RunPolicy::open(&options.rollout)?;
     anyhow::ensure!(
         policy.world_model().is_some(),
@@ -349,7 +354,10 @@ impl ValueReport {
         }
         let known = |s: &&StateRecord| !s.fell && s.return_known(self.discount);
         if let Some(m) = group_means(self.states.iter().filter(known)) {
-            row("cut episodes (tail ≤ 1 %)", m);
+            row(
+                &format!("cut episodes (tail ≤ {} %)", TAIL_WEIGHT * 100.0),
+                m,
+            );
         }
         let kept: Vec<&StateRecord> = self
             .states

@@ -92,3 +92,21 @@ fn a_run_that_plans_without_tdmpc_s_model_is_refused_by_name() {
         "{stderr}"
     );
 }
+
+#[test]
+fn no_episodes_or_no_steps_are_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Tdmpc);
+    for flag in ["--episodes", "--max-steps"] {
+        let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
+            .arg(tmp.path())
+            .args([flag, "0"])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&result.stderr);
+        assert!(
+            !result.status.success() && stderr.contains(&format!("{flag} must be at least 1")),
+            "{flag}: {stderr}"
+        );
+    }
+}
