@@ -83,8 +83,22 @@ impl RunPolicy {
         ))
     }
 
+    /// Acts at `obs` and steps `env` with that action (mapped to its bounds); `obs` becomes the
+    /// next observation. Returns the action in [-1, 1] and the step's outcome.
+    pub fn step(
+        &mut self,
+        env: &mut dyn cash_sim::Env,
+        obs: &mut [f32],
+    ) -> anyhow::Result<(Vec<f32>, cash_sim::StepOutcome)> {
+        let unit = self.act(obs)?;
+        let mut action = vec![0.0f32; unit.len()];
+        env.spec().to_bounds(&unit, &mut action);
+        let outcome = env.step(&action, obs)?;
+        Ok((unit, outcome))
+    }
+
     /// The action at `obs`, in [-1, 1].
-    pub fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
+    fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
         match &mut self.acting {
             Acting::Planned {
                 method,

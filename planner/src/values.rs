@@ -16,6 +16,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use cash_model::tdmpc::WorldModel;
 use cash_model::{Device, Tensor};
 
 use crate::rollout::{RolloutArgs, RunPolicy};
@@ -75,8 +76,6 @@ impl StateRecord {
 pub struct ValueReport {
     /// Every state of every episode, in order.
     pub states: Vec<StateRecord>,
-    /// Each episode's undiscounted return, length and whether it fell.
-    pub episodes: Vec<(f64, u32, bool)>,
     /// γ of the returns-to-go (the run's `tdmpc.discount`).
     pub discount: f64,
     /// The checkpoint the model came from.
@@ -94,16 +93,8 @@ pub fn returns_to_go(rewards: &[f64], discount: f64) -> Vec<f64> {
     out
 }
 
-/// The model's predictions at one state for the executed action.
-struct Predicted {
-    reward: f64,
-    q_action: f64,
-    q_policy: f64,
-    fall_probability: f64,
-}
-
 /// σ(T(z)), NaN without a termination head.
-fn fall_probability(model: &cash_model::tdmpc::WorldModel, z: &Tensor) -> cash_model::Result<f64> {
+fn fall_probability(model: &WorldModel, z: &Tensor) -> cash_model::Result<f64> {
     Ok(match model.termination_logit(z)? {
         Some(logit) => 1.0 / (1.0 + (-first_value(logit)?).exp()),
         None => f64::NAN,
@@ -115,22 +106,31 @@ fn first_value(t: Tensor) -> cash_model::Result<f64> {
     Ok(f64::from(t.flatten_all()?.to_vec1::<f32>()?[0]))
 }
 
-/// `obs` as a one-row tensor.
-fn row(obs: &[f32]) -> cash_model::Result<Tensor> {
-    Ok(Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?)
+/// `values` as a one-row tensor.
+fn row(values: &[f32]) -> cash_model::Result<Tensor> {
+    Ok(Tensor::from_slice(values, (1, values.len()), &Device::Cpu)?)
 }
 
-fn predict(
-    model: &cash_model::tdmpc::WorldModel,
-    obs: &[f32],
+/// The model's predictions at the state encoded as `z` for the executed action `action`, and
+/// at the real next state encoded as `next_z`; what happened is filled in by the caller.
+fn predicted(
+    model: &WorldModel,
+    (z, next_z): (&Tensor, &Tensor),
     action: &[f32],
-) -> cash_model::Result<Predicted> {
-    let (z, a) = (model.encode(&row(obs)?)?, row(action)?);
-    Ok(Predicted {
-        reward: first_value(model.two_hot().decode(&model.reward_logits(&z, &a)?)?)?,
-        q_action: first_value(model.q_mean(&z, &a)?)?,
-        q_policy: first_value(model.q_mean(&z, &model.pi_mean(&z)?)?)?,
-        fall_probability: fall_probability(model, &model.next(&z, &a)?)?,
+) -> cash_model::Result<StateRecord> {
+    let a = row(action)?;
+    Ok(StateRecord {
+        episode: 0,
+        step: 0,
+        reward: 0.0,
+        reward_predicted: first_value(model.two_hot().decode(&model.reward_logits(z, &a)?)?)?,
+        return_to_go: 0.0,
+        q_action: first_value(model.q_mean(z, &a)?)?,
+        q_policy: first_value(model.q_mean(z, &model.pi_mean(z)?)?)?,
+        fall_probability: fall_probability(model, &model.next(z, &a)?)?,
+        fall_probability_seen: fall_probability(model, next_z)?,
+        steps_to_end: 0,
+        fell: false,
     })
 }
 
@@ -151,53 +151,46 @@ pub fn check(options: &ValueOptions) -> anyhow::Result<ValueReport> {
     let discount = policy.config.tdmpc.discount;
     let limit = options.rollout.max_steps.unwrap_or(spec.max_episode_steps);
     let mut obs = vec![0.0f32; spec.obs_dim];
-    let mut action = vec![0.0f32; spec.act_dim];
-    let (mut states, mut episodes) = (Vec::new(), Vec::new());
+    let mut states = Vec::new();
     for episode in 0..options.episodes {
         env.reset(options.rollout.seed + u64::from(episode), &mut obs);
         policy.episode_started();
-        let (mut rewards, mut predicted, mut seen) = (Vec::new(), Vec::new(), Vec::new());
-        let mut fell = false;
-        for _ in 0..limit {
-            let unit = policy.act(&obs)?;
+        let first = states.len();
+        let model = policy.world_model().context("the world model")?;
+        // Each observation is encoded once: as the next state of one step and the state of the
+        // step after it.
+        let mut z = model.encode(&row(&obs)?)?;
+        for step in 0..limit {
+            let (unit, outcome) = policy.step(env.as_mut(), &mut obs)?;
             let model = policy.world_model().context("the world model")?;
-            predicted.push(predict(model, &obs, &unit)?);
-            spec.to_bounds(&unit, &mut action);
-            let outcome = env.step(&action, &mut obs)?;
-            seen.push(fall_probability(model, &model.encode(&row(&obs)?)?)?);
-            rewards.push(outcome.reward);
+            let next_z = model.encode(&row(&obs)?)?;
+            states.push(StateRecord {
+                episode,
+                step,
+                reward: outcome.reward,
+                fell: outcome.terminated,
+                ..predicted(model, (&z, &next_z), &unit)?
+            });
+            z = next_z;
             if outcome.terminated || outcome.truncated {
-                fell = outcome.terminated;
                 break;
             }
         }
-        let len = rewards.len() as u32;
-        let returns = returns_to_go(&rewards, discount);
-        for (t, ((p, &seen), (&reward, &return_to_go))) in predicted
-            .iter()
-            .zip(&seen)
-            .zip(rewards.iter().zip(&returns))
-            .enumerate()
+        // What followed each state, now that the episode has ended.
+        let episode_states = &mut states[first..];
+        let rewards: Vec<f64> = episode_states.iter().map(|s| s.reward).collect();
+        let fell = episode_states.last().is_some_and(|s| s.fell);
+        let len = episode_states.len() as u32;
+        for ((s, g), t) in episode_states
+            .iter_mut()
+            .zip(returns_to_go(&rewards, discount))
+            .zip(0..)
         {
-            states.push(StateRecord {
-                episode,
-                step: t as u32,
-                reward,
-                reward_predicted: p.reward,
-                return_to_go,
-                q_action: p.q_action,
-                q_policy: p.q_policy,
-                fall_probability: p.fall_probability,
-                fall_probability_seen: seen,
-                steps_to_end: len - 1 - t as u32,
-                fell,
-            });
+            (s.return_to_go, s.steps_to_end, s.fell) = (g, len - 1 - t, fell);
         }
-        episodes.push((rewards.iter().sum(), len, fell));
     }
     let report = ValueReport {
         states,
-        episodes,
         discount,
         checkpoint: policy.checkpoint.clone(),
     };
@@ -307,12 +300,26 @@ pub fn pearson(xs: &[f64], ys: &[f64]) -> f64 {
 }
 
 impl ValueReport {
+    /// Each episode's undiscounted return, length and whether it fell, from its states.
+    pub fn episodes(&self) -> Vec<(f64, u32, bool)> {
+        self.states
+            .chunk_by(|a, b| a.episode == b.episode)
+            .map(|ep| {
+                (
+                    ep.iter().map(|s| s.reward).sum(),
+                    ep.len() as u32,
+                    ep[0].fell,
+                )
+            })
+            .collect()
+    }
+
     /// The report as markdown: the episodes, a table by steps before a fall and the
     /// correlation of Q̂ with G over the states whose return is known.
     pub fn markdown(&self) -> String {
         let mut out = String::new();
         let eps: Vec<String> = self
-            .episodes
+            .episodes()
             .iter()
             .map(|(r, len, fell)| {
                 format!(
@@ -428,7 +435,6 @@ mod tests {
         assert!(group_means(std::iter::empty()).is_none());
         let report = ValueReport {
             states: states.to_vec(),
-            episodes: vec![(3.0, 3, true), (1.0, 11, false)],
             discount: 0.99,
             checkpoint: PathBuf::from("c"),
         };

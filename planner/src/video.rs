@@ -57,18 +57,18 @@ const MAX_FPS: f64 = 60.0;
 /// Rolls the run's policy out and writes the video (see the module documentation).
 pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
     let (mut policy, mut env) = RunPolicy::open(&options.rollout)?;
-    let (config, path) = (policy.config.clone(), policy.checkpoint.clone());
-    let spec = env.spec().clone();
+    let (id, repeat) = (policy.config.env.id, policy.config.env.action_repeat);
     let mut renderer =
-        Renderer::new(config.env.id, options.size.0, options.size.1).map_err(anyhow::Error::msg)?;
+        Renderer::new(id, options.size.0, options.size.1).map_err(anyhow::Error::msg)?;
 
-    let per_step = step_seconds(config.env.id) * f64::from(config.env.action_repeat);
+    let per_step = step_seconds(id) * f64::from(repeat);
     let stride = (MAX_FPS * per_step).recip().ceil().max(1.0) as u32;
     let fps = (1.0 / (per_step * f64::from(stride))).round().max(1.0) as u32;
     let out = match &options.out {
         Some(out) => out.clone(),
         None => {
-            let stem = path
+            let stem = policy
+                .checkpoint
                 .file_stem()
                 .map_or("learner".into(), |s| s.to_string_lossy());
             options
@@ -83,9 +83,9 @@ pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
             .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", parent.display()))?;
     }
     let mut encoder = Encoder::start(&out, options.size, fps)?;
+    let spec = env.spec();
     let limit = options.rollout.max_steps.unwrap_or(spec.max_episode_steps);
     let mut obs = vec![0.0f32; spec.obs_dim];
-    let mut action = vec![0.0f32; spec.act_dim];
     let mut returns = Vec::new();
     for episode in 0..options.episodes {
         env.reset(options.rollout.seed + u64::from(episode), &mut obs);
@@ -96,9 +96,7 @@ pub fn record(options: &VideoOptions) -> anyhow::Result<VideoSummary> {
                 let caption = format!("episode {}  step {step}  return {ret:.1}", episode + 1);
                 draw(&mut encoder, &mut renderer, env.as_ref(), &caption)?;
             }
-            let unit = policy.act(&obs)?;
-            spec.to_bounds(&unit, &mut action);
-            let outcome = env.step(&action, &mut obs)?;
+            let (_, outcome) = policy.step(env.as_mut(), &mut obs)?;
             ret += outcome.reward;
             if outcome.terminated || outcome.truncated {
                 break;

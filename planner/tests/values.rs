@@ -1,6 +1,7 @@
 //! `cash-values` end to end: a TD-MPC run directory (fresh networks of small shapes, episodic on
-//! Walker2d-v5, whose episodes end at a fall) is rolled out and every state's record is checked
-//! against the environment replayed independently with the same actions.
+//! Walker2d-v5, whose episodes end at a fall) is rolled out and every state's record is checked:
+//! its step counts, its return-to-go against the recursion over the recorded rewards, the
+//! model's outputs finite and its probabilities in [0, 1].
 
 use std::process::Command;
 
