@@ -5,6 +5,9 @@
 //! - reward: R(z_t, a_t) towards r_t (two-hot cross-entropy or squared error);
 //! - value: every Q(z_t, a_t) towards r_t + γ·(1 − terminated)·min of two random target Qs at
 //!   (h(s_{t+1}), π(h(s_{t+1})));
+//! - episodic mode: a termination head on z_1 … z_H by binary cross-entropy;
+//! - with `encoded_coef` > 0, the value and termination losses once more on the encoded latents
+//!   h(s_t) (`Tdmpc::encoded_loss`, ours, not TD-MPC2's);
 //!
 //! then the policy on the detached latents, maximising Q (scaled by its running 5–95 % range, as
 //! TD-MPC2 does so that one entropy weight fits every task's reward scale) plus an entropy bonus.
@@ -217,6 +220,10 @@ impl Tdmpc {
                 termination_loss = scalar(&loss)?;
             }
         }
+        if c.encoded_coef > 0.0 {
+            let encoded = self.encoded_loss(batch, &td_target, rng)?;
+            total = (total + (encoded * c.encoded_coef)?)?;
+        }
         let mut grads = total.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &self.model_vars, c.grad_clip_norm)?;
         self.encoder_opt.step(&grads)?;
@@ -330,6 +337,42 @@ impl Tdmpc {
             .mean(1)?;
         let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
         Ok((loss + (behaviour * coef)?)?)
+    }
+
+    /// `tdmpc.encoded_coef`'s term: the value loss (weight `value_coef`) of every Q at the
+    /// encoded latents h(s_0 … s_{H−1}) against the same TD targets, and in episodic mode the
+    /// termination loss (weight `termination_coef`) at h(s_1 … s_H), plain means over the steps
+    /// (an encoding has no compounding error for ρ to discount). The gradient reaches the
+    /// encoder, as Q's at h(s_0) does in TD-MPC2: the encoder is what must tell a state before a
+    /// fall from the others (with the encodings detached, a test's Q could not).
+    fn encoded_loss(
+        &self,
+        batch: &SubTrajectories,
+        td_target: &Tensor,
+        rng: &mut StdRng,
+    ) -> cash_model::Result<Tensor> {
+        let (c, h) = (&self.config, self.model.two_hot());
+        let horizon = batch.actions.dims()[0];
+        let encoded = self.model.encode(&batch.obs)?;
+        let qs = self.model.q_logits(
+            &encoded.narrow(0, 0, horizon)?,
+            &batch.actions,
+            false,
+            Some(rng),
+        )?;
+        let mut value = Vec::with_capacity(qs.len());
+        for q in qs {
+            value.push(h.loss(&q, td_target)?.mean_all()?);
+        }
+        let mut loss = (Tensor::stack(&value, 0)?.mean_all()? * c.value_coef)?;
+        if let Some(logits) = self
+            .model
+            .termination_logit(&encoded.narrow(0, 1, horizon)?)?
+        {
+            let termination = bce_with_logits(&logits, &batch.terminated)?;
+            loss = (loss + (termination * c.termination_coef)?)?;
+        }
+        Ok(loss)
     }
 
     /// `[ρ^0, …, ρ^{n−1}]`, the weights of the losses over a sub-trajectory.
@@ -598,6 +641,72 @@ mod tests {
         let (with, without) = (distance_after(10.0), distance_after(0.0));
         assert!(with < 0.1, "with the term: {with}");
         assert!(without > 3.0 * with, "without it: {without}, with: {with}");
+    }
+
+    /// Sub-trajectories of fresh random states (nothing to predict from one step to the next),
+    /// the step index written into the last observation value, every one ending in a fall at
+    /// its last step: reward 1 before it, −5 on it. As in a replay where windows never cross an
+    /// episode's end, the states just before a fall occur only after a window's first step.
+    fn falling_batch(rng: &mut StdRng, horizon: usize, b: usize) -> SubTrajectories {
+        let (o, a) = (5, 2);
+        let obs: Vec<f32> = (0..=horizon)
+            .flat_map(|t| (0..b).map(move |_| t))
+            .flat_map(|t| {
+                let mut s: Vec<f32> = (0..o - 1).map(|_| rng.random_range(-1.0..1.0)).collect();
+                s.push(t as f32);
+                s
+            })
+            .collect();
+        let actions: Vec<f32> = (0..horizon * b * a)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let last = |t: usize, at: f32, before: f32| if t + 1 == horizon { at } else { before };
+        let per_step = |at: f32, before: f32| -> Vec<f32> {
+            (0..horizon)
+                .flat_map(|t| std::iter::repeat_n(last(t, at, before), b))
+                .collect()
+        };
+        let d = &Device::Cpu;
+        SubTrajectories {
+            obs: Tensor::from_vec(obs, (horizon + 1, b, o), d).unwrap(),
+            actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
+            rewards: Tensor::from_vec(per_step(-5.0, 1.0), (horizon, b, 1), d).unwrap(),
+            terminated: Tensor::from_vec(per_step(1.0, 0.0), (horizon, b, 1), d).unwrap(),
+        }
+    }
+
+    #[test]
+    fn the_encoded_term_teaches_q_the_states_before_a_fall() {
+        // Q's mean error at the encoded state of the fall's own step (TD target −5), after the
+        // same updates with and without `encoded_coef`.
+        let error_after = |coef: f64| {
+            let mut rng = StdRng::seed_from_u64(12);
+            let s = episodic(&shape(TdmpcFormulation::TdMpc2));
+            let config = TdmpcConfig {
+                encoded_coef: coef,
+                lr: 3e-3,
+                ..s.config.clone()
+            };
+            let model = WorldModel::new(&s, 3, &Device::Cpu).unwrap();
+            let mut learner = Tdmpc::new(model, &config).unwrap();
+            for _ in 0..400 {
+                let data = falling_batch(&mut rng, 3, 64);
+                learner.update(&data, &mut rng).unwrap();
+            }
+            let data = falling_batch(&mut rng, 3, 256);
+            let z = learner.model.encode(&data.obs.get(2).unwrap()).unwrap();
+            let q = learner
+                .model
+                .q_mean(&z, &data.actions.get(2).unwrap())
+                .unwrap();
+            let error = (q + 5.0).unwrap().abs().unwrap().mean_all().unwrap();
+            error.to_scalar::<f32>().unwrap()
+        };
+        let (with, without) = (error_after(1.0), error_after(0.0));
+        // Without the term Q reads the states before a fall like any other (~3, climbing toward
+        // the never-falling value) as Walker2d's Q did; with it, −5 (seen: 0.02 and 5.8 apart).
+        assert!(with < 0.5, "with the term: {with}");
+        assert!(without > 2.0, "without it: {without}, with: {with}");
     }
 
     #[test]

@@ -89,6 +89,14 @@ pub struct TdmpcConfig {
     /// the executed action is one draw from that distribution, and its squared distance has the
     /// same gradient in expectation (its "bc_sac" form). 0 (default): TD-MPC2's policy loss.
     pub behaviour_coef: f64,
+    /// Weight of the value and termination losses repeated on the encoded latents h(s_t) of
+    /// every step of a sub-trajectory, beside TD-MPC2's on the unrolled latents z_t; their
+    /// gradient reaches the encoder, which must tell a state before a fall from the others.
+    /// Why: a sub-trajectory never crosses an episode's end, so the last two transitions before
+    /// a fall are never a sub-trajectory's first step, and Q is trained at their encodings
+    /// nowhere, yet the previous step's TD target and the planner read Q there.
+    /// 0 (default): TD-MPC2's losses.
+    pub encoded_coef: f64,
 }
 
 impl TdmpcConfig {
@@ -124,6 +132,7 @@ impl TdmpcConfig {
             episodic: None,
             termination_coef: 1.0,
             behaviour_coef: 0.0,
+            encoded_coef: 0.0,
         }
     }
 
@@ -200,6 +209,7 @@ impl TdmpcConfig {
             ("entropy_coef", self.entropy_coef),
             ("termination_coef", self.termination_coef),
             ("behaviour_coef", self.behaviour_coef),
+            ("encoded_coef", self.encoded_coef),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return fail(field, "must be a non-negative number");
