@@ -169,11 +169,17 @@ impl Tdmpc {
         let (b, act_dim) = (batch.actions.dims()[1], self.model.shape.act_dim);
         let h = self.model.two_hot();
 
-        // 1. Targets, without gradients: the encoded next states and the TD targets.
-        let next_z = self
-            .model
-            .encode(&batch.obs.narrow(0, 1, horizon)?)?
-            .detach();
+        // 1. Targets, without gradients: the encoded next states and the TD targets. With
+        //    `encoded_coef`, h(s_0 … s_H) is taken once with gradient: its term trains on it and
+        //    the targets read its detached copy (without it, h(s_0) alone needs a gradient).
+        let encoded = (c.encoded_coef > 0.0)
+            .then(|| self.model.encode(&batch.obs))
+            .transpose()?;
+        let next_z = match &encoded {
+            Some(all) => all.narrow(0, 1, horizon)?,
+            None => self.model.encode(&batch.obs.narrow(0, 1, horizon)?)?,
+        }
+        .detach();
         let next_pi = self
             .model
             .pi(&next_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
@@ -187,7 +193,10 @@ impl Tdmpc {
         let weighted = |per_element: Tensor| -> cash_model::Result<Tensor> {
             Ok((per_element.mean((1, 2))? * &rho)?.mean_all()?)
         };
-        let mut z = self.model.encode(&batch.obs.get(0)?)?;
+        let mut z = match &encoded {
+            Some(all) => all.get(0)?,
+            None => self.model.encode(&batch.obs.get(0)?)?,
+        };
         let mut latents = vec![z.clone()];
         let mut consistency = Vec::with_capacity(horizon);
         for t in 0..horizon {
@@ -201,11 +210,7 @@ impl Tdmpc {
             &self.model.reward_logits(&zs, &batch.actions)?,
             &batch.rewards,
         )?)?;
-        let mut value_loss = Vec::with_capacity(self.model.shape.config.num_q);
-        for q in self.model.q_logits(&zs, &batch.actions, false, Some(rng))? {
-            value_loss.push(weighted(h.loss(&q, &td_target)?)?);
-        }
-        let value_loss = Tensor::stack(&value_loss, 0)?.mean_all()?;
+        let value_loss = self.value_loss(&zs, &batch.actions, &td_target, rng, weighted)?;
         let mut total = ((&consistency * c.consistency_coef)?
             + (&reward_loss * c.reward_coef)?
             + (&value_loss * c.value_coef)?)?;
@@ -220,9 +225,9 @@ impl Tdmpc {
                 termination_loss = scalar(&loss)?;
             }
         }
-        if c.encoded_coef > 0.0 {
-            let encoded = self.encoded_loss(batch, &td_target, rng)?;
-            total = (total + (encoded * c.encoded_coef)?)?;
+        if let Some(all) = &encoded {
+            let loss = self.encoded_loss(all, batch, &td_target, rng)?;
+            total = (total + (loss * c.encoded_coef)?)?;
         }
         let mut grads = total.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &self.model_vars, c.grad_clip_norm)?;
@@ -345,26 +350,21 @@ impl Tdmpc {
     /// (an encoding has no compounding error for ρ to discount). The gradient reaches the
     /// encoder, as Q's at h(s_0) does in TD-MPC2: the encoder is what must tell a state before a
     /// fall from the others (with the encodings detached, a test's Q could not).
+    /// `encoded` is h(s_0 … s_H), `[H + 1, B, latent]`.
     fn encoded_loss(
         &self,
+        encoded: &Tensor,
         batch: &SubTrajectories,
         td_target: &Tensor,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
-        let (c, h) = (&self.config, self.model.two_hot());
+        let c = &self.config;
         let horizon = batch.actions.dims()[0];
-        let encoded = self.model.encode(&batch.obs)?;
-        let qs = self.model.q_logits(
-            &encoded.narrow(0, 0, horizon)?,
-            &batch.actions,
-            false,
-            Some(rng),
-        )?;
-        let mut value = Vec::with_capacity(qs.len());
-        for q in qs {
-            value.push(h.loss(&q, td_target)?.mean_all()?);
-        }
-        let mut loss = (Tensor::stack(&value, 0)?.mean_all()? * c.value_coef)?;
+        let states = encoded.narrow(0, 0, horizon)?;
+        let value = self.value_loss(&states, &batch.actions, td_target, rng, |l| {
+            Ok(l.mean_all()?)
+        })?;
+        let mut loss = (value * c.value_coef)?;
         if let Some(logits) = self
             .model
             .termination_logit(&encoded.narrow(0, 1, horizon)?)?
@@ -373,6 +373,25 @@ impl Tdmpc {
             loss = (loss + (termination * c.termination_coef)?)?;
         }
         Ok(loss)
+    }
+
+    /// The value loss: `reduce` of each Q's per-element loss at (`zs`, `actions`) against
+    /// `td_target` (ρ-weighted on the unrolled latents, a plain mean on the encoded ones),
+    /// averaged over the ensemble.
+    fn value_loss(
+        &self,
+        zs: &Tensor,
+        actions: &Tensor,
+        td_target: &Tensor,
+        rng: &mut StdRng,
+        reduce: impl Fn(Tensor) -> cash_model::Result<Tensor>,
+    ) -> cash_model::Result<Tensor> {
+        let h = self.model.two_hot();
+        let mut losses = Vec::with_capacity(self.model.shape.config.num_q);
+        for q in self.model.q_logits(zs, actions, false, Some(rng))? {
+            losses.push(reduce(h.loss(&q, td_target)?)?);
+        }
+        Ok(Tensor::stack(&losses, 0)?.mean_all()?)
     }
 
     /// `[ρ^0, …, ρ^{n−1}]`, the weights of the losses over a sub-trajectory.
@@ -660,18 +679,21 @@ mod tests {
         let actions: Vec<f32> = (0..horizon * b * a)
             .map(|_| rng.random_range(-1.0..1.0))
             .collect();
-        let last = |t: usize, at: f32, before: f32| if t + 1 == horizon { at } else { before };
-        let per_step = |at: f32, before: f32| -> Vec<f32> {
-            (0..horizon)
-                .flat_map(|t| std::iter::repeat_n(last(t, at, before), b))
-                .collect()
-        };
         let d = &Device::Cpu;
+        // `at` on the last step, `before` on the others, for every sub-trajectory.
+        let per_step = |at: f32, before: f32| {
+            let column: Vec<f32> = (1..=horizon)
+                .map(|t| if t == horizon { at } else { before })
+                .collect();
+            Tensor::from_vec(column, (horizon, 1, 1), d)
+                .and_then(|t| t.broadcast_as((horizon, b, 1))?.contiguous())
+                .unwrap()
+        };
         SubTrajectories {
             obs: Tensor::from_vec(obs, (horizon + 1, b, o), d).unwrap(),
             actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
-            rewards: Tensor::from_vec(per_step(-5.0, 1.0), (horizon, b, 1), d).unwrap(),
-            terminated: Tensor::from_vec(per_step(1.0, 0.0), (horizon, b, 1), d).unwrap(),
+            rewards: per_step(-5.0, 1.0),
+            terminated: per_step(1.0, 0.0),
         }
     }
 
