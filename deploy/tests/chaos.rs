@@ -109,8 +109,19 @@ fn fifty_random_kills_lose_no_transition_and_leave_nothing_behind() {
                 reported_env_steps(&dir) >= at + 40
             });
         }
-        std::thread::sleep(Duration::from_millis(rng.random_range(200..900)));
+        // Paced by the run's progress as well as the clock: a run ahead of its share of the
+        // kills (kill k of KILLS by k/KILLS of 80 % of TOTAL) gets the next one at once, so a
+        // fast machine cannot outrun the kills (CI's did once, at kill 46 with no such check).
+        let pause = Duration::from_millis(rng.random_range(200..900));
+        let share = kill_no as u64 * TOTAL * 8 / 10 / KILLS as u64;
+        if reported_env_steps(&dir) < share {
+            std::thread::sleep(pause);
+        }
     }
+    eprintln!(
+        "{KILLS} kills done at {} of {TOTAL} env steps",
+        reported_env_steps(&dir)
+    );
     seen.extend(all_pids(&dir));
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);

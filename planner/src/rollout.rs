@@ -21,6 +21,8 @@ use crate::sampling::WarmStart;
 enum Acting {
     /// TD-MPC's MPPI or LOOP's ARC, without exploration noise, warm-started step to step.
     Planned {
+        /// TD-MPC's policy prior acts instead of the plan (`--prior`).
+        prior: bool,
         method: Box<Method>,
         warm: Vec<WarmStart>,
         run_steps: u64,
@@ -43,6 +45,10 @@ pub struct RolloutArgs {
     /// Seed of the first episode's initial state (the next ones count up).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// TD-MPC only: act with the policy prior's mean π(h(s)) instead of planning, to tell
+    /// what the planner adds from what the learnt value and policy already do.
+    #[arg(long)]
+    pub prior: bool,
 }
 
 /// A run's configuration, one of its checkpoints and the policy that acts from it.
@@ -71,7 +77,7 @@ impl RunPolicy {
         };
         let env =
             cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
-        let acting = Acting::load(&config, env.spec(), &ckpt)
+        let acting = Acting::load(&config, env.spec(), &ckpt, args.prior)
             .with_context(|| format!("{}: loading the networks", path.display()))?;
         Ok((
             Self {
@@ -101,9 +107,24 @@ impl RunPolicy {
     fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
         match &mut self.acting {
             Acting::Planned {
+                prior: true,
+                method,
+                ..
+            } => {
+                let Method::Mppi { model, .. } = method.as_ref() else {
+                    anyhow::bail!("--prior: only a TD-MPC run has a policy prior");
+                };
+                let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
+                Ok(model
+                    .pi_mean(&model.encode(&obs)?)?
+                    .flatten_all()?
+                    .to_vec1()?)
+            }
+            Acting::Planned {
                 method,
                 warm,
                 run_steps,
+                ..
             } => method.plan(&self.config, obs, warm, (*run_steps, false), 1),
             Acting::Mean(policy) => {
                 let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
@@ -137,7 +158,13 @@ impl Acting {
         config: &RunConfig,
         spec: &cash_sim::EnvSpec,
         ckpt: &Checkpoint,
+        prior: bool,
     ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            !prior || config.learner.algorithm == Algorithm::Tdmpc,
+            "--prior: only a TD-MPC run has a policy prior; this run's learner.algorithm is \"{}\"",
+            config.learner.algorithm.name()
+        );
         // The env steps the checkpoint had seen set TD-MPC's planner schedules, as in the run.
         let run_steps = ckpt.counters["actor_env_steps"]
             .as_array()
@@ -159,6 +186,7 @@ impl Acting {
                     config.run.seed,
                 )];
                 Self::Planned {
+                    prior,
                     method: Box::new(method),
                     warm,
                     run_steps,

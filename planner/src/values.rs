@@ -3,6 +3,8 @@
 //! every state the model's predictions are set beside what then happened:
 //! - Q̂(s, a), the ensemble's mean value of the executed (planned) action, and Q̂(s, π(s)), of the
 //!   policy prior's mean action, against the discounted return-to-go G that followed;
+//! - how far the executed action is from the policy prior's mean (0 with `--prior`, which acts
+//!   with that mean): the planner's departure from the prior whose Q the targets bootstrap on;
 //! - the termination head's probability that the next state ends the episode, against the fall;
 //! - the reward head's prediction against the reward.
 //!
@@ -52,6 +54,9 @@ pub struct StateRecord {
     pub q_action: f64,
     /// Q̂(z_t, π(z_t)) of the policy prior's mean action.
     pub q_policy: f64,
+    /// Root mean square over the action's dimensions of a_t − π(z_t), in the unit action
+    /// space [-1, 1]: how far the executed action departs from the prior's mean.
+    pub action_gap: f64,
     /// σ(T(d(z_t, a_t))): predicted probability that s_{t+1} ends the episode (NaN outside
     /// episodic mode).
     pub fall_probability: f64,
@@ -119,6 +124,8 @@ fn predicted(
     action: &[f32],
 ) -> cash_model::Result<StateRecord> {
     let a = row(action)?;
+    let prior = model.pi_mean(z)?;
+    let gap = (&a - &prior)?.sqr()?.mean_all()?.sqrt()?;
     Ok(StateRecord {
         episode: 0,
         step: 0,
@@ -126,7 +133,8 @@ fn predicted(
         reward_predicted: first_value(model.two_hot().decode(&model.reward_logits(z, &a)?)?)?,
         return_to_go: 0.0,
         q_action: first_value(model.q_mean(z, &a)?)?,
-        q_policy: first_value(model.q_mean(z, &model.pi_mean(z)?)?)?,
+        q_policy: first_value(model.q_mean(z, &prior)?)?,
+        action_gap: first_value(gap)?,
         fall_probability: fall_probability(model, &model.next(z, &a)?)?,
         fall_probability_seen: fall_probability(model, next_z)?,
         steps_to_end: 0,
@@ -203,12 +211,12 @@ pub fn check(options: &ValueOptions) -> anyhow::Result<ValueReport> {
 /// Every state's record, one CSV row each.
 fn write_csv(path: &Path, states: &[StateRecord]) -> anyhow::Result<()> {
     let mut text = String::from(
-        "episode,step,reward,reward_predicted,return_to_go,q_action,q_policy,fall_probability,fall_probability_seen,steps_to_end,fell\n",
+        "episode,step,reward,reward_predicted,return_to_go,q_action,q_policy,action_gap,fall_probability,fall_probability_seen,steps_to_end,fell\n",
     );
     for s in states {
         writeln!(
             text,
-            "{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
             s.episode,
             s.step,
             s.reward,
@@ -216,6 +224,7 @@ fn write_csv(path: &Path, states: &[StateRecord]) -> anyhow::Result<()> {
             s.return_to_go,
             s.q_action,
             s.q_policy,
+            s.action_gap,
             s.fall_probability,
             s.fall_probability_seen,
             s.steps_to_end,
@@ -248,6 +257,8 @@ pub struct GroupMeans {
     pub q_action: f64,
     /// Mean Q̂(s, π).
     pub q_policy: f64,
+    /// Mean root-mean-square distance of the executed action from π's mean.
+    pub action_gap: f64,
     /// Mean predicted probability that the next state ends the episode.
     pub fall_probability: f64,
     /// The same, the head on the real next state's encoding.
@@ -258,13 +269,14 @@ pub struct GroupMeans {
 
 /// Means over `states` (`None` when empty).
 pub fn group_means<'a>(states: impl Iterator<Item = &'a StateRecord>) -> Option<GroupMeans> {
-    let mut sum = [0.0f64; 6];
+    let mut sum = [0.0f64; 7];
     let mut n = 0usize;
     for s in states {
         let values = [
             s.return_to_go,
             s.q_action,
             s.q_policy,
+            s.action_gap,
             s.fall_probability,
             s.fall_probability_seen,
             (s.reward_predicted - s.reward).abs(),
@@ -279,9 +291,10 @@ pub fn group_means<'a>(states: impl Iterator<Item = &'a StateRecord>) -> Option<
             return_to_go: m[0],
             q_action: m[1],
             q_policy: m[2],
-            fall_probability: m[3],
-            fall_probability_seen: m[4],
-            reward_error: m[5],
+            action_gap: m[3],
+            fall_probability: m[4],
+            fall_probability_seen: m[5],
+            reward_error: m[6],
         }
     })
 }
@@ -333,18 +346,19 @@ impl ValueReport {
         let _ = writeln!(out, "γ = {} for the returns-to-go G\n", self.discount);
         let _ = writeln!(
             out,
-            "| steps before the fall | states | G | Q̂(s, a) | Q̂ − G | Q̂(s, π) | p(fall next) | p(fall) at the real s' | abs(r̂ − r) |"
+            "| steps before the fall | states | G | Q̂(s, a) | Q̂ − G | Q̂(s, π) | ‖a − π‖ | p(fall next) | p(fall) at the real s' | abs(r̂ − r) |"
         );
-        let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|");
         let mut row = |label: &str, m: GroupMeans| {
             let _ = writeln!(
                 out,
-                "| {label} | {} | {:.1} | {:.1} | {:+.1} | {:.1} | {:.3} | {:.3} | {:.3} |",
+                "| {label} | {} | {:.1} | {:.1} | {:+.1} | {:.1} | {:.3} | {:.3} | {:.3} | {:.3} |",
                 m.states,
                 m.return_to_go,
                 m.q_action,
                 m.q_action - m.return_to_go,
                 m.q_policy,
+                m.action_gap,
                 m.fall_probability,
                 m.fall_probability_seen,
                 m.reward_error
@@ -406,6 +420,7 @@ mod tests {
             return_to_go: g,
             q_action: q,
             q_policy: q,
+            action_gap: 0.125,
             fall_probability: 0.25,
             fall_probability_seen: 0.5,
             steps_to_end,
@@ -431,7 +446,7 @@ mod tests {
         ];
         let m = group_means(states[1..3].iter()).unwrap();
         assert_eq!((m.states, m.q_action, m.return_to_go), (2, 13.0, 3.0));
-        assert_eq!(m.reward_error, 0.5);
+        assert_eq!((m.reward_error, m.action_gap), (0.5, 0.125));
         assert!(group_means(std::iter::empty()).is_none());
         let report = ValueReport {
             states: states.to_vec(),

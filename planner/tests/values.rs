@@ -27,22 +27,7 @@ fn rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
 
 #[test]
 fn every_state_of_a_tdmpc_rollout_is_set_beside_what_followed() {
-    let tmp = tempfile::tempdir().unwrap();
-    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Tdmpc);
-    let csv = tmp.path().join("states.csv");
-    let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
-        .arg(tmp.path())
-        .args(["--episodes", "2", "--max-steps", "40", "--csv"])
-        .arg(&csv)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&result.stdout);
-    assert!(
-        result.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&result.stderr)
-    );
-    let states = rows(&std::fs::read_to_string(&csv).unwrap());
+    let (states, stdout) = states_of(&[]);
     let f = |r: &std::collections::HashMap<String, String>, k: &str| -> f64 {
         r[k].parse().unwrap_or_else(|_| panic!("{k}: {:?}", r[k]))
     };
@@ -64,7 +49,7 @@ fn every_state_of_a_tdmpc_rollout_is_set_beside_what_followed() {
                 (f(r, "return_to_go") - g).abs() < 1e-6 * g.abs().max(1.0),
                 "{r:?}"
             );
-            for k in ["q_action", "q_policy", "reward_predicted"] {
+            for k in ["q_action", "q_policy", "action_gap", "reward_predicted"] {
                 assert!(f(r, k).is_finite(), "{k}: {r:?}");
             }
             for k in ["fall_probability", "fall_probability_seen"] {
@@ -77,6 +62,43 @@ fn every_state_of_a_tdmpc_rollout_is_set_beside_what_followed() {
     }
     assert!(stdout.contains("| steps before the fall |"), "{stdout}");
     assert!(stdout.contains("episodes: "), "{stdout}");
+}
+
+/// `cash-values` on a fresh TD-MPC run of Walker2d-v5 (2 episodes of at most 40 steps), its
+/// `extra` arguments added: the states' CSV and the markdown report.
+fn states_of(extra: &[&str]) -> (Vec<std::collections::HashMap<String, String>>, String) {
+    let tmp = tempfile::tempdir().unwrap();
+    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Tdmpc);
+    let csv = tmp.path().join("states.csv");
+    let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
+        .arg(tmp.path())
+        .args(["--episodes", "2", "--max-steps", "40", "--csv"])
+        .arg(&csv)
+        .args(extra)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&result.stdout).into_owned();
+    assert!(
+        result.status.success(),
+        "{extra:?}: {stdout}{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    (rows(&std::fs::read_to_string(&csv).unwrap()), stdout)
+}
+
+#[test]
+fn with_prior_the_policy_prior_acts_and_without_it_the_planner() {
+    // The executed action's distance from π's mean: 0 at every state with the prior acting,
+    // and the planner's samples (std ≥ planner.min_std) depart from it.
+    let gap =
+        |r: &std::collections::HashMap<String, String>| -> f64 { r["action_gap"].parse().unwrap() };
+    let (prior, _) = states_of(&["--prior"]);
+    assert!(
+        !prior.is_empty() && prior.iter().all(|r| gap(r) == 0.0),
+        "{prior:?}"
+    );
+    let (planned, _) = states_of(&[]);
+    assert!(planned.iter().all(|r| gap(r) > 0.0), "{planned:?}");
 }
 
 #[test]

@@ -97,6 +97,22 @@ fn a_loop_plan_on_walker2d_is_recorded_as_gif() {
 }
 
 #[test]
+fn a_policy_prior_asked_of_a_run_without_one_is_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Loop);
+    let result = Command::new(env!("CARGO_BIN_EXE_cash-video"))
+        .arg(tmp.path())
+        .arg("--prior")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert!(
+        !result.status.success() && stderr.contains("--prior: only a TD-MPC run"),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn a_run_without_a_checkpoint_is_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
     run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Sac);
