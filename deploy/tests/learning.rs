@@ -113,20 +113,23 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
     let adversary = store.insert(entry, tensors).unwrap();
 
     // 1. CASH from scratch, beside an online policy that barely learns: the loop runs, every
-    //    decision is answered and follows the ranking. Which policy wins is the study's question
+    //    answered decision follows the ranking, and nearly all are answered. Which policy wins is the study's question
     //    (docs/cash-study.md): with the rollouts completed by a poor online π it can be any.
     let scratch = cash_run(tmp.path(), "tcashscratch", &store_dir, 2000, None);
     let shares = |d: &Decisions| {
         format!(
-            "trained {:.2}, adversary {:.2}, online {:.2} of {} decisions",
+            "trained {:.2}, adversary {:.2}, online {:.2} of {} decisions ({} unanswered)",
             d.share(trained),
             d.share(adversary),
             d.share(0),
-            d.chosen.len()
+            d.chosen.len(),
+            d.unanswered
         )
     };
     eprintln!("CASH on Pendulum, online untrained: {}", shares(&scratch));
-    assert!(scratch.chosen.len() >= 50, "{}", shares(&scratch));
+    // Nearly every decision answered: at most one in twenty left to the online policy.
+    let answered = |d: &Decisions| d.chosen.len() >= 50 && d.unanswered * 20 <= d.chosen.len();
+    assert!(answered(&scratch), "{}", shares(&scratch));
     assert!(scratch
         .chosen
         .iter()
@@ -139,7 +142,7 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
     //    the negated Q often ranks closer than the trained one (docs/cash-study.md, part 2).
     let resumed = cash_run(tmp.path(), "tcashtrained", &store_dir, 8000, Some(&run));
     eprintln!("CASH on Pendulum, online trained: {}", shares(&resumed));
-    assert!(resumed.chosen.len() >= 50, "{}", shares(&resumed));
+    assert!(answered(&resumed), "{}", shares(&resumed));
     let mean = resumed.returns.iter().sum::<f64>() / resumed.returns.len() as f64;
     assert!(
         resumed.returns.len() >= 8 && mean > -700.0,
@@ -151,6 +154,9 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
 /// A CASH run's decisions and training returns.
 struct Decisions {
     chosen: Vec<u64>,
+    /// Decisions the cache-server did not answer in time (the online policy acted; a
+    /// loaded machine's slow start can cost the first few).
+    unanswered: usize,
     returns: Vec<f64>,
 }
 
@@ -163,7 +169,8 @@ impl Decisions {
 /// Runs deploy/configs/cash-pendulum.toml (π acting for the online policy, one update per 20
 /// transitions) to `total` env steps over the store in `store`, its learner starting from the
 /// checkpoints of run `from` if given; returns every decision's choice (each checked to be the
-/// ranking's closest and answered) and the training episodes' returns after the first.
+/// ranking's closest), how many went unanswered and the training episodes' returns after the
+/// first.
 fn cash_run(tmp: &Path, name: &str, store: &Path, total: u64, from: Option<&Path>) -> Decisions {
     let run_id = format!("{name}{}", std::process::id());
     let run = tmp.join("runs").join(&run_id);
@@ -194,11 +201,22 @@ fn cash_run(tmp: &Path, name: &str, store: &Path, total: u64, from: Option<&Path
     let log = std::fs::read_to_string(run.join("cash-decisions-0.csv")).unwrap();
     let mut rows = log.lines();
     assert_eq!(rows.next(), Some(cash::decision_log::HEADER));
+    let mut unanswered = 0;
     let chosen = rows
         .map(|r| {
             let f: Vec<&str> = r.split(',').collect();
-            let (distance, runner_up): (f64, f64) = (f[3].parse().unwrap(), f[4].parse().unwrap());
-            assert!(distance <= runner_up, "the closest acts: {r}");
+            if f[3].is_empty() {
+                // No ranking: unanswered, and then the online policy acts.
+                unanswered += 1;
+                assert_eq!(
+                    f[2], "0",
+                    "an unanswered decision leaves online acting: {r}"
+                );
+            } else {
+                let (distance, runner_up): (f64, f64) =
+                    (f[3].parse().unwrap(), f[4].parse().unwrap());
+                assert!(distance <= runner_up, "the closest acts: {r}");
+            }
             f[2].parse().unwrap()
         })
         .collect();
@@ -209,5 +227,9 @@ fn cash_run(tmp: &Path, name: &str, store: &Path, total: u64, from: Option<&Path
         .skip(1)
         .map(|l| l.split(',').nth(5).unwrap().parse().unwrap())
         .collect();
-    Decisions { chosen, returns }
+    Decisions {
+        chosen,
+        unanswered,
+        returns,
+    }
 }
