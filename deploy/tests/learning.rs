@@ -113,8 +113,9 @@ fn tdmpc_learns_pendulum_and_cash_follows_it_from_the_cache() {
     let adversary = store.insert(entry, tensors).unwrap();
 
     // 1. CASH from scratch, beside an online policy that barely learns: the loop runs, every
-    //    answered decision follows the ranking, and nearly all are answered. Which policy wins is the study's question
-    //    (docs/cash-study.md): with the rollouts completed by a poor online π it can be any.
+    //    answered decision follows the ranking, and nearly all are answered. Which policy wins
+    //    is the study's question (docs/cash-study.md): with the rollouts completed by a poor
+    //    online π it can be any.
     let scratch = cash_run(tmp.path(), "tcashscratch", &store_dir, 2000, None);
     let shares = |d: &Decisions| {
         format!(

@@ -1,7 +1,8 @@
 //! A run's policy rolled out as its evaluations act — planned through the model for TD-MPC
 //! (MPPI) and LOOP (ARC), without exploration noise and warm-started step to step; SAC's policy
 //! mean — from one of the run's checkpoints. `cash-video` draws such rollouts and `cash-values`
-//! checks the model's predictions along them.
+//! checks the model's predictions along them; with `--prior`, TD-MPC's policy prior acts instead
+//! of its plan.
 
 use std::path::PathBuf;
 
@@ -21,12 +22,12 @@ use crate::sampling::WarmStart;
 enum Acting {
     /// TD-MPC's MPPI or LOOP's ARC, without exploration noise, warm-started step to step.
     Planned {
-        /// TD-MPC's policy prior acts instead of the plan (`--prior`).
-        prior: bool,
         method: Box<Method>,
         warm: Vec<WarmStart>,
         run_steps: u64,
     },
+    /// TD-MPC's policy prior mean π(h(s)) instead of the plan (`--prior`).
+    Prior(Box<WorldModel>),
     /// SAC's policy mean.
     Mean(Policy),
 }
@@ -105,32 +106,17 @@ impl RunPolicy {
 
     /// The action at `obs`, in [-1, 1].
     fn act(&mut self, obs: &[f32]) -> anyhow::Result<Vec<f32>> {
-        match &mut self.acting {
-            Acting::Planned {
-                prior: true,
-                method,
-                ..
-            } => {
-                let Method::Mppi { model, .. } = method.as_ref() else {
-                    anyhow::bail!("--prior: only a TD-MPC run has a policy prior");
-                };
-                let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
-                Ok(model
-                    .pi_mean(&model.encode(&obs)?)?
-                    .flatten_all()?
-                    .to_vec1()?)
-            }
+        let row = || Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu);
+        let mean = match &mut self.acting {
             Acting::Planned {
                 method,
                 warm,
                 run_steps,
-                ..
-            } => method.plan(&self.config, obs, warm, (*run_steps, false), 1),
-            Acting::Mean(policy) => {
-                let obs = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
-                Ok(policy.mean_action(&obs)?.flatten_all()?.to_vec1()?)
-            }
-        }
+            } => return method.plan(&self.config, obs, warm, (*run_steps, false), 1),
+            Acting::Prior(model) => model.pi_mean(&model.encode(&row()?)?)?,
+            Acting::Mean(policy) => policy.mean_action(&row()?)?,
+        };
+        Ok(mean.flatten_all()?.to_vec1()?)
     }
 
     /// A new episode begins: the plans' warm starts are cleared.
@@ -147,6 +133,7 @@ impl RunPolicy {
                 Method::Mppi { model, .. } => Some(model),
                 Method::Arc { .. } => None,
             },
+            Acting::Prior(model) => Some(model),
             Acting::Mean(_) => None,
         }
     }
@@ -160,16 +147,18 @@ impl Acting {
         ckpt: &Checkpoint,
         prior: bool,
     ) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            !prior || config.learner.algorithm == Algorithm::Tdmpc,
-            "--prior: only a TD-MPC run has a policy prior; this run's learner.algorithm is \"{}\"",
-            config.learner.algorithm.name()
-        );
         // The env steps the checkpoint had seen set TD-MPC's planner schedules, as in the run.
         let run_steps = ckpt.counters["actor_env_steps"]
             .as_array()
             .map_or(0, |a| a.iter().filter_map(serde_json::Value::as_u64).sum());
-        Ok(match config.learner.algorithm {
+        let algorithm = config.learner.algorithm;
+        if prior && algorithm != Algorithm::Tdmpc {
+            anyhow::bail!(
+                "--prior: only a TD-MPC run has a policy prior; this run's learner.algorithm is \"{}\"",
+                algorithm.name()
+            );
+        }
+        Ok(match algorithm {
             Algorithm::Sac => {
                 let shape = SacShape::from_config(spec.obs_dim, spec.act_dim, &config.sac);
                 let policy = Policy::new(&shape, 0, &Device::Cpu)?;
@@ -180,13 +169,16 @@ impl Acting {
             Algorithm::Tdmpc | Algorithm::Loop => {
                 let mut method = Method::new(config, spec)?;
                 method.load_checkpoint(config, spec, ckpt)?;
+                let method = match (prior, method) {
+                    (true, Method::Mppi { model, .. }) => return Ok(Self::Prior(model)),
+                    (_, method) => method,
+                };
                 let warm = vec![WarmStart::new(
                     method.horizon(config),
                     spec.act_dim,
                     config.run.seed,
                 )];
                 Self::Planned {
-                    prior,
                     method: Box::new(method),
                     warm,
                     run_steps,

@@ -8,7 +8,7 @@ use std::process::Command;
 use cash_proto::config::{Algorithm, EnvId};
 
 mod common;
-use common::run_dir;
+use common::{run_dir, run_tool};
 
 /// The CSV's rows as (column name → value) maps.
 fn rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
@@ -105,13 +105,9 @@ fn with_prior_the_policy_prior_acts_and_without_it_the_planner() {
 fn a_run_that_plans_without_tdmpc_s_model_is_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
     run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Sac);
-    let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
-        .arg(tmp.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&result.stderr);
+    let (ok, stderr) = run_tool(env!("CARGO_BIN_EXE_cash-values"), tmp.path(), &[]);
     assert!(
-        !result.status.success() && stderr.contains("learner.algorithm is \"sac\""),
+        !ok && stderr.contains("learner.algorithm is \"sac\""),
         "{stderr}"
     );
 }
@@ -121,14 +117,9 @@ fn no_episodes_or_no_steps_are_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
     run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Tdmpc);
     for flag in ["--episodes", "--max-steps"] {
-        let result = Command::new(env!("CARGO_BIN_EXE_cash-values"))
-            .arg(tmp.path())
-            .args([flag, "0"])
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&result.stderr);
+        let (ok, stderr) = run_tool(env!("CARGO_BIN_EXE_cash-values"), tmp.path(), &[flag, "0"]);
         assert!(
-            !result.status.success() && stderr.contains(&format!("{flag} must be at least 1")),
+            !ok && stderr.contains(&format!("{flag} must be at least 1")),
             "{flag}: {stderr}"
         );
     }

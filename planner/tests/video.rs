@@ -8,7 +8,7 @@ use std::process::Command;
 use cash_proto::config::{Algorithm, EnvId};
 
 mod common;
-use common::run_dir;
+use common::{run_dir, run_tool};
 
 /// Frames, width and height of the video at `path`, as ffprobe decodes it.
 fn probe(path: &Path) -> (u64, u64, u64) {
@@ -100,14 +100,9 @@ fn a_loop_plan_on_walker2d_is_recorded_as_gif() {
 fn a_policy_prior_asked_of_a_run_without_one_is_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
     run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Loop);
-    let result = Command::new(env!("CARGO_BIN_EXE_cash-video"))
-        .arg(tmp.path())
-        .arg("--prior")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&result.stderr);
+    let (ok, stderr) = run_tool(env!("CARGO_BIN_EXE_cash-video"), tmp.path(), &["--prior"]);
     assert!(
-        !result.status.success() && stderr.contains("--prior: only a TD-MPC run"),
+        !ok && stderr.contains("--prior: only a TD-MPC run"),
         "{stderr}"
     );
 }
@@ -118,13 +113,9 @@ fn a_run_without_a_checkpoint_is_refused_by_name() {
     run_dir(tmp.path(), EnvId::Walker2dV5, Algorithm::Sac);
     std::fs::remove_dir_all(tmp.path().join("checkpoints")).unwrap();
     std::fs::create_dir(tmp.path().join("checkpoints")).unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_cash-video"))
-        .arg(tmp.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&result.stderr);
+    let (ok, stderr) = run_tool(env!("CARGO_BIN_EXE_cash-video"), tmp.path(), &[]);
     assert!(
-        !result.status.success() && stderr.contains("no valid learner checkpoint"),
+        !ok && stderr.contains("no valid learner checkpoint"),
         "{stderr}"
     );
 }

@@ -62,3 +62,15 @@ pub(crate) fn run_dir(dir: &Path, env: EnvId, algorithm: Algorithm) {
     )
     .unwrap();
 }
+
+/// Runs the tool `exe` on the run directory `dir` with `args`: whether it succeeded, and what
+/// it wrote to stderr.
+pub(crate) fn run_tool(exe: &str, dir: &Path, args: &[&str]) -> (bool, String) {
+    let out = std::process::Command::new(exe)
+        .arg(dir)
+        .args(args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    (out.status.success(), stderr)
+}
