@@ -28,8 +28,8 @@ use cash_proto::services::CacheAnswer;
 use cash_proto::RunConfig;
 use cash_sim::{Env, EnvSpec};
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, Normal};
 
+use crate::estimates::{CandidateSource, Estimator, Settings};
 use crate::policy::ActorPolicy;
 
 /// Asks the cache which policy ranks the candidates as their estimates do: `(state,
@@ -81,15 +81,13 @@ pub struct CashTotals {
 /// The CASH controller of one actor.
 pub(crate) struct Cash {
     config: CashConfig,
-    discount: f64,
-    /// n: the rollout length in agent steps.
-    rollout_steps: usize,
+    /// K, σ, n and the bootstrap of every decision (candidates from both sources).
+    settings: Settings,
     repeat: u64,
-    spec: EnvSpec,
+    act_dim: usize,
     store: Store,
     online_kind: NetworkKind,
-    /// Scratch simulators the candidates are rolled out on, one per candidate.
-    scratch: Vec<Box<dyn Env>>,
+    estimator: Estimator,
     following: Vec<Following>,
     /// Largest change of the online value per agent step seen between decisions (L_Q·d).
     value_change: f64,
@@ -123,25 +121,34 @@ impl Cash {
             tracing::warn!(store = %dir.display(), "{s}");
         }
         let online_kind = cash::policy::online_kind_for(config, spec)?;
-        let scratch = (0..c.candidates)
-            .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
-            .collect::<Result<_, _>>()
-            .map_err(anyhow::Error::msg)?;
+        let estimator = Estimator::new(
+            config.env.id,
+            config.env.action_repeat,
+            spec,
+            discount,
+            c.candidates,
+        )?;
         tracing::info!(
             rollout_steps,
             candidates = c.candidates,
             cached = store.entries().count(),
             "CASH controller ready"
         );
+        let settings = Settings {
+            candidates: c.candidates,
+            sample_std: c.sample_std,
+            source: CandidateSource::Both,
+            rollout_steps,
+            bootstrap: true,
+        };
         Ok(Self {
             config: c,
-            discount,
-            rollout_steps,
+            settings,
             repeat,
-            spec: spec.clone(),
+            act_dim: spec.act_dim,
             store,
             online_kind,
-            scratch,
+            estimator,
             following: vec![Following::default(); n_envs],
             value_change: 0.0,
             totals: CashTotals::default(),
@@ -152,7 +159,7 @@ impl Cash {
     /// n, the rollout length in agent steps.
     #[cfg(test)]
     pub(crate) fn rollout_steps(&self) -> usize {
-        self.rollout_steps
+        self.settings.rollout_steps
     }
 
     /// Which policy environment `e` follows now (0: the online one).
@@ -274,9 +281,19 @@ impl Cash {
             self.following[e].policy = ONLINE_ID;
             return Ok(None);
         };
-        let mut unit = vec![0.0; self.spec.act_dim];
+        let mut unit = vec![0.0; self.act_dim];
         policy.act(obs, &mut unit)?;
         Ok(Some(unit))
+    }
+
+    /// The comparable cached policies, in store order.
+    fn comparable_cached(&self) -> Vec<&cash::policy::CachedPolicy> {
+        self.store
+            .policies()
+            .iter()
+            .filter(|(entry, _)| self.online_kind.comparable(&entry.kind))
+            .map(|(_, p)| p)
+            .collect()
     }
 
     /// The K candidates at `obs`, `[K, act_dim]` in the networks' units: π's mean, each
@@ -288,33 +305,13 @@ impl Cash {
         policy: &ActorPolicy,
         rng: &mut StdRng,
     ) -> anyhow::Result<Vec<f32>> {
-        let (k, a) = (self.config.candidates, self.spec.act_dim);
-        let online = policy.act_unit(obs, 1, true, rng)?;
-        let mut out = Vec::with_capacity(k * a);
-        out.extend_from_slice(&online);
-        let cached = self
-            .store
-            .policies()
-            .iter()
-            .filter(|(entry, _)| self.online_kind.comparable(&entry.kind));
-        for (_, p) in cached.take(k - 1) {
-            let start = out.len();
-            out.resize(start + a, 0.0);
-            p.act(obs, &mut out[start..])?;
-        }
-        let noise = Normal::new(0.0, self.config.sample_std)?;
-        while out.len() < k * a {
-            for &m in &online {
-                out.push((m + noise.sample(rng) as f32).clamp(-1.0, 1.0));
-            }
-        }
-        Ok(out)
+        let cached = self.comparable_cached();
+        self.estimator
+            .candidates(&self.settings, obs, policy, &cached, rng)
     }
 
     /// Q̂ of each candidate from `snapshot` (the real environment's state) and the env steps
-    /// simulated. Each rollout stops at termination (no bootstrap: the episode's value ends
-    /// there), at truncation or after n steps (bootstrapped with V₀), or when its simulation
-    /// diverges (the rewards so far, without a bootstrap).
+    /// simulated ([`Estimator::estimate`] with n and the bootstrap).
     fn estimate(
         &mut self,
         snapshot: &[f64],
@@ -322,55 +319,15 @@ impl Cash {
         policy: &ActorPolicy,
         rng: &mut StdRng,
     ) -> anyhow::Result<(Vec<f64>, u64)> {
-        let (o, a) = (self.spec.obs_dim, self.spec.act_dim);
-        let k = candidates.len() / a;
-        let mut obs = vec![0.0f32; k * o];
-        for (i, env) in self.scratch[..k].iter_mut().enumerate() {
-            env.restore(snapshot, &mut obs[i * o..(i + 1) * o])?;
-        }
-        let mut returns = vec![0.0f64; k];
-        // γ^t of each rollout's next reward, and whether it still runs / bootstraps at its end.
-        let mut weight = vec![1.0f64; k];
-        let mut running = vec![true; k];
-        let mut bootstrap = vec![true; k];
-        let mut simulated = 0u64;
-        let mut unit = candidates.to_vec();
-        let mut action = vec![0.0f32; a];
-        let mut next = vec![0.0f32; o];
-        for t in 0..self.rollout_steps {
-            if t > 0 {
-                // Every rollout's π action in one batch; the stopped ones' are ignored.
-                unit = policy.act_unit(&obs, k, true, rng)?;
-            }
-            for i in 0..k {
-                if !running[i] {
-                    continue;
-                }
-                self.spec.to_bounds(&unit[i * a..(i + 1) * a], &mut action);
-                simulated += self.repeat;
-                match self.scratch[i].step(&action, &mut next) {
-                    Ok(out) => {
-                        returns[i] += weight[i] * out.reward;
-                        weight[i] *= self.discount;
-                        obs[i * o..(i + 1) * o].copy_from_slice(&next);
-                        if out.terminated || out.truncated {
-                            running[i] = false;
-                            bootstrap[i] = !out.terminated;
-                        }
-                    }
-                    Err(err) => {
-                        tracing::warn!(error = %err, candidate = i, "rollout cut short");
-                        running[i] = false;
-                        bootstrap[i] = false;
-                    }
-                }
-            }
-        }
-        let values = policy.values(&obs, k)?;
-        for i in (0..k).filter(|&i| bootstrap[i]) {
-            returns[i] += weight[i] * values[i];
-        }
-        Ok((returns, simulated))
+        let s = self.settings;
+        self.estimator.estimate(
+            s.rollout_steps,
+            s.bootstrap,
+            snapshot,
+            candidates,
+            policy,
+            rng,
+        )
     }
 }
 

@@ -8,7 +8,9 @@
 //! that reaches its share flushes what it holds and sleeps on the params event until the next one.
 
 mod cash_mode;
+mod estimates;
 mod policy;
+pub mod ranking;
 
 use std::path::Path;
 use std::time::Duration;
@@ -30,6 +32,7 @@ use rand::{Rng, SeedableRng};
 
 use cash_mode::Cash;
 pub use cash_mode::CashTotals;
+pub use estimates::{CandidateSource, Settings};
 use policy::ActorPolicy;
 
 /// How long a fresh actor waits for the learner's latest parameters, which tell a restarted actor

@@ -78,6 +78,20 @@ impl ActorPolicy {
         Ok(())
     }
 
+    /// Takes TD-MPC's world model from a learner checkpoint (the set the learner would publish
+    /// from it); a checkpoint of other shapes is refused, naming the tensor. (SAC's and LOOP's
+    /// checkpoints hold their critics in training form; only the tools need this, for TD-MPC.)
+    pub(crate) fn load_checkpoint(
+        &mut self,
+        ckpt: &cash_model::checkpoint::Checkpoint,
+    ) -> anyhow::Result<()> {
+        let Net::Tdmpc(model) = &self.net else {
+            anyhow::bail!("only a TD-MPC run's world model is read from a checkpoint here");
+        };
+        flat::import(&self.layout, model.layout_vars(), &ckpt.flat(&self.layout)?)?;
+        Ok(())
+    }
+
     /// Takes the newest parameter set waiting on `params`, if any; a refused one is logged and the
     /// policy in use kept.
     pub(crate) fn take_latest(&mut self, params: &ParamsIn) -> Result<(), ServiceError> {
@@ -167,6 +181,18 @@ impl ActorPolicy {
             Net::Loop(l) => l.layout_vars(),
         };
         flat::import(&self.layout, vars, &params).unwrap();
+    }
+
+    /// TD-MPC's world model as the learner's checkpoint names it (tests: a run directory).
+    #[cfg(test)]
+    pub(crate) fn named_tensors(&self) -> Vec<(String, cash_model::Tensor)> {
+        let Net::Tdmpc(m) = &self.net else {
+            panic!("a TD-MPC policy")
+        };
+        m.named_published_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect()
     }
 }
 

@@ -234,17 +234,8 @@ impl Store {
         let config = cash_proto::RunConfig::load(&config_path)?;
         let kind = crate::policy::online_kind(&config)
             .with_context(|| config_path.display().to_string())?;
-        let (loaded, skipped) = match checkpoint {
-            Some(f) => (cash_model::checkpoint::load(f)?, Vec::new()),
-            None => {
-                let dir = run.join("checkpoints");
-                let (found, skipped) = cash_model::checkpoint::latest_valid(&dir, "learner");
-                let found = found
-                    .map(|(_, c)| c)
-                    .with_context(|| format!("{}: no valid learner checkpoint", dir.display()))?;
-                (found, skipped.iter().map(ToString::to_string).collect())
-            }
-        };
+        let (_, loaded, skipped) = cash_model::checkpoint::of_run(run, checkpoint)?;
+        let skipped = skipped.iter().map(ToString::to_string).collect();
         let layout_hash = CachedPolicy::untrained(&kind)
             .map_err(anyhow::Error::msg)?
             .layout()

@@ -198,6 +198,22 @@ pub fn latest_valid(dir: &Path, stem: &str) -> (Option<(PathBuf, Checkpoint)>, V
     (None, skipped)
 }
 
+/// A run's learner checkpoint, for the tools that read one: `file` when named, else the newest
+/// valid one of `run_dir/checkpoints`; with the errors of the newer ones skipped as damaged.
+pub fn of_run(
+    run_dir: &Path,
+    file: Option<&Path>,
+) -> Result<(PathBuf, Checkpoint, Vec<ModelError>)> {
+    if let Some(f) = file {
+        return Ok((f.to_path_buf(), load(f)?, Vec::new()));
+    }
+    let dir = run_dir.join("checkpoints");
+    match latest_valid(&dir, "learner") {
+        (Some((path, c)), skipped) => Ok((path, c, skipped)),
+        (None, _) => Err(err(&dir, "no valid learner checkpoint")),
+    }
+}
+
 /// Deletes all but the newest `keep` checkpoints of `stem` in `dir`.
 pub fn prune(dir: &Path, stem: &str, keep: usize) -> std::io::Result<()> {
     for (_, path) in list(dir, stem).into_iter().skip(keep) {

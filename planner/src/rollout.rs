@@ -67,15 +67,7 @@ impl RunPolicy {
     pub fn open(args: &RolloutArgs) -> anyhow::Result<(Self, Box<dyn cash_sim::Env>)> {
         let config_path = args.run_dir.join("config.toml");
         let config = RunConfig::load(&config_path).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let (path, ckpt) = match &args.checkpoint {
-            Some(p) => (p.clone(), checkpoint::load(p)?),
-            None => {
-                let dir = args.run_dir.join("checkpoints");
-                checkpoint::latest_valid(&dir, "learner")
-                    .0
-                    .with_context(|| format!("{}: no valid learner checkpoint", dir.display()))?
-            }
-        };
+        let (path, ckpt, _) = checkpoint::of_run(&args.run_dir, args.checkpoint.as_deref())?;
         let env =
             cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
         let acting = Acting::load(&config, env.spec(), &ckpt, args.prior)

@@ -1,0 +1,726 @@
+//! `cash-ranking`: does CASH's ranking carry the task's signal? From states the run's policy
+//! visits, each decision's candidates get their true value under the online policy,
+//! Q^π(s, a_k) — the discounted return of a_k and then π's mean to the episode's end, or for
+//! `--truth-steps` agent steps — and beside it
+//! - Q̂, the actor's rollout estimate ([`crate::estimates`]) at every setting asked for: K, the
+//!   samples' σ, where the candidates come from, n, and whether the rollout bootstraps;
+//! - Q_c(s, a_k) of every policy the cache ranks: the online one (the run's checkpoint) and each
+//!   comparable policy of a store.
+//!
+//! Each order is compared with the truth's by Kendall distance as a fraction of the K(K−1)/2
+//! pairs (0: the same order, 0.5: chance, 1: reversed; a tie counts `cache.tie_penalty`, as in
+//! the query). The cache would choose the policy whose Q is closest to Q̂ ([`query::rank`]); the
+//! report says how often that is the policy closest to the truth. States come from π's mean, as
+//! CASH's rollouts continue after the candidate, so Q̂ with n = `--truth-steps` and no bootstrap
+//! is the truth itself.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use cash::kendall::{self, MergeScratch};
+use cash::policy::{CachedPolicy, NetworkKind};
+use cash::query::{self, Checked, ONLINE_ID};
+use cash::store::Store;
+use cash_model::checkpoint;
+use cash_proto::RunConfig;
+use cash_sim::Env;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use crate::estimates::{CandidateSource, Estimator, Settings};
+use crate::policy::ActorPolicy;
+
+/// Most candidates of a measured decision (and K of [`CandidateSource::Cached`], which the store
+/// bounds).
+pub const MAX_CANDIDATES: usize = 64;
+
+/// What to measure (the command line of `cash-ranking`).
+#[derive(Debug, Clone, clap::Parser)]
+#[command(version)]
+pub struct RankingArgs {
+    /// The run directory (runs/<run-id>: its config.toml and checkpoints/) of a TD-MPC run.
+    pub run_dir: PathBuf,
+    /// A checkpoint file of the run; its newest valid one by default.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// A policy store whose comparable policies are ranked beside the online one.
+    #[arg(long)]
+    pub store: Option<PathBuf>,
+    /// States to decide at.
+    #[arg(long, default_value_t = 32)]
+    pub states: usize,
+    /// Agent steps of π's mean between two of them.
+    #[arg(long, default_value_t = 20)]
+    pub every: usize,
+    /// Agent steps of the true returns (the task's episode length by default).
+    #[arg(long)]
+    pub truth_steps: Option<usize>,
+    /// K: candidates per decision (a list: every value is measured).
+    #[arg(long, value_delimiter = ',', default_value = "8")]
+    pub candidates: Vec<usize>,
+    /// σ of the samples around π's mean, in action units (a list).
+    #[arg(long, value_delimiter = ',', default_value = "0.3")]
+    pub sample_std: Vec<f64>,
+    /// Where the candidates come from after π's mean (a list).
+    #[arg(long, value_delimiter = ',', default_value = "both")]
+    pub source: Vec<CandidateSource>,
+    /// n: rollout length in agent steps (a list).
+    #[arg(long, value_delimiter = ',', default_value = "20")]
+    pub rollout_steps: Vec<usize>,
+    /// Whether the rollouts bootstrap with V₀ (a list of true/false).
+    #[arg(long, value_delimiter = ',', default_value = "true", action = clap::ArgAction::Set)]
+    pub bootstrap: Vec<bool>,
+    /// Seed of the first episode's initial state (the next ones count up) and of the samples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write every (setting, state) record to this CSV file.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+}
+
+impl RankingArgs {
+    /// Refuses a value no measurement can take, naming its flag.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let positive = |flag: &str, v: usize| {
+            anyhow::ensure!(v >= 1, "--{flag}: must be ≥ 1, got {v}");
+            Ok(())
+        };
+        positive("states", self.states)?;
+        positive("every", self.every)?;
+        if let Some(t) = self.truth_steps {
+            positive("truth-steps", t)?;
+        }
+        for &k in &self.candidates {
+            anyhow::ensure!(
+                (2..=MAX_CANDIDATES).contains(&k),
+                "--candidates: K = {k}; must be 2 to {}",
+                MAX_CANDIDATES
+            );
+        }
+        for &s in &self.sample_std {
+            anyhow::ensure!(
+                s.is_finite() && s > 0.0,
+                "--sample-std: must be a positive number, got {s}"
+            );
+        }
+        for &n in &self.rollout_steps {
+            positive("rollout-steps", n)?;
+        }
+        Ok(())
+    }
+
+    /// Every setting asked for, candidates' settings outermost (one truth serves each).
+    fn settings(&self) -> Vec<Settings> {
+        let mut out = Vec::new();
+        for &source in &self.source {
+            // The cached policies alone set K; the samples' σ does not matter.
+            let ks: &[usize] = if source == CandidateSource::Cached {
+                &[MAX_CANDIDATES]
+            } else {
+                &self.candidates
+            };
+            let stds: &[f64] = if source == CandidateSource::Cached {
+                &self.sample_std[..1]
+            } else {
+                &self.sample_std
+            };
+            for &candidates in ks {
+                for &sample_std in stds {
+                    for &rollout_steps in &self.rollout_steps {
+                        for &bootstrap in &self.bootstrap {
+                            out.push(Settings {
+                                candidates,
+                                sample_std,
+                                source,
+                                rollout_steps,
+                                bootstrap,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One decision at one setting, against the truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Record {
+    /// The setting.
+    pub settings: Settings,
+    /// Which state (in the order they were visited).
+    pub state: usize,
+    /// Candidates of this decision.
+    pub k: usize,
+    /// Kendall distance of Q̂'s order to the truth's, as a fraction of the pairs.
+    pub estimate_distance: f64,
+    /// The same for each ranked policy's Q (in [`Report::policies`] order).
+    pub policy_distances: Vec<f64>,
+    /// Index of the policy the cache chooses against Q̂.
+    pub chosen: usize,
+    /// Index of the policy closest to the truth (ties broken as the query breaks them).
+    pub closest: usize,
+    /// Mean |Q̂ − Q^π| over the candidates.
+    pub abs_error: f64,
+    /// Standard deviation of Q^π over the candidates: how far apart their true values lie.
+    pub truth_spread: f64,
+    /// Env steps simulated for Q̂.
+    pub sim_env_steps: u64,
+}
+
+/// What the measurement found.
+#[derive(Debug, Clone)]
+pub struct Report {
+    /// The checkpoint the online policy came from.
+    pub checkpoint: PathBuf,
+    /// The ranked policies' names, the online one first.
+    pub policies: Vec<String>,
+    /// States decided at.
+    pub states: usize,
+    /// Agent steps of the true returns.
+    pub truth_steps: usize,
+    /// Lemma 1's n* under the run's `[cash]` settings.
+    pub lemma_1_n: usize,
+    /// Every record, setting by setting.
+    pub records: Vec<Record>,
+}
+
+/// The online policy, in the actor's form (to act and bootstrap) and the cache's (to rank).
+struct Online {
+    actor: ActorPolicy,
+    cached: CachedPolicy,
+    kind: NetworkKind,
+}
+
+/// Runs the measurement of `args`.
+pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
+    args.validate()?;
+    let config_path = args.run_dir.join("config.toml");
+    let config = RunConfig::load(&config_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut env =
+        cash_sim::make(config.env.id, config.env.action_repeat).map_err(anyhow::Error::msg)?;
+    let spec = env.spec().clone();
+    let (path, online) = load_online(args, &config, &spec)?;
+    let store = match &args.store {
+        Some(dir) => {
+            let (store, skipped) =
+                Store::open(dir).with_context(|| format!("store {}", dir.display()))?;
+            anyhow::ensure!(
+                skipped.is_empty(),
+                "store {}: {}",
+                dir.display(),
+                skipped[0]
+            );
+            Some(store)
+        }
+        None => None,
+    };
+    let stored: Vec<(u64, &str, &CachedPolicy)> = store
+        .iter()
+        .flat_map(|s| s.policies())
+        .filter(|(entry, _)| online.kind.comparable(&entry.kind))
+        .map(|(entry, p)| (entry.id, entry.name.as_str(), p))
+        .collect();
+    let truth_steps = args.truth_steps.unwrap_or(spec.max_episode_steps as usize);
+    let states = visit_states(env.as_mut(), &online.actor, args)?;
+    let mut estimator = Estimator::new(
+        config.env.id,
+        config.env.action_repeat,
+        &spec,
+        config.tdmpc.discount,
+        args.candidates.iter().copied().max().unwrap_or(2),
+    )?;
+    let mut ranked: Vec<(u64, &str, &CachedPolicy)> = vec![(ONLINE_ID, "online", &online.cached)];
+    ranked.extend(stored.iter().copied());
+    let cached: Vec<&CachedPolicy> = stored.iter().map(|(_, _, p)| *p).collect();
+    let mut measurer = Measurer {
+        estimator: &mut estimator,
+        online: &online,
+        ranked: &ranked,
+        cached: &cached,
+        tie_penalty: config.cache.tie_penalty,
+        truth_steps,
+        scratch: MergeScratch::default(),
+    };
+    let mut records = Vec::new();
+    let mut rng = StdRng::seed_from_u64(args.seed);
+    for group in group_by_candidates(&args.settings()) {
+        for (i, (snapshot, obs)) in states.iter().enumerate() {
+            records.extend(measurer.decide(&group, i, snapshot, obs, &mut rng)?);
+        }
+    }
+    let c = &config.cash;
+    let r_max = c.reward_max * f64::from(config.env.action_repeat);
+    let lemma_1_n = cash::horizons::rollout_horizon(
+        c.rollout_cost,
+        r_max,
+        config.tdmpc.discount.min(1.0 - 1e-9),
+    );
+    Ok(Report {
+        checkpoint: path,
+        policies: ranked.iter().map(|(_, n, _)| (*n).to_owned()).collect(),
+        states: states.len(),
+        truth_steps,
+        lemma_1_n,
+        records,
+    })
+}
+
+/// The run's online policy from `args.checkpoint` or its newest valid learner checkpoint.
+fn load_online(
+    args: &RankingArgs,
+    config: &RunConfig,
+    spec: &cash_sim::EnvSpec,
+) -> anyhow::Result<(PathBuf, Online)> {
+    let kind = cash::policy::online_kind_for(config, spec)?;
+    let (path, ckpt, _) = checkpoint::of_run(&args.run_dir, args.checkpoint.as_deref())?;
+    let mut actor = ActorPolicy::new(config, spec)?;
+    actor
+        .load_checkpoint(&ckpt)
+        .with_context(|| format!("{}: loading the networks", path.display()))?;
+    let hash = CachedPolicy::untrained(&kind)
+        .map_err(anyhow::Error::msg)?
+        .layout()
+        .hash();
+    let cached = CachedPolicy::build(&kind, hash, &ckpt.tensors)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok((
+        path,
+        Online {
+            actor,
+            cached,
+            kind,
+        },
+    ))
+}
+
+/// `args.states` states of episodes of π's mean, one every `args.every` agent steps: each as
+/// the simulator's snapshot and the observation.
+fn visit_states(
+    env: &mut dyn Env,
+    policy: &ActorPolicy,
+    args: &RankingArgs,
+) -> anyhow::Result<Vec<(Vec<f64>, Vec<f32>)>> {
+    let spec = env.spec().clone();
+    let mut rng = StdRng::seed_from_u64(args.seed);
+    let mut obs = vec![0.0f32; spec.obs_dim];
+    let mut action = vec![0.0f32; spec.act_dim];
+    let mut out = Vec::with_capacity(args.states);
+    // Every episode gives at least its first state, so this ends.
+    let mut episode = 0;
+    loop {
+        env.reset(args.seed + episode, &mut obs);
+        episode += 1;
+        for t in 0.. {
+            if t % args.every == 0 {
+                out.push((env.snapshot(), obs.clone()));
+                if out.len() == args.states {
+                    return Ok(out);
+                }
+            }
+            policy.act(&obs, 1, true, &mut rng, &mut action)?;
+            let step = env.step(&action, &mut obs)?;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+    }
+}
+
+/// The settings that share their candidates (K, σ, source), each group in order.
+fn group_by_candidates(settings: &[Settings]) -> Vec<Vec<Settings>> {
+    let mut groups: Vec<Vec<Settings>> = Vec::new();
+    for s in settings {
+        let same = |g: &Vec<Settings>| {
+            let f = g[0];
+            (f.candidates, f.sample_std, f.source) == (s.candidates, s.sample_std, s.source)
+        };
+        match groups.iter_mut().find(|g| same(g)) {
+            Some(g) => g.push(*s),
+            None => groups.push(vec![*s]),
+        }
+    }
+    groups
+}
+
+/// What one decision needs.
+struct Measurer<'a> {
+    estimator: &'a mut Estimator,
+    online: &'a Online,
+    ranked: &'a [(u64, &'a str, &'a CachedPolicy)],
+    cached: &'a [&'a CachedPolicy],
+    tie_penalty: f64,
+    truth_steps: usize,
+    scratch: MergeScratch,
+}
+
+impl Measurer<'_> {
+    /// One decision at state `index` (`snapshot`, `obs`) for each setting of `group` (which
+    /// share their candidates): its candidates, their truth, and every setting's estimates.
+    fn decide(
+        &mut self,
+        group: &[Settings],
+        index: usize,
+        snapshot: &[f64],
+        obs: &[f32],
+        rng: &mut StdRng,
+    ) -> anyhow::Result<Vec<Record>> {
+        let online: &Online = self.online;
+        let policy = &online.actor;
+        let candidates = self
+            .estimator
+            .candidates(&group[0], obs, policy, self.cached, rng)?;
+        let (truth, _) =
+            self.estimator
+                .estimate(self.truth_steps, false, snapshot, &candidates, policy, rng)?;
+        let to_truth = self.rank(obs, &candidates, &truth)?;
+        let k = truth.len();
+        let mut out = Vec::with_capacity(group.len());
+        for s in group {
+            let (estimates, sim_env_steps) = self.estimator.estimate(
+                s.rollout_steps,
+                s.bootstrap,
+                snapshot,
+                &candidates,
+                policy,
+                rng,
+            )?;
+            let to_estimates = self.rank(obs, &candidates, &estimates)?;
+            let pairs = kendall::pairs(&estimates, &truth, &mut self.scratch);
+            out.push(Record {
+                settings: *s,
+                state: index,
+                k,
+                estimate_distance: pairs.distance(self.tie_penalty) / pairs.total as f64,
+                policy_distances: to_truth.distances.clone(),
+                chosen: to_estimates.closest,
+                closest: to_truth.closest,
+                abs_error: mean(estimates.iter().zip(&truth).map(|(e, t)| (e - t).abs())),
+                truth_spread: std_dev(&truth),
+                sim_env_steps,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Every ranked policy's distance to `values` (fractions of the pairs, in `ranked` order)
+    /// and the closest, as the cache ranks them.
+    fn rank(&mut self, obs: &[f32], candidates: &[f32], values: &[f64]) -> anyhow::Result<Ranked> {
+        let checked = Checked::new(
+            &self.online.kind,
+            MAX_CANDIDATES,
+            obs,
+            candidates.to_vec(),
+            values,
+        )?;
+        let answer = query::rank(
+            self.ranked.iter().copied(),
+            &checked,
+            self.tie_penalty,
+            &mut self.scratch,
+        )?;
+        let k = values.len() as f64;
+        let pairs = k * (k - 1.0) / 2.0;
+        let index_of = |id: u64| self.ranked.iter().position(|(i, ..)| *i == id);
+        let mut distances = vec![f64::NAN; self.ranked.len()];
+        for r in &answer.ranking {
+            if let Some(i) = index_of(r.id) {
+                distances[i] = r.distance / pairs;
+            }
+        }
+        Ok(Ranked {
+            distances,
+            closest: index_of(answer.chosen).unwrap_or(0),
+        })
+    }
+}
+
+/// Policies' distances to one order of the candidates.
+struct Ranked {
+    distances: Vec<f64>,
+    closest: usize,
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    sum / n.max(1) as f64
+}
+
+fn std_dev(values: &[f64]) -> f64 {
+    let m = mean(values.iter().copied());
+    mean(values.iter().map(|v| (v - m).powi(2))).sqrt()
+}
+
+impl Report {
+    /// The records of each setting, in the order measured.
+    fn by_setting(&self) -> Vec<(Settings, Vec<&Record>)> {
+        let mut out: Vec<(Settings, Vec<&Record>)> = Vec::new();
+        for r in &self.records {
+            match out.iter_mut().find(|(s, _)| *s == r.settings) {
+                Some((_, v)) => v.push(r),
+                None => out.push((r.settings, vec![r])),
+            }
+        }
+        out
+    }
+
+    /// The summary table (markdown), one row per setting.
+    pub fn markdown(&self) -> String {
+        let mut out = String::new();
+        let _ = writeln!(
+            out,
+            "CASH's ranking against Q^π, the true returns under the online policy: checkpoint \
+             {}, {} states, truth over {} agent steps; Lemma 1's n* under the run's [cash] \
+             settings: {}. Distances are fractions of the K(K−1)/2 pairs (0.5: chance).\n",
+            self.checkpoint.display(),
+            self.states,
+            self.truth_steps,
+            self.lemma_1_n
+        );
+        let names = &self.policies;
+        let mut header =
+            "| K | σ | source | n | bootstrap | d(Q̂, Q^π) | |Q̂ − Q^π| | spread of Q^π |".to_owned();
+        let mut rule = "|---|---|---|---|---|---|---|---|".to_owned();
+        for n in names {
+            let _ = write!(header, " d(Q {n}, Q^π) |");
+            rule.push_str("---|");
+        }
+        for n in names {
+            let _ = write!(header, " chose {n} |");
+            rule.push_str("---|");
+        }
+        header.push_str(" chose the closest to Q^π | sim. env steps / decision |");
+        rule.push_str("---|---|");
+        let _ = writeln!(out, "{header}\n{rule}");
+        for (s, records) in self.by_setting() {
+            let avg = |f: &dyn Fn(&Record) -> f64| mean(records.iter().map(|r| f(r)));
+            let share = |f: &dyn Fn(&Record) -> bool| {
+                100.0 * records.iter().filter(|r| f(r)).count() as f64 / records.len() as f64
+            };
+            let k = avg(&|r| r.k as f64);
+            let _ = write!(
+                out,
+                "| {k:.0} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} |",
+                s.sample_std,
+                s.source.name(),
+                s.rollout_steps,
+                s.bootstrap,
+                avg(&|r| r.estimate_distance),
+                avg(&|r| r.abs_error),
+                avg(&|r| r.truth_spread),
+            );
+            for i in 0..names.len() {
+                let _ = write!(out, " {:.3} |", avg(&|r| r.policy_distances[i]));
+            }
+            for i in 0..names.len() {
+                let _ = write!(out, " {:.0} % |", share(&|r| r.chosen == i));
+            }
+            let _ = writeln!(
+                out,
+                " {:.0} % | {:.0} |",
+                share(&|r| r.chosen == r.closest),
+                avg(&|r| r.sim_env_steps as f64)
+            );
+        }
+        out
+    }
+
+    /// Every record as CSV, with a header.
+    pub fn csv(&self) -> String {
+        let mut out = "candidates,sample_std,source,rollout_steps,bootstrap,state,k,\
+                       estimate_distance,abs_error,truth_spread,chosen,closest,sim_env_steps"
+            .to_owned();
+        for n in &self.policies {
+            let _ = write!(out, ",distance_{n}");
+        }
+        out.push('\n');
+        for r in &self.records {
+            let s = r.settings;
+            let _ = write!(
+                out,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                s.candidates,
+                s.sample_std,
+                s.source.name(),
+                s.rollout_steps,
+                s.bootstrap,
+                r.state,
+                r.k,
+                r.estimate_distance,
+                r.abs_error,
+                r.truth_spread,
+                self.policies[r.chosen],
+                self.policies[r.closest],
+                r.sim_env_steps
+            );
+            for d in &r.policy_distances {
+                let _ = write!(out, ",{d}");
+            }
+            out.push('\n');
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cash::store::Entry;
+    use cash_proto::config::{Algorithm, EnvId};
+    use clap::Parser;
+
+    /// A TD-MPC run on Walker2d-v5 of small random networks (not TD-MPC2's zero Q heads, whose
+    /// values tie everywhere), saved as its learner's checkpoint; its online policy.
+    fn run_dir(dir: &std::path::Path) -> CachedPolicy {
+        let mut config = RunConfig::default();
+        config.env.id = EnvId::Walker2dV5;
+        config.env.action_repeat = 2;
+        config.learner.algorithm = Algorithm::Tdmpc;
+        config.tdmpc.episodic = Some(true);
+        config.tdmpc.latent_dim = 8;
+        config.tdmpc.enc_dim = 16;
+        config.tdmpc.mlp_dim = 16;
+        config.tdmpc.bins = 11;
+        config.validate().unwrap();
+        std::fs::write(dir.join("config.toml"), toml::to_string(&config).unwrap()).unwrap();
+        let spec = cash_sim::make(config.env.id, 2).unwrap().spec().clone();
+        let mut policy = ActorPolicy::new(&config, &spec).unwrap();
+        policy.randomise(5);
+        let tensors = policy.named_tensors();
+        std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+        let counters = serde_json::json!({"updates": 0, "actor_env_steps": [0]});
+        let path = dir.join("checkpoints/learner-0.safetensors");
+        checkpoint::save(&path, &tensors, &counters).unwrap();
+        let kind = cash::policy::online_kind_for(&config, &spec).unwrap();
+        let hash = CachedPolicy::untrained(&kind).unwrap().layout().hash();
+        CachedPolicy::build(&kind, hash, &tensors.into_iter().collect()).unwrap()
+    }
+
+    fn args(dir: &std::path::Path, extra: &[&str]) -> RankingArgs {
+        let base = [
+            "cash-ranking",
+            dir.to_str().unwrap(),
+            "--states",
+            "6",
+            "--every",
+            "4",
+        ];
+        RankingArgs::try_parse_from(base.iter().chain(extra)).unwrap()
+    }
+
+    #[test]
+    fn without_a_bootstrap_and_with_n_at_the_truths_horizon_the_estimate_is_the_truth() {
+        let dir = tempfile::tempdir().unwrap();
+        run_dir(dir.path());
+        let extra = ["--truth-steps", "30", "--rollout-steps", "3,30"];
+        let report = measure(&args(
+            dir.path(),
+            &[&extra[..], &["--bootstrap", "false"]].concat(),
+        ))
+        .unwrap();
+        assert_eq!(report.states, 6);
+        assert_eq!(report.records.len(), 2 * 6);
+        for r in &report.records {
+            assert_eq!(r.k, 8);
+            assert!(r.truth_spread > 0.0, "candidates of different worth");
+            if r.settings.rollout_steps == 30 {
+                assert_eq!((r.estimate_distance, r.abs_error), (0.0, 0.0), "{r:?}");
+                assert_eq!(r.chosen, r.closest);
+            }
+        }
+        let short = report
+            .records
+            .iter()
+            .filter(|r| r.settings.rollout_steps == 3);
+        assert!(
+            short.clone().any(|r| r.estimate_distance > 0.0),
+            "3 steps of 30 rank otherwise somewhere"
+        );
+        assert!(short.clone().all(|r| r.sim_env_steps <= 8 * 3 * 2));
+        let table = report.markdown();
+        assert_eq!(table.lines().filter(|l| l.starts_with("| 8 |")).count(), 2);
+        let csv = report.csv();
+        assert_eq!(csv.lines().count(), 1 + 12);
+        assert!(csv.starts_with("candidates,sample_std,source,rollout_steps,bootstrap,state"));
+    }
+
+    #[test]
+    fn a_stored_copy_ranks_as_the_online_policy_and_its_adversary_in_reverse() {
+        let dir = tempfile::tempdir().unwrap();
+        let online = run_dir(dir.path());
+        let store_dir = dir.path().join("store");
+        let (mut store, _) = Store::open(&store_dir).unwrap();
+        let config = RunConfig::load(&dir.path().join("config.toml")).unwrap();
+        let kind = cash::policy::online_kind(&config).unwrap();
+        let hash = online.layout().hash();
+        let copy = online.named_tensors().into_iter().collect();
+        store
+            .insert(Entry::new("copy", "t", "test", kind.clone(), hash), copy)
+            .unwrap();
+        let negated = online.q_negated_tensors().unwrap();
+        store
+            .insert(Entry::new("adversary", "t", "test", kind, hash), negated)
+            .unwrap();
+        let store_arg = store_dir.to_str().unwrap();
+        let extra = [
+            "--store",
+            store_arg,
+            "--truth-steps",
+            "20",
+            "--rollout-steps",
+            "20",
+        ];
+        let extra = [
+            &extra[..],
+            &["--bootstrap", "false", "--source", "samples,cached"],
+        ]
+        .concat();
+        let report = measure(&args(dir.path(), &extra)).unwrap();
+        assert_eq!(report.policies, ["online", "copy", "adversary"]);
+        for r in &report.records {
+            let d = &r.policy_distances;
+            assert_eq!(d[1], d[0], "the copy's Q is the online one's");
+            assert_ne!(r.chosen, 1, "a tie with the online policy goes to it");
+            assert_eq!(r.chosen, r.closest, "Q̂ is the truth here");
+            if r.settings.source == CandidateSource::Cached {
+                // π's mean and the two cached policies' actions, which are π's mean too: one
+                // action thrice, nothing to rank.
+                assert_eq!(r.k, 3);
+                assert!(r.truth_spread < 1e-9, "{}", r.truth_spread);
+                assert_eq!(d, &[0.0; 3]);
+            } else {
+                // Distinct candidates: each pair the online Q orders as the truth does, the
+                // negated one orders the other way (a tie of Q stays one, 0.5 either way).
+                assert_eq!(r.k, 8);
+                assert!((d[0] + d[2] - 1.0).abs() < 1e-12, "{d:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn values_no_measurement_can_take_are_refused_by_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let refused = |extra: &[&str]| args(dir.path(), extra).validate().unwrap_err().to_string();
+        assert!(refused(&["--candidates", "8,1"]).starts_with("--candidates: K = 1"));
+        assert!(refused(&["--sample-std", "0"]).starts_with("--sample-std: must be a positive"));
+        assert!(refused(&["--rollout-steps", "0"]).starts_with("--rollout-steps: must be ≥ 1"));
+        assert!(refused(&["--truth-steps", "0"]).starts_with("--truth-steps: must be ≥ 1"));
+        let bad = ["cash-ranking", "x", "--source", "elsewhere"];
+        assert!(RankingArgs::try_parse_from(bad).is_err());
+        // A run without TD-MPC's Q has nothing to rank.
+        let mut config = RunConfig::default();
+        config.learner.algorithm = Algorithm::Sac;
+        std::fs::write(
+            dir.path().join("config.toml"),
+            toml::to_string(&config).unwrap(),
+        )
+        .unwrap();
+        let err = measure(&args(dir.path(), &[])).unwrap_err().to_string();
+        assert!(
+            err.starts_with("learner.algorithm: the cache stores TD-MPC"),
+            "{err}"
+        );
+    }
+}
