@@ -578,11 +578,8 @@ mod tests {
         config.env.id = EnvId::Walker2dV5;
         config.env.action_repeat = 2;
         config.learner.algorithm = Algorithm::Tdmpc;
+        config.tdmpc = config.tdmpc.with_tiny_networks();
         config.tdmpc.episodic = Some(true);
-        config.tdmpc.latent_dim = 8;
-        config.tdmpc.enc_dim = 16;
-        config.tdmpc.mlp_dim = 16;
-        config.tdmpc.bins = 11;
         config.validate().unwrap();
         std::fs::write(dir.join("config.toml"), toml::to_string(&config).unwrap()).unwrap();
         let spec = cash_sim::make(config.env.id, 2).unwrap().spec().clone();

@@ -15,6 +15,7 @@ pub mod replay_log;
 pub mod sac;
 pub mod sequences;
 pub mod tdmpc;
+pub mod terminations;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

@@ -231,6 +231,25 @@ fn read_entries(
     (at as u64, None)
 }
 
+/// Reads the log in `dir` without changing it (a tool's look at a run, which may be going on):
+/// hands every valid entry to `each` in the order it was written and stops at the first damage,
+/// which the recovery names (an entry being written now reads as torn).
+pub fn read(
+    dir: &Path,
+    layout: TransitionLayout,
+    mut each: impl FnMut(Entry),
+) -> anyhow::Result<Recovery> {
+    let mut recovery = Recovery::default();
+    for index in segments(dir)? {
+        let read = read_segment(&segment_path(dir, index), layout, &mut each, &mut recovery)?;
+        if let Some(what) = read.damage {
+            recovery.damage = Some(what);
+            break;
+        }
+    }
+    Ok(recovery)
+}
+
 impl ReplayLog {
     /// Opens the log in `dir` (created if missing), hands every valid entry to `each` in the
     /// order it was written, cuts the log at the first damage, and returns the log ready to
@@ -439,17 +458,23 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_torn_tail_is_cut_at_the_last_whole_entry() {
-        let tmp = tempfile::tempdir().unwrap();
-        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+    /// A log of five entries whose last one a kill tore in the middle of its write (as a
+    /// running learner's may be, too); its segment.
+    fn torn_log(dir: &Path) -> PathBuf {
+        let (mut log, _) = ReplayLog::open(dir, LAYOUT, |_| {}).unwrap();
         for i in 0..5 {
             append(&mut log, &entry(i, 2));
         }
-        let path = segment_path(tmp.path(), 0);
+        let path = segment_path(dir, 0);
         let len = std::fs::metadata(&path).unwrap().len();
-        // A kill in the middle of the last write.
         cut(&path, len - 7).unwrap();
+        path
+    }
+
+    #[test]
+    fn a_torn_tail_is_cut_at_the_last_whole_entry() {
+        let tmp = tempfile::tempdir().unwrap();
+        torn_log(tmp.path());
         let (got, recovery, _) = read_all(tmp.path());
         assert_eq!(got.len(), 4);
         assert!(recovery.damage.unwrap().contains("torn entry"));
@@ -459,6 +484,22 @@ mod tests {
         let (got, recovery, _) = read_all(tmp.path());
         assert_eq!(got.last().unwrap(), &entry(9, 1));
         assert_eq!((got.len(), recovery.damage), (5, None));
+    }
+
+    #[test]
+    fn reading_alone_stops_at_a_torn_tail_and_leaves_the_log_as_it_is() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = torn_log(tmp.path());
+        let before = std::fs::read(&path).unwrap();
+        let mut got = Vec::new();
+        let recovery = read(tmp.path(), LAYOUT, |e| got.push(e)).unwrap();
+        assert_eq!(got, (0..4).map(|i| entry(i, 2)).collect::<Vec<_>>());
+        assert!(recovery.damage.unwrap().contains("torn entry"));
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            before,
+            "nothing cut or written"
+        );
     }
 
     #[test]

@@ -17,10 +17,7 @@ pub(crate) fn run_dir(dir: &Path, env: EnvId, algorithm: Algorithm) {
     // As a config file that leaves it out: episodic where the task terminates.
     config.tdmpc.episodic = Some(env.terminates());
     config.sac.hidden = vec![16];
-    config.tdmpc.latent_dim = 8;
-    config.tdmpc.enc_dim = 16;
-    config.tdmpc.mlp_dim = 16;
-    config.tdmpc.bins = 11;
+    config.tdmpc = config.tdmpc.with_tiny_networks();
     config.planner.samples = 16;
     config.planner.elites = 4;
     config.planner.iterations = 2;

@@ -100,6 +100,16 @@ pub struct TdmpcConfig {
 }
 
 impl TdmpcConfig {
+    /// The smallest networks that still have every part (latent 8, MLPs 16, 11 value bins), for
+    /// tests that need a real model and no learning.
+    pub fn with_tiny_networks(mut self) -> Self {
+        self.latent_dim = 8;
+        self.enc_dim = 16;
+        self.mlp_dim = 16;
+        self.bins = 11;
+        self
+    }
+
     /// TD-MPC2's official model (latent 512, MLPs 512, 5 Qs) and training (lr 3e-4, encoder ×0.3,
     /// clip 20, τ 0.01, ρ 0.5, H 3, coefficients 20 / 0.1 / 0.1, entropy 1e-4).
     pub fn paper() -> Self {
