@@ -19,7 +19,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use cash::horizons::{rollout_horizon, trust_horizon};
+use cash::horizons::{run_rollout_horizon, trust_horizon};
 use cash::policy::NetworkKind;
 use cash::query::ONLINE_ID;
 use cash::store::Store;
@@ -106,14 +106,11 @@ impl Cash {
         log: Option<&Path>,
     ) -> anyhow::Result<Self> {
         let c = config.cash.clone();
-        let discount = config.tdmpc.discount;
         let repeat = u64::from(config.env.action_repeat);
         let rollout_steps = if c.rollout_steps > 0 {
             c.rollout_steps
         } else {
-            // An agent step's reward is bounded by the env step's times the repeat.
-            let r_max = c.reward_max * repeat as f64;
-            rollout_horizon(c.rollout_cost, r_max, discount.min(1.0 - 1e-9)).min(c.rollout_max)
+            run_rollout_horizon(config).min(c.rollout_max)
         };
         let dir = cash::store::store_dir(config, run_dir);
         let (store, skipped) = Store::open(&dir)?;
@@ -121,13 +118,7 @@ impl Cash {
             tracing::warn!(store = %dir.display(), "{s}");
         }
         let online_kind = cash::policy::online_kind_for(config, spec)?;
-        let estimator = Estimator::new(
-            config.env.id,
-            config.env.action_repeat,
-            spec,
-            discount,
-            c.candidates,
-        )?;
+        let estimator = Estimator::new(config, spec, c.candidates)?;
         tracing::info!(
             rollout_steps,
             candidates = c.candidates,
@@ -390,6 +381,7 @@ impl Drop for DecisionLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cash::horizons::rollout_horizon;
     use cash_proto::config::{ActorMode, Algorithm, EnvId};
     use rand::SeedableRng;
 

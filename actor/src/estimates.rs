@@ -5,6 +5,7 @@
 
 use cash::policy::CachedPolicy;
 use cash_proto::config::EnvId;
+use cash_proto::RunConfig;
 use cash_sim::{Env, EnvSpec};
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
@@ -61,20 +62,14 @@ pub(crate) struct Estimator {
 }
 
 impl Estimator {
-    /// An estimator for `env` at action repeat `repeat` (whose shapes are `spec`), discounting
-    /// by `discount`, with `k` scratch simulators to begin with.
-    pub(crate) fn new(
-        env: EnvId,
-        repeat: u32,
-        spec: &EnvSpec,
-        discount: f64,
-        k: usize,
-    ) -> anyhow::Result<Self> {
+    /// An estimator for the run's task (`env`, whose shapes are `spec`), discounting by
+    /// `tdmpc.discount`, with `k` scratch simulators to begin with.
+    pub(crate) fn new(config: &RunConfig, spec: &EnvSpec, k: usize) -> anyhow::Result<Self> {
         let mut estimator = Self {
-            env,
+            env: config.env.id,
             spec: spec.clone(),
-            discount,
-            repeat,
+            discount: config.tdmpc.discount,
+            repeat: config.env.action_repeat,
             scratch: Vec::new(),
         };
         estimator.ensure_scratch(k)?;

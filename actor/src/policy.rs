@@ -88,8 +88,7 @@ impl ActorPolicy {
         let Net::Tdmpc(model) = &self.net else {
             anyhow::bail!("only a TD-MPC run's world model is read from a checkpoint here");
         };
-        flat::import(&self.layout, model.layout_vars(), &ckpt.flat(&self.layout)?)?;
-        Ok(())
+        Ok(model.load_published(ckpt)?)
     }
 
     /// Takes the newest parameter set waiting on `params`, if any; a refused one is logged and the

@@ -110,38 +110,32 @@ impl RankingArgs {
         Ok(())
     }
 
-    /// Every setting asked for, candidates' settings outermost (one truth serves each).
-    fn settings(&self) -> Vec<Settings> {
-        let mut out = Vec::new();
+    /// Every setting asked for, grouped by the candidates they share (K, σ, source): one draw of
+    /// candidates and one truth serve each group's settings of n and the bootstrap.
+    fn setting_groups(&self) -> Vec<Vec<Settings>> {
+        let mut groups = Vec::new();
         for &source in &self.source {
             // The cached policies alone set K; the samples' σ does not matter.
-            let ks: &[usize] = if source == CandidateSource::Cached {
-                &[MAX_CANDIDATES]
-            } else {
-                &self.candidates
-            };
-            let stds: &[f64] = if source == CandidateSource::Cached {
-                &self.sample_std[..1]
-            } else {
-                &self.sample_std
+            let (ks, stds): (&[usize], &[f64]) = match source {
+                CandidateSource::Cached => (&[MAX_CANDIDATES], &self.sample_std[..1]),
+                _ => (&self.candidates, &self.sample_std),
             };
             for &candidates in ks {
                 for &sample_std in stds {
-                    for &rollout_steps in &self.rollout_steps {
-                        for &bootstrap in &self.bootstrap {
-                            out.push(Settings {
-                                candidates,
-                                sample_std,
-                                source,
-                                rollout_steps,
-                                bootstrap,
-                            });
-                        }
-                    }
+                    let group = self.rollout_steps.iter().flat_map(|&rollout_steps| {
+                        self.bootstrap.iter().map(move |&bootstrap| Settings {
+                            candidates,
+                            sample_std,
+                            source,
+                            rollout_steps,
+                            bootstrap,
+                        })
+                    });
+                    groups.push(group.collect());
                 }
             }
         }
-        out
+        groups
     }
 }
 
@@ -225,13 +219,8 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
         .collect();
     let truth_steps = args.truth_steps.unwrap_or(spec.max_episode_steps as usize);
     let states = visit_states(env.as_mut(), &online.actor, args)?;
-    let mut estimator = Estimator::new(
-        config.env.id,
-        config.env.action_repeat,
-        &spec,
-        config.tdmpc.discount,
-        args.candidates.iter().copied().max().unwrap_or(2),
-    )?;
+    let k = args.candidates.iter().copied().max().unwrap_or(2);
+    let mut estimator = Estimator::new(&config, &spec, k)?;
     let mut ranked: Vec<(u64, &str, &CachedPolicy)> = vec![(ONLINE_ID, "online", &online.cached)];
     ranked.extend(stored.iter().copied());
     let cached: Vec<&CachedPolicy> = stored.iter().map(|(_, _, p)| *p).collect();
@@ -246,18 +235,12 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
     };
     let mut records = Vec::new();
     let mut rng = StdRng::seed_from_u64(args.seed);
-    for group in group_by_candidates(&args.settings()) {
+    for group in args.setting_groups() {
         for (i, (snapshot, obs)) in states.iter().enumerate() {
             records.extend(measurer.decide(&group, i, snapshot, obs, &mut rng)?);
         }
     }
-    let c = &config.cash;
-    let r_max = c.reward_max * f64::from(config.env.action_repeat);
-    let lemma_1_n = cash::horizons::rollout_horizon(
-        c.rollout_cost,
-        r_max,
-        config.tdmpc.discount.min(1.0 - 1e-9),
-    );
+    let lemma_1_n = cash::horizons::run_rollout_horizon(&config);
     Ok(Report {
         checkpoint: path,
         policies: ranked.iter().map(|(_, n, _)| (*n).to_owned()).collect(),
@@ -280,10 +263,7 @@ fn load_online(
     actor
         .load_checkpoint(&ckpt)
         .with_context(|| format!("{}: loading the networks", path.display()))?;
-    let hash = CachedPolicy::untrained(&kind)
-        .map_err(anyhow::Error::msg)?
-        .layout()
-        .hash();
+    let hash = CachedPolicy::layout_hash(&kind).map_err(anyhow::Error::msg)?;
     let cached = CachedPolicy::build(&kind, hash, &ckpt.tensors)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok((
@@ -327,22 +307,6 @@ fn visit_states(
             }
         }
     }
-}
-
-/// The settings that share their candidates (K, σ, source), each group in order.
-fn group_by_candidates(settings: &[Settings]) -> Vec<Vec<Settings>> {
-    let mut groups: Vec<Vec<Settings>> = Vec::new();
-    for s in settings {
-        let same = |g: &Vec<Settings>| {
-            let f = g[0];
-            (f.candidates, f.sample_std, f.source) == (s.candidates, s.sample_std, s.source)
-        };
-        match groups.iter_mut().find(|g| same(g)) {
-            Some(g) => g.push(*s),
-            None => groups.push(vec![*s]),
-        }
-    }
-    groups
 }
 
 /// What one decision needs.
@@ -591,7 +555,7 @@ mod tests {
         let path = dir.join("checkpoints/learner-0.safetensors");
         checkpoint::save(&path, &tensors, &counters).unwrap();
         let kind = cash::policy::online_kind_for(&config, &spec).unwrap();
-        let hash = CachedPolicy::untrained(&kind).unwrap().layout().hash();
+        let hash = CachedPolicy::layout_hash(&kind).unwrap();
         CachedPolicy::build(&kind, hash, &tensors.into_iter().collect()).unwrap()
     }
 

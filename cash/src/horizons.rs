@@ -1,6 +1,15 @@
 //! CASH's two horizons: how far each candidate is rolled out (n*, Lemma 1) and how long the chosen
 //! policy acts (m, Lemma 3 in the sound form of DESIGN.md).
 
+/// n* of Lemma 1 for a run, uncapped: `cash.rollout_cost`, `cash.reward_max` times
+/// `env.action_repeat` (an agent step's reward is bounded by the env step's times the repeat)
+/// and γ = `tdmpc.discount` (kept below 1).
+pub fn run_rollout_horizon(config: &cash_proto::RunConfig) -> usize {
+    let c = &config.cash;
+    let r_max = c.reward_max * f64::from(config.env.action_repeat);
+    rollout_horizon(c.rollout_cost, r_max, config.tdmpc.discount.min(1.0 - 1e-9))
+}
+
 /// n* of Lemma 1: the rollout length minimising the bound's error γⁿ·B/2 plus the rollout cost
 /// c·n, `round(ln(B·g/c) / g)` with B = 2·R_max/(1−γ) and g = ln(1/γ), clamped to at least 1
 /// (the paper's condition for a positive n* is B·g > c).

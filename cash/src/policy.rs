@@ -103,6 +103,11 @@ impl CachedPolicy {
         })
     }
 
+    /// The layout hash of a network of `kind` (what a stored entry of that kind must carry).
+    pub fn layout_hash(kind: &NetworkKind) -> Result<u64, String> {
+        Ok(Self::untrained(kind)?.layout().hash())
+    }
+
     /// Builds the network of `kind` from named tensors (the network's own names; others are
     /// ignored), refusing a layout hash that is not the network's, a missing or misshapen tensor,
     /// or a non-finite value.

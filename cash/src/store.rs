@@ -236,10 +236,7 @@ impl Store {
             .with_context(|| config_path.display().to_string())?;
         let (_, loaded, skipped) = cash_model::checkpoint::of_run(run, checkpoint)?;
         let skipped = skipped.iter().map(ToString::to_string).collect();
-        let layout_hash = CachedPolicy::untrained(&kind)
-            .map_err(anyhow::Error::msg)?
-            .layout()
-            .hash();
+        let layout_hash = CachedPolicy::layout_hash(&kind).map_err(anyhow::Error::msg)?;
         let source = checkpoint.unwrap_or(run).display().to_string();
         let entry = Entry::new(
             name,

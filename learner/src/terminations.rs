@@ -13,7 +13,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use cash_model::checkpoint;
-use cash_model::flat;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{Device, Tensor};
 use cash_proto::{RunConfig, TransitionLayout};
@@ -93,13 +92,10 @@ pub fn measure(args: &TerminationArgs) -> anyhow::Result<Report> {
          TD-MPC's)",
         config_path.display()
     );
-    let layout = model.layout();
-    flat::import(&layout, model.layout_vars(), &ckpt.flat(&layout)?)
+    model
+        .load_published(&ckpt)
         .with_context(|| format!("{}: loading the world model", path.display()))?;
-    let trained: Vec<u64> = ckpt.counters["actor_env_steps"]
-        .as_array()
-        .map(|a| a.iter().filter_map(serde_json::Value::as_u64).collect())
-        .unwrap_or_default();
+    let trained = ckpt.actor_env_steps();
 
     let layout = TransitionLayout { obs_dim, act_dim };
     let stride = layout.stride();

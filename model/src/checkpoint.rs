@@ -23,6 +23,17 @@ pub struct Checkpoint {
     pub counters: serde_json::Value,
 }
 
+impl Checkpoint {
+    /// Each actor's env steps the learner had taken in when this checkpoint was written (the
+    /// counters' `actor_env_steps`; empty when absent).
+    pub fn actor_env_steps(&self) -> Vec<u64> {
+        self.counters["actor_env_steps"]
+            .as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_u64).collect())
+            .unwrap_or_default()
+    }
+}
+
 fn err(file: &Path, message: impl Into<String>) -> ModelError {
     ModelError::Checkpoint {
         file: file.display().to_string(),

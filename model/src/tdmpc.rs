@@ -317,6 +317,13 @@ impl WorldModel {
         FlatLayout::of(all.iter().map(|(n, v)| (n.as_str(), *v)))
     }
 
+    /// Takes the published parameters from a learner checkpoint (the set the learner would
+    /// publish from it), refusing a missing tensor or one of another shape by name.
+    pub fn load_published(&self, checkpoint: &crate::checkpoint::Checkpoint) -> Result<()> {
+        let layout = self.layout();
+        crate::flat::import(&layout, self.layout_vars(), &checkpoint.flat(&layout)?)
+    }
+
     /// The variables of [`WorldModel::layout`], in its order.
     pub fn layout_vars(&self) -> Vec<&Var> {
         self.named_published_vars()

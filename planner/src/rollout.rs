@@ -140,9 +140,7 @@ impl Acting {
         prior: bool,
     ) -> anyhow::Result<Self> {
         // The env steps the checkpoint had seen set TD-MPC's planner schedules, as in the run.
-        let run_steps = ckpt.counters["actor_env_steps"]
-            .as_array()
-            .map_or(0, |a| a.iter().filter_map(serde_json::Value::as_u64).sum());
+        let run_steps = ckpt.actor_env_steps().iter().sum();
         let algorithm = config.learner.algorithm;
         if prior && algorithm != Algorithm::Tdmpc {
             anyhow::bail!(
