@@ -68,7 +68,12 @@ impl Algorithm {
                 let streams = config.actor.count * config.actor.envs;
                 Self::Tdmpc {
                     tdmpc: Box::new(Tdmpc::new(model, &config.tdmpc)?),
-                    replay: SequenceReplay::new(obs_dim, act_dim, capacity / streams.max(1)),
+                    replay: SequenceReplay::new(
+                        obs_dim,
+                        act_dim,
+                        capacity / streams.max(1),
+                        config.tdmpc.windows_end_at_terminations,
+                    ),
                 }
             }
             AlgorithmId::Loop => {

@@ -6,6 +6,12 @@
 //! end its episode (terminated or truncated) and k's next observation is exactly k+1's
 //! observation. That also refuses windows across a gap (a restarted actor starts a fresh episode
 //! without a final transition for the old one).
+//!
+//! With `end_at_terminations` (`tdmpc.windows_end_at_terminations`) a window may also end early,
+//! at a terminal transition in any position; its later steps are padding, copies of the terminal
+//! step with reward 0, marked invalid in the batch's `valid` mask so that no loss reads them. A
+//! truncation still ends no window early: the episode goes on past it in the world, so a window
+//! cut there would teach nothing a whole window elsewhere does not.
 
 use std::collections::HashMap;
 
@@ -52,18 +58,26 @@ pub struct SequenceReplay {
     obs_dim: usize,
     act_dim: usize,
     capacity_per_stream: usize,
+    /// Windows may end early at a terminal transition (the rest padded and masked).
+    end_at_terminations: bool,
     streams: HashMap<(u32, u32), Stream>,
     /// Keys in insertion order, so sampling is reproducible for a seed.
     order: Vec<(u32, u32)>,
 }
 
 impl SequenceReplay {
-    /// An empty replay.
-    pub fn new(obs_dim: usize, act_dim: usize, capacity_per_stream: usize) -> Self {
+    /// An empty replay; `end_at_terminations`: windows may end early at a terminal transition.
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        capacity_per_stream: usize,
+        end_at_terminations: bool,
+    ) -> Self {
         Self {
             obs_dim,
             act_dim,
             capacity_per_stream: capacity_per_stream.max(2),
+            end_at_terminations,
             streams: HashMap::new(),
             order: Vec::new(),
         }
@@ -115,9 +129,21 @@ impl SequenceReplay {
         }
     }
 
-    /// Whether `horizon` transitions from ring position `first` of `s` form one piece.
-    fn window_ok(s: &Stream, first: usize, horizon: usize, cap: usize) -> bool {
-        (0..horizon - 1).all(|k| s.continues[(first + k) % cap])
+    /// How many of the `horizon` transitions from ring position `first` of `s` form one piece:
+    /// `horizon`, fewer when the window ends early at a terminal transition (only with
+    /// `end_at_terminations`), or `None` when it breaks before its end otherwise.
+    fn window_len(&self, s: &Stream, first: usize, horizon: usize) -> Option<usize> {
+        let cap = self.capacity_per_stream;
+        for k in 0..horizon - 1 {
+            let i = (first + k) % cap;
+            if self.end_at_terminations && s.terminated[i] {
+                return Some(k + 1);
+            }
+            if !s.continues[i] {
+                return None;
+            }
+        }
+        Some(horizon)
     }
 
     /// `batch` windows of `horizon` transitions, drawn uniformly over the valid starts (by
@@ -157,8 +183,8 @@ impl SequenceReplay {
             let Some(which) = which else { continue };
             let s = &self.streams[&self.order[which]];
             let first = (s.start + r) % cap;
-            if Self::window_ok(s, first, horizon, cap) {
-                picks.push((which, first));
+            if let Some(len) = self.window_len(s, first, horizon) {
+                picks.push((which, first, len));
             }
         }
         // Time-major: element (t, b) of each tensor.
@@ -166,15 +192,23 @@ impl SequenceReplay {
         let mut action = vec![0.0f32; horizon * batch * a];
         let mut reward = vec![0.0f32; horizon * batch];
         let mut terminated = vec![0.0f32; horizon * batch];
-        for (b, &(which, first)) in picks.iter().enumerate() {
+        let mut valid = vec![1.0f32; horizon * batch];
+        for (b, &(which, first, len)) in picks.iter().enumerate() {
             let s = &self.streams[&self.order[which]];
             for t in 0..horizon {
-                let i = (first + t) % cap;
+                // Padding past an early end repeats the terminal step: finite values that every
+                // loss masks out (a NaN or infinity there would survive a multiplication by 0).
+                let i = (first + t.min(len - 1)) % cap;
                 let at = t * batch + b;
-                obs[at * o..(at + 1) * o].copy_from_slice(&s.obs[i * o..(i + 1) * o]);
+                obs[at * o..(at + 1) * o].copy_from_slice(if t < len {
+                    &s.obs[i * o..(i + 1) * o]
+                } else {
+                    &s.next_obs[i * o..(i + 1) * o]
+                });
                 action[at * a..(at + 1) * a].copy_from_slice(&s.action[i * a..(i + 1) * a]);
-                reward[at] = s.reward[i];
+                reward[at] = if t < len { s.reward[i] } else { 0.0 };
                 terminated[at] = if s.terminated[i] { 1.0 } else { 0.0 };
+                valid[at] = if t < len { 1.0 } else { 0.0 };
                 if t == horizon - 1 {
                     let last = horizon * batch + b;
                     obs[last * o..(last + 1) * o].copy_from_slice(&s.next_obs[i * o..(i + 1) * o]);
@@ -187,6 +221,10 @@ impl SequenceReplay {
             actions: Tensor::from_vec(action, (horizon, batch, a), d)?,
             rewards: Tensor::from_vec(reward, (horizon, batch, 1), d)?,
             terminated: Tensor::from_vec(terminated, (horizon, batch, 1), d)?,
+            valid: self
+                .end_at_terminations
+                .then(|| Tensor::from_vec(valid, (horizon, batch, 1), d))
+                .transpose()?,
         }))
     }
 }
@@ -236,7 +274,7 @@ mod tests {
 
     #[test]
     fn windows_never_cross_an_episode_boundary_or_a_gap() {
-        let mut replay = SequenceReplay::new(2, 1, 64);
+        let mut replay = SequenceReplay::new(2, 1, 64, false);
         let mut rng = StdRng::seed_from_u64(0);
         let id_of = |reward: f32| reward as i32;
         // Short episodes (3 and 2 steps) around longer ones, on two streams, and a gap: episode 7
@@ -292,8 +330,77 @@ mod tests {
     }
 
     #[test]
+    fn a_window_may_end_at_a_termination_in_any_position() {
+        let mut replay = SequenceReplay::new(2, 1, 64, true);
+        let mut rng = StdRng::seed_from_u64(2);
+        // Episodes (observations [id, t], rewards id): 5 steps to a fall, 3 cut by the time
+        // limit, 2 to a fall (shorter than a window), 6 to a fall.
+        episode(&mut replay, (0, 0), 1.0, 5, true);
+        episode(&mut replay, (0, 0), 2.0, 3, false);
+        episode(&mut replay, (0, 0), 3.0, 2, true);
+        episode(&mut replay, (0, 0), 4.0, 6, true);
+        let (h, n) = (3, 512);
+        let batch = replay.sample(n, h, &mut rng).unwrap().unwrap();
+        let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let (obs, rewards) = (values(&batch.obs), values(&batch.rewards));
+        let terminated = values(&batch.terminated);
+        let valid = values(batch.valid.as_ref().expect("a mask comes with early ends"));
+        let lengths = [5, 3, 2, 6];
+        let mut fall_positions = std::collections::HashSet::new();
+        let mut ids = std::collections::HashSet::new();
+        for b in 0..n {
+            let (id, t0) = (obs[b * 2], obs[b * 2 + 1]);
+            ids.insert(id as usize);
+            let len = (0..h).take_while(|&t| valid[t * n + b] == 1.0).count();
+            assert!(
+                (len..h).all(|t| valid[t * n + b] == 0.0),
+                "window {b}: the mask is not a prefix"
+            );
+            for t in 0..=len {
+                let at = (t * n + b) * 2;
+                assert_eq!(
+                    (obs[at], obs[at + 1]),
+                    (id, t0 + t as f32),
+                    "window {b} leaves its episode or skips at t={t}"
+                );
+            }
+            for t in 0..len {
+                assert_eq!(rewards[t * n + b], id, "window {b} mixes episodes");
+                let last_of_episode = t0 as usize + t + 1 == lengths[id as usize - 1];
+                let falls = last_of_episode && id != 2.0;
+                assert_eq!(terminated[t * n + b] == 1.0, falls, "window {b}, t={t}");
+                if falls {
+                    fall_positions.insert(t);
+                }
+            }
+            if len < h {
+                assert_eq!(
+                    terminated[(len - 1) * n + b],
+                    1.0,
+                    "window {b} ends early without a termination"
+                );
+                for t in len..h {
+                    assert_eq!(rewards[t * n + b], 0.0, "padding carries a reward");
+                    let (at, end) = ((t + 1) * n + b, len * n + b);
+                    assert_eq!(obs[at * 2..at * 2 + 2], obs[end * 2..end * 2 + 2]);
+                }
+            }
+        }
+        let mut fall_positions: Vec<_> = fall_positions.into_iter().collect();
+        fall_positions.sort();
+        assert_eq!(
+            fall_positions,
+            [0, 1, 2],
+            "a fall at every position of a window"
+        );
+        let mut ids: Vec<_> = ids.into_iter().collect();
+        ids.sort();
+        assert_eq!(ids, [1, 2, 3, 4], "the 2-step episode fits a window now");
+    }
+
+    #[test]
     fn full_streams_drop_their_oldest_transitions() {
-        let mut replay = SequenceReplay::new(2, 1, 8);
+        let mut replay = SequenceReplay::new(2, 1, 8, false);
         episode(&mut replay, (0, 0), 1.0, 20, true);
         assert_eq!(replay.len(), 8);
         let mut rng = StdRng::seed_from_u64(1);

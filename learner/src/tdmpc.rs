@@ -8,6 +8,9 @@
 //! - episodic mode: a termination head on z_1 … z_H by binary cross-entropy;
 //! - with `encoded_coef` > 0, the value and termination losses once more on the encoded latents
 //!   h(s_t) (`Tdmpc::encoded_loss`, ours, not TD-MPC2's);
+//! - with `windows_end_at_terminations`, windows that end early at a fall, their padding masked
+//!   out of every loss above and of the policy's (`SubTrajectories::valid`; ours: TD-MPC2 samples
+//!   whole windows of one episode only);
 //!
 //! then the policy on the detached latents, maximising Q (scaled by its running 5–95 % range, as
 //! TD-MPC2 does so that one entropy weight fits every task's reward scale) plus an entropy bonus.
@@ -22,7 +25,7 @@ use rand::rngs::StdRng;
 use rand::seq::index::sample;
 
 /// A batch of sub-trajectories, time-major: `obs` `[H+1, B, obs]`, `actions` `[H, B, act]`,
-/// `rewards` and `terminated` (1.0 where s_{t+1} is terminal) `[H, B, 1]`.
+/// `rewards`, `terminated` (1.0 where s_{t+1} is terminal) and `valid` `[H, B, 1]`.
 #[derive(Debug)]
 pub struct SubTrajectories {
     /// Observations s_0 … s_H.
@@ -33,6 +36,40 @@ pub struct SubTrajectories {
     pub rewards: Tensor,
     /// 1.0 where the step ended the episode in a terminal state.
     pub terminated: Tensor,
+    /// 1.0 at the steps a loss may read, 0.0 at the padding after a window that ended early at
+    /// a termination (`tdmpc.windows_end_at_terminations`); `None`: every step is real.
+    pub valid: Option<Tensor>,
+}
+
+impl SubTrajectories {
+    /// `per_step` with this batch's padding zeroed ([`masked`]).
+    fn masked(&self, per_step: Tensor) -> cash_model::Result<Tensor> {
+        masked(per_step, self.valid.as_ref())
+    }
+}
+
+/// `per_step` (`[H, B, …]`, or `[H + 1, B, …]` over the latents z_0 … z_H) times the mask
+/// `valid` (`[H, B, 1]`; `None`: unchanged). Latent z_{t+1} is real where step t is, since it is
+/// predicted from a real action; z_0 always is. A masked element's gradient is exactly zero.
+fn masked(per_step: Tensor, valid: Option<&Tensor>) -> cash_model::Result<Tensor> {
+    let Some(valid) = valid else {
+        return Ok(per_step);
+    };
+    let steps = valid.dims()[0];
+    let valid = match per_step.dims()[0] {
+        n if n == steps => valid.clone(),
+        n if n == steps + 1 => Tensor::cat(&[&valid.get(0)?.ones_like()?.unsqueeze(0)?, valid], 0)?,
+        n => {
+            return Err(cash_model::ModelError::Layout(format!(
+                "a mask of {steps} steps cannot cover {n}"
+            )))
+        }
+    };
+    let valid = match per_step.rank() {
+        2 => valid.squeeze(2)?,
+        _ => valid,
+    };
+    Ok(per_step.broadcast_mul(&valid)?)
 }
 
 /// Means of the losses of one update.
@@ -191,7 +228,7 @@ impl Tdmpc {
         //    and every Q on all H latents at once; the losses are ρ^t-weighted means over t.
         let rho = self.rho_weights(horizon)?;
         let weighted = |per_element: Tensor| -> cash_model::Result<Tensor> {
-            Ok((per_element.mean((1, 2))? * &rho)?.mean_all()?)
+            Ok((batch.masked(per_element)?.mean((1, 2))? * &rho)?.mean_all()?)
         };
         let mut z = match &encoded {
             Some(all) => all.get(0)?,
@@ -220,7 +257,9 @@ impl Tdmpc {
         if self.model.episodic() {
             let next_latents = Tensor::stack(&latents[1..], 0)?;
             if let Some(logits) = self.model.termination_logit(&next_latents)? {
-                let loss = bce_with_logits(&logits, &batch.terminated)?;
+                let loss = batch
+                    .masked(bce_with_logits(&logits, &batch.terminated)?)?
+                    .mean_all()?;
                 total = (total + (&loss * c.termination_coef)?)?;
                 termination_loss = scalar(&loss)?;
             }
@@ -235,7 +274,7 @@ impl Tdmpc {
         self.model_opt.step(&grads)?;
 
         // 3. Policy on the detached latents: maximise scaled Q + entropy, ρ-weighted over time.
-        let policy_loss = self.policy_loss(&latents, &batch.actions, rng)?;
+        let policy_loss = self.policy_loss(&latents, &batch.actions, batch.valid.as_ref(), rng)?;
         let mut grads = policy_loss.backward()?;
         clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
         self.policy_opt.step(&grads)?;
@@ -312,11 +351,12 @@ impl Tdmpc {
     /// `mean_t ρ^t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over detached
     /// latents (only the policy's optimiser steps on it), plus `behaviour_coef` times the
     /// ρ-weighted mean of ‖π(z_t) − a_t‖² over the steps that have a replay action `actions`
-    /// (`[H, B, act]`; `tdmpc.behaviour_coef`).
+    /// (`[H, B, act]`; `tdmpc.behaviour_coef`); the padding that `valid` marks is left out of both.
     pub fn policy_loss(
         &mut self,
         latents: &[Tensor],
         actions: &Tensor,
+        valid: Option<&Tensor>,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let entropy_coef = self.config.entropy_coef;
@@ -329,7 +369,8 @@ impl Tdmpc {
         let q = self.two_q(&zs, &pi.action, QsFor::PolicyLoss, rng)?;
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
         let scale = self.scale.update(&first);
-        let per_step = ((pi.log_prob * entropy_coef)? - (q / scale)?)?.mean((1, 2))?;
+        let per_element = ((pi.log_prob * entropy_coef)? - (q / scale)?)?;
+        let per_step = masked(per_element, valid)?.mean((1, 2))?;
         let loss = (per_step * self.rho_weights(dims[0])?)?.mean_all()?;
         let coef = self.config.behaviour_coef;
         if coef == 0.0 {
@@ -338,8 +379,8 @@ impl Tdmpc {
         let steps = actions.dims()[0];
         let apart = (pi.action.narrow(0, 0, steps)? - actions)?
             .sqr()?
-            .sum(D::Minus1)?
-            .mean(1)?;
+            .sum(D::Minus1)?;
+        let apart = masked(apart, valid)?.mean(1)?;
         let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
         Ok((loss + (behaviour * coef)?)?)
     }
@@ -362,14 +403,16 @@ impl Tdmpc {
         let horizon = batch.actions.dims()[0];
         let states = encoded.narrow(0, 0, horizon)?;
         let value = self.value_loss(&states, &batch.actions, td_target, rng, |l| {
-            Ok(l.mean_all()?)
+            Ok(batch.masked(l)?.mean_all()?)
         })?;
         let mut loss = (value * c.value_coef)?;
         if let Some(logits) = self
             .model
             .termination_logit(&encoded.narrow(0, 1, horizon)?)?
         {
-            let termination = bce_with_logits(&logits, &batch.terminated)?;
+            let termination = batch
+                .masked(bce_with_logits(&logits, &batch.terminated)?)?
+                .mean_all()?;
             loss = (loss + (termination * c.termination_coef)?)?;
         }
         Ok(loss)
@@ -403,11 +446,11 @@ impl Tdmpc {
     }
 }
 
-/// Mean binary cross-entropy of `logits` against 0/1 `targets`, in the stable form
-/// `max(x, 0) − x·y + ln(1 + e^−|x|)`.
+/// Binary cross-entropy of `logits` against 0/1 `targets`, element by element, in the stable
+/// form `max(x, 0) − x·y + ln(1 + e^−|x|)`.
 fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> cash_model::Result<Tensor> {
     let softplus = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
-    Ok(((logits.relu()? - (logits * targets)?)? + softplus)?.mean_all()?)
+    Ok(((logits.relu()? - (logits * targets)?)? + softplus)?)
 }
 
 #[cfg(test)]
@@ -461,6 +504,7 @@ mod tests {
             actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
             rewards: Tensor::from_vec(rewards, (horizon, b, 1), d).unwrap(),
             terminated: Tensor::zeros((horizon, b, 1), cash_model::DType::F32, d).unwrap(),
+            valid: None,
         }
     }
 
@@ -594,6 +638,7 @@ mod tests {
                 .policy_loss(
                     &[z.detach()],
                     &data.actions.narrow(0, 0, 1).unwrap(),
+                    None,
                     &mut rng,
                 )
                 .unwrap()
@@ -694,6 +739,7 @@ mod tests {
             actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
             rewards: per_step(-5.0, 1.0),
             terminated: per_step(1.0, 0.0),
+            valid: None,
         }
     }
 
@@ -729,6 +775,86 @@ mod tests {
         // the never-falling value) as Walker2d's Q did; with it, −5 (seen: 0.02 and 5.8 apart).
         assert!(with < 0.5, "with the term: {with}");
         assert!(without > 2.0, "without it: {without}, with: {with}");
+    }
+
+    /// [`batch`] (`[H + 1, B, 5]` observations, 2-d actions) where window b ends early after
+    /// `len(b)` steps, terminal there, and its padding is filled with `fill`; `masked` false
+    /// leaves out the mask, as if the padding were real steps.
+    fn ending_early(
+        data: &SubTrajectories,
+        len: impl Fn(usize) -> usize,
+        fill: f32,
+        masked: bool,
+    ) -> SubTrajectories {
+        let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let (mut obs, mut actions) = (values(&data.obs), values(&data.actions));
+        let (mut rewards, mut terminated) = (values(&data.rewards), values(&data.terminated));
+        let (h, b) = (data.actions.dims()[0], data.actions.dims()[1]);
+        let mut valid = vec![1.0f32; h * b];
+        for w in 0..b {
+            let len = len(w);
+            terminated[(len - 1) * b + w] = 1.0;
+            for t in len..h {
+                valid[t * b + w] = 0.0;
+                rewards[t * b + w] = fill;
+                terminated[t * b + w] = 1.0;
+                actions[(t * b + w) * 2..(t * b + w + 1) * 2].fill(fill);
+                obs[((t + 1) * b + w) * 5..((t + 1) * b + w + 1) * 5].fill(fill);
+            }
+        }
+        let d = &Device::Cpu;
+        SubTrajectories {
+            obs: Tensor::from_vec(obs, data.obs.dims(), d).unwrap(),
+            actions: Tensor::from_vec(actions, data.actions.dims(), d).unwrap(),
+            rewards: Tensor::from_vec(rewards, data.rewards.dims(), d).unwrap(),
+            terminated: Tensor::from_vec(terminated, data.terminated.dims(), d).unwrap(),
+            valid: masked.then(|| Tensor::from_vec(valid, (h, b, 1), d).unwrap()),
+        }
+    }
+
+    #[test]
+    fn the_padding_after_an_early_end_reaches_no_loss_and_no_gradient() {
+        // Windows end after 1, 2 or 3 steps; two batches differ only in their padding's values.
+        // Every loss and every learnt tensor (networks, optimiser moments, Q scale) must come
+        // out bit-identical; without the mask the padding would change them.
+        let s = episodic(&shape(TdmpcFormulation::TdMpc2));
+        let config = TdmpcConfig {
+            encoded_coef: 1.0,
+            behaviour_coef: 1.0,
+            ..s.config.clone()
+        };
+        let data = batch(&mut StdRng::seed_from_u64(12), 3, 48);
+        let run = |fill: f32, masked: bool| {
+            let model = WorldModel::new(&s, 7, &Device::Cpu).unwrap();
+            let mut learner = Tdmpc::new(model, &config).unwrap();
+            let data = ending_early(&data, |w| 1 + w % 3, fill, masked);
+            let mut rng = StdRng::seed_from_u64(13);
+            let stats: Vec<[f32; 5]> = (0..4)
+                .map(|_| {
+                    let st = learner.update(&data, &mut rng).unwrap();
+                    [
+                        st.consistency,
+                        st.reward,
+                        st.value,
+                        st.policy,
+                        st.termination,
+                    ]
+                })
+                .collect();
+            let state: Vec<Vec<f32>> = learner
+                .state_tensors()
+                .unwrap()
+                .iter()
+                .map(|(_, t)| t.flatten_all().unwrap().to_vec1().unwrap())
+                .collect();
+            (stats, state)
+        };
+        let (a, b) = (run(0.5, true), run(-3.0, true));
+        assert_eq!(a.0, b.0, "the padding changed a loss");
+        assert!(a.1 == b.1, "the padding changed a learnt tensor");
+        let (c, d) = (run(0.5, false), run(-3.0, false));
+        assert_ne!(c.0, d.0, "unmasked, the padding would count");
+        assert_ne!(a.0, c.0, "the mask changes nothing");
     }
 
     #[test]

@@ -97,6 +97,14 @@ pub struct TdmpcConfig {
     /// nowhere, yet the previous step's TD target and the planner read Q there.
     /// 0 (default): TD-MPC2's losses.
     pub encoded_coef: f64,
+    /// Sub-trajectories may end early at a termination: a terminal transition may sit at any
+    /// position of a window, and the steps after it (padding) count in no loss. TD-MPC2's sampler
+    /// (as ours when false) takes only whole windows of one episode, so a fall is always the
+    /// *last* step of its one window: the termination head learns it only at unroll depth H and
+    /// the value only at the latent unrolled H − 1 times, while the planner reads both after one
+    /// step. With this on, each fall is in H windows, once at every depth. false (default):
+    /// TD-MPC2's windows.
+    pub windows_end_at_terminations: bool,
 }
 
 impl TdmpcConfig {
@@ -143,6 +151,7 @@ impl TdmpcConfig {
             termination_coef: 1.0,
             behaviour_coef: 0.0,
             encoded_coef: 0.0,
+            windows_end_at_terminations: false,
         }
     }
 
