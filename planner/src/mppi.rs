@@ -4,7 +4,7 @@
 //! For each environment: encode s to z; roll `policy_trajectories` action sequences out with π;
 //! then `iterations` times sample `samples` sequences around the mean (clamped to [-1, 1]), score
 //! every sequence by `Σ γ^t R(z_t, a_t) + γ^H·Q(z_H, π(z_H))` (Q: the mean of two of the ensemble,
-//! at π's mean action),
+//! less `q_pessimism` times half their gap, at π's mean action),
 //! keep the `elites` best, and move the mean and std to their exp(temperature·(score − max))-
 //! weighted moments (std clamped to [min_std, max_std]). The executed action is an elite's first
 //! action drawn by weight (plus std noise when exploring); the mean, shifted one step, warm-starts
@@ -134,7 +134,14 @@ pub fn plan_with_pair(
                 }
             }
         }
-        let value = estimate_value(model, &z0, &actions, h, step.discount, pair)?;
+        let value = estimate_value(
+            model,
+            &z0,
+            &actions,
+            h,
+            (step.discount, config.q_pessimism),
+            pair,
+        )?;
         // Elites and their weights, per environment.
         for e in 0..b {
             let scores = &value[e * per_env..(e + 1) * per_env];
@@ -190,8 +197,9 @@ pub fn plan_with_pair(
 /// memory (paper preset, 16 environments: 1.55 → 1.94 env plans/s, `deploy/cash bench planner`).
 const VALUE_ROWS: usize = 1024;
 
-/// `Σ_t γ^t R(z_t, a_t) + γ^H · ½(Q_i + Q_j)(z_H, π(z_H))` for every row of `z0`, actions
-/// `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows. In episodic mode, as TD-MPC2 plans, a
+/// `Σ_t γ^t R(z_t, a_t) + γ^H · (½(Q_i + Q_j) − κ·½|Q_i − Q_j|)(z_H, π(z_H))` for every row of
+/// `z0`, actions `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows; `(γ, κ)` is
+/// `(discount, pessimism)` (`planner.q_pessimism`; κ = 0 is TD-MPC2's value). In episodic mode, as TD-MPC2 plans, a
 /// row whose latent the termination head calls terminal (logit > 0) adds no reward or value after
 /// it: a 0/1 mask multiplies every later term, so no row takes a branch of its own.
 pub fn estimate_value(
@@ -199,7 +207,7 @@ pub fn estimate_value(
     z0: &Tensor,
     actions: &[f32],
     horizon: usize,
-    discount: f64,
+    (discount, pessimism): (f64, f64),
     pair: [usize; 2],
 ) -> cash_model::Result<Vec<f32>> {
     let n = z0.dims()[0];
@@ -232,7 +240,13 @@ pub fn estimate_value(
         let zeros = Tensor::zeros((len, a), cash_model::DType::F32, &Device::Cpu)?;
         let pi = model.pi(&z, &zeros)?.action;
         let [q1, q2] = model.q_values(&z, &pi, false, pair)?;
-        let q = masked(((q1 + q2)? * 0.5)?, &alive)?;
+        let gap = (&q1 - &q2)?.abs()?;
+        let q = ((q1 + q2)? * 0.5)?;
+        let q = match pessimism {
+            0.0 => q,
+            k => (q - (gap * (0.5 * k))?)?,
+        };
+        let q = masked(q, &alive)?;
         out.extend(rows(&(total + (q * weight)?)?)?);
     }
     Ok(out)

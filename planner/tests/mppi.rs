@@ -270,12 +270,11 @@ fn with_termination_bias(bias: f32) -> WorldModel {
     m
 }
 
-#[test]
-fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
-    const ROWS: usize = 5;
-    let mut rng = StdRng::seed_from_u64(5);
-    let observations = standard_normal(&mut rng, &[ROWS, 4]).unwrap();
-    let actions: Vec<f32> = standard_normal(&mut rng, &[H * ROWS, 2])
+/// `rows` random observations and H steps of random actions in (-1, 1) for each, time-major.
+fn random_rows(rows: usize, seed: u64) -> (Tensor, Vec<f32>) {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let observations = standard_normal(&mut rng, &[rows, 4]).unwrap();
+    let actions = standard_normal(&mut rng, &[H * rows, 2])
         .unwrap()
         .tanh()
         .unwrap()
@@ -283,9 +282,16 @@ fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
         .unwrap()
         .to_vec1()
         .unwrap();
+    (observations, actions)
+}
+
+#[test]
+fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
+    const ROWS: usize = 5;
+    let (observations, actions) = random_rows(ROWS, 5);
     let value = |m: &WorldModel| {
         let z0 = m.encode(&observations).unwrap();
-        estimate_value(m, &z0, &actions, H, 0.99, [0, 1]).unwrap()
+        estimate_value(m, &z0, &actions, H, (0.99, 0.0), [0, 1]).unwrap()
     };
     let fires = with_termination_bias(100.0);
     let z0 = fires.encode(&observations).unwrap();
@@ -309,4 +315,52 @@ fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
         never.iter().zip(&got).any(|(x, y)| (x - y).abs() > 1e-3),
         "the later terms matter"
     );
+}
+
+#[test]
+fn pessimism_lowers_a_plan_s_value_by_half_the_pair_s_gap_at_its_end() {
+    const ROWS: usize = 6;
+    let m = model(4);
+    let (observations, actions) = random_rows(ROWS, 8);
+    let z0 = m.encode(&observations).unwrap();
+    let value = |kappa: f64, pair: [usize; 2]| {
+        estimate_value(&m, &z0, &actions, H, (0.99, kappa), pair).unwrap()
+    };
+    // The gap, recomputed: the model rolled out by hand to z_H, π's mean there, both Qs.
+    let mut z = z0.clone();
+    for t in 0..H {
+        let a = Tensor::from_vec(
+            actions[t * ROWS * 2..(t + 1) * ROWS * 2].to_vec(),
+            (ROWS, 2),
+            &Device::Cpu,
+        )
+        .unwrap();
+        z = m.next(&z, &a).unwrap();
+    }
+    let pi = m.pi_mean(&z).unwrap();
+    let [q0, q1] = m.q_values(&z, &pi, false, [0, 1]).unwrap();
+    let gaps: Vec<f32> = (q0 - q1)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let (mean, min, doubled) = (value(0.0, [0, 1]), value(1.0, [0, 1]), value(2.0, [0, 1]));
+    let end_weight = 0.99f32.powi(H as i32);
+    for r in 0..ROWS {
+        let want = end_weight * 0.5 * gaps[r];
+        assert!((mean[r] - min[r] - want).abs() < 1e-4, "row {r}: κ = 1");
+        assert!(
+            (mean[r] - doubled[r] - 2.0 * want).abs() < 1e-4,
+            "row {r}: κ = 2"
+        );
+    }
+    assert!(
+        gaps.iter().any(|&g| g > 1e-3),
+        "the two Qs differ somewhere"
+    );
+    // One member twice has no gap to be pessimistic about.
+    assert_eq!(value(1.0, [0, 0]), value(0.0, [0, 0]));
 }

@@ -28,6 +28,12 @@ pub struct PlannerConfig {
     pub min_std: f64,
     /// Upper bound of the sampling standard deviation.
     pub max_std: f64,
+    /// Pessimism κ of the value a plan ends in: ½(Q_i + Q_j) − κ·½|Q_i − Q_j| of the plan's two
+    /// ensemble members. 0 (default): TD-MPC2's mean of the two; 1: their minimum, as the TD
+    /// targets take. Why a knob: MPPI picks the best of ~3 000 scored sequences, so it finds the
+    /// actions where the value overestimates most (a Walker2d-v5 run's plans fell where its
+    /// policy prior alone walked, docs/results.md); the members' disagreement marks such places.
+    pub q_pessimism: f64,
     /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
     /// `horizon_start` to `tdmpc.horizon` and the lower std bound falls from `min_std_start` to
     /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
@@ -78,6 +84,7 @@ impl Default for PlannerConfig {
             temperature: 0.5,
             min_std: 0.05,
             max_std: 2.0,
+            q_pessimism: 0.0,
             schedule_steps: 0,
             horizon_start: 1,
             min_std_start: 0.5,
@@ -126,6 +133,11 @@ impl PlannerConfig {
             p.min_std_start.is_finite() && p.min_std_start > 0.0 && p.min_std_start <= p.max_std,
             "planner.min_std_start",
             "must be positive and ≤ planner.max_std",
+        )?;
+        check(
+            p.q_pessimism.is_finite() && p.q_pessimism >= 0.0,
+            "planner.q_pessimism",
+            "must be a non-negative number",
         )?;
         check(
             p.eval_threads <= 256,
