@@ -134,14 +134,12 @@ pub fn plan_with_pair(
                 }
             }
         }
-        let value = estimate_value(
-            model,
-            &z0,
-            &actions,
-            h,
-            (step.discount, config.q_pessimism),
-            pair,
-        )?;
+        let scoring = Scoring {
+            discount: step.discount,
+            q_pessimism: config.q_pessimism,
+            prior_coef: config.prior_coef,
+        };
+        let value = estimate_value(model, &z0, &actions, h, scoring, pair)?;
         // Elites and their weights, per environment.
         for e in 0..b {
             let scores = &value[e * per_env..(e + 1) * per_env];
@@ -197,19 +195,47 @@ pub fn plan_with_pair(
 /// memory (paper preset, 16 environments: 1.55 → 1.94 env plans/s, `deploy/cash bench planner`).
 const VALUE_ROWS: usize = 1024;
 
-/// `Σ_t γ^t R(z_t, a_t) + γ^H · (½(Q_i + Q_j) − κ·½|Q_i − Q_j|)(z_H, π(z_H))` for every row of
-/// `z0`, actions `[H][rows][act]`, in chunks of [`VALUE_ROWS`] rows; `(γ, κ)` is
-/// `(discount, pessimism)` (`planner.q_pessimism`; κ = 0 is TD-MPC2's value). In episodic mode, as TD-MPC2 plans, a
-/// row whose latent the termination head calls terminal (logit > 0) adds no reward or value after
-/// it: a 0/1 mask multiplies every later term, so no row takes a branch of its own.
+/// How [`estimate_value`] scores a sequence, beside the model: γ and the two `[planner]` terms.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scoring {
+    /// Discount γ.
+    pub discount: f64,
+    /// κ, `planner.q_pessimism`.
+    pub q_pessimism: f64,
+    /// λ, `planner.prior_coef`.
+    pub prior_coef: f64,
+}
+
+impl Scoring {
+    /// TD-MPC2's score at discount `discount`: κ = λ = 0.
+    pub fn tdmpc2(discount: f64) -> Self {
+        Self {
+            discount,
+            q_pessimism: 0.0,
+            prior_coef: 0.0,
+        }
+    }
+}
+
+/// `Σ_t γ^t (R(z_t, a_t) − λ·mean_j (a_t − π̄(z_t))_j²) + γ^H · (½(Q_i + Q_j) − κ·½|Q_i − Q_j|)(z_H,
+/// π̄(z_H))` for every row of `z0` (π̄: π's mean), actions `[H][rows][act]`, in chunks of
+/// [`VALUE_ROWS`] rows; κ = λ = 0 is TD-MPC2's score ([`Scoring`]). In episodic mode, as TD-MPC2
+/// plans, a row whose latent the termination head calls terminal (logit > 0) adds no reward,
+/// penalty or value after it: a 0/1 mask multiplies every later term, so no row takes a branch
+/// of its own.
 pub fn estimate_value(
     model: &WorldModel,
     z0: &Tensor,
     actions: &[f32],
     horizon: usize,
-    (discount, pessimism): (f64, f64),
+    scoring: Scoring,
     pair: [usize; 2],
 ) -> cash_model::Result<Vec<f32>> {
+    let Scoring {
+        discount,
+        q_pessimism: pessimism,
+        prior_coef,
+    } = scoring;
     let n = z0.dims()[0];
     let a = model.shape.act_dim;
     let two_hot = model.two_hot();
@@ -228,7 +254,11 @@ pub fn estimate_value(
         for t in 0..horizon {
             let rows_t = &actions[(t * n + start) * a..(t * n + start + len) * a];
             let act = tensor(rows_t.to_vec(), len, a)?;
-            let reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
+            let mut reward = two_hot.decode(&model.reward_logits(&z, &act)?)?;
+            if prior_coef > 0.0 {
+                let apart = (&act - model.pi_mean(&z)?)?.sqr()?.mean_keepdim(1)?;
+                reward = (reward - (apart * prior_coef)?)?;
+            }
             total = (total + (masked(reward, &alive)? * weight)?)?;
             z = model.next(&z, &act)?;
             if let Some(logit) = model.termination_logit(&z)? {

@@ -6,7 +6,7 @@
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::{standard_normal, Device, Tensor};
 use cash_planner::method::plan_in_shares;
-use cash_planner::mppi::{draw_q_pair, estimate_value, plan, plan_with_pair, PlanStep};
+use cash_planner::mppi::{draw_q_pair, estimate_value, plan, plan_with_pair, PlanStep, Scoring};
 use cash_planner::sampling::WarmStart;
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
 use rand::rngs::StdRng;
@@ -291,7 +291,7 @@ fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
     let (observations, actions) = random_rows(ROWS, 5);
     let value = |m: &WorldModel| {
         let z0 = m.encode(&observations).unwrap();
-        estimate_value(m, &z0, &actions, H, (0.99, 0.0), [0, 1]).unwrap()
+        estimate_value(m, &z0, &actions, H, Scoring::tdmpc2(0.99), [0, 1]).unwrap()
     };
     let fires = with_termination_bias(100.0);
     let z0 = fires.encode(&observations).unwrap();
@@ -317,6 +317,18 @@ fn a_trajectory_that_terminates_at_step_one_scores_its_first_reward_alone() {
     );
 }
 
+/// The latents z_0 … z_H of `actions` (`[H][rows][2]`, time-major) rolled out by hand from `z0`.
+fn rolled_out(m: &WorldModel, z0: &Tensor, actions: &[f32]) -> Vec<Tensor> {
+    let rows = z0.dims()[0];
+    let mut zs = vec![z0.clone()];
+    for t in 0..H {
+        let step = &actions[t * rows * 2..(t + 1) * rows * 2];
+        let a = Tensor::from_vec(step.to_vec(), (rows, 2), &Device::Cpu).unwrap();
+        zs.push(m.next(&zs[t], &a).unwrap());
+    }
+    zs
+}
+
 #[test]
 fn pessimism_lowers_a_plan_s_value_by_half_the_pair_s_gap_at_its_end() {
     const ROWS: usize = 6;
@@ -324,19 +336,14 @@ fn pessimism_lowers_a_plan_s_value_by_half_the_pair_s_gap_at_its_end() {
     let (observations, actions) = random_rows(ROWS, 8);
     let z0 = m.encode(&observations).unwrap();
     let value = |kappa: f64, pair: [usize; 2]| {
-        estimate_value(&m, &z0, &actions, H, (0.99, kappa), pair).unwrap()
+        let scoring = Scoring {
+            q_pessimism: kappa,
+            ..Scoring::tdmpc2(0.99)
+        };
+        estimate_value(&m, &z0, &actions, H, scoring, pair).unwrap()
     };
     // The gap, recomputed: the model rolled out by hand to z_H, π's mean there, both Qs.
-    let mut z = z0.clone();
-    for t in 0..H {
-        let a = Tensor::from_vec(
-            actions[t * ROWS * 2..(t + 1) * ROWS * 2].to_vec(),
-            (ROWS, 2),
-            &Device::Cpu,
-        )
-        .unwrap();
-        z = m.next(&z, &a).unwrap();
-    }
+    let z = rolled_out(&m, &z0, &actions).pop().unwrap();
     let pi = m.pi_mean(&z).unwrap();
     let [q0, q1] = m.q_values(&z, &pi, false, [0, 1]).unwrap();
     let gaps: Vec<f32> = (q0 - q1)
@@ -363,4 +370,60 @@ fn pessimism_lowers_a_plan_s_value_by_half_the_pair_s_gap_at_its_end() {
     );
     // One member twice has no gap to be pessimistic about.
     assert_eq!(value(1.0, [0, 0]), value(0.0, [0, 0]));
+}
+
+#[test]
+fn the_prior_term_costs_each_step_its_discounted_distance_from_pi_s_mean() {
+    const ROWS: usize = 6;
+    let m = model(5);
+    let (observations, actions) = random_rows(ROWS, 9);
+    let z0 = m.encode(&observations).unwrap();
+    let value = |lambda: f64, actions: &[f32]| {
+        let scoring = Scoring {
+            prior_coef: lambda,
+            ..Scoring::tdmpc2(0.99)
+        };
+        estimate_value(&m, &z0, actions, H, scoring, [0, 1]).unwrap()
+    };
+    // The penalty recomputed: Σ_t γ^t mean_j (a_t − π̄(z_t))_j² along the rolled-out latents.
+    let zs = rolled_out(&m, &z0, &actions);
+    let mut penalty = [0.0f32; ROWS];
+    for (t, z) in zs.iter().enumerate().take(H) {
+        let pi: Vec<f32> = m
+            .pi_mean(z)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (r, p) in penalty.iter_mut().enumerate() {
+            let at = t * ROWS * 2 + r * 2;
+            let apart: f32 = (0..2)
+                .map(|j| (actions[at + j] - pi[r * 2 + j]).powi(2))
+                .sum();
+            *p += 0.99f32.powi(t as i32) * apart / 2.0;
+        }
+    }
+    let (free, costed) = (value(0.0, &actions), value(3.0, &actions));
+    for r in 0..ROWS {
+        let want = 3.0 * penalty[r];
+        assert!((free[r] - costed[r] - want).abs() < 1e-4, "row {r}");
+    }
+    assert!(
+        penalty.iter().all(|&p| p > 1e-3),
+        "random actions are away from π"
+    );
+    // π's own mean, step by step, costs nothing whatever λ.
+    let mut z = z0.clone();
+    let mut own = vec![0.0f32; H * ROWS * 2];
+    for t in 0..H {
+        let pi = m.pi_mean(&z).unwrap();
+        own[t * ROWS * 2..(t + 1) * ROWS * 2]
+            .copy_from_slice(&pi.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        z = m.next(&z, &pi).unwrap();
+    }
+    let (a, b) = (value(0.0, &own), value(100.0, &own));
+    for r in 0..ROWS {
+        assert!((a[r] - b[r]).abs() < 1e-4, "row {r}: {} vs {}", a[r], b[r]);
+    }
 }

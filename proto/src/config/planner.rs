@@ -34,6 +34,13 @@ pub struct PlannerConfig {
     /// actions where the value overestimates most (a Walker2d-v5 run's plans fell where its
     /// policy prior alone walked, docs/results.md); the members' disagreement marks such places.
     pub q_pessimism: f64,
+    /// Weight λ of a penalty λ·mean_j (a_t − π̄(z_t))_j² on every planned step's distance from the
+    /// policy prior's mean π̄ at the step's latent, subtracted from its reward, so that the plan
+    /// departs from π only where the model's gain outweighs it (after LOOP's actor-regularised
+    /// control, which plans within a trust region of its policy). Why: a model trained on data
+    /// near one policy knows little of actions far from it, and MPPI's best-scored samples are
+    /// found there. 0 (default): TD-MPC2's score.
+    pub prior_coef: f64,
     /// TD-MPC's schedules: over this many env steps of the run the horizon grows linearly from
     /// `horizon_start` to `tdmpc.horizon` and the lower std bound falls from `min_std_start` to
     /// `min_std` (TD-MPC: over 25 000 of its agent steps, 1 → 5, 0.5 → 0.05; at action repeat
@@ -85,6 +92,7 @@ impl Default for PlannerConfig {
             min_std: 0.05,
             max_std: 2.0,
             q_pessimism: 0.0,
+            prior_coef: 0.0,
             schedule_steps: 0,
             horizon_start: 1,
             min_std_start: 0.5,
@@ -137,6 +145,11 @@ impl PlannerConfig {
         check(
             p.q_pessimism.is_finite() && p.q_pessimism >= 0.0,
             "planner.q_pessimism",
+            "must be a non-negative number",
+        )?;
+        check(
+            p.prior_coef.is_finite() && p.prior_coef >= 0.0,
+            "planner.prior_coef",
             "must be a non-negative number",
         )?;
         check(
