@@ -46,9 +46,17 @@ impl SubTrajectories {
     fn masked(&self, per_step: Tensor) -> cash_model::Result<Tensor> {
         masked(per_step, self.valid.as_ref())
     }
+
+    /// The termination loss of `logits` (`[H, B, 1]`) against the steps' flags: the mean binary
+    /// cross-entropy over the real steps' elements.
+    fn termination_loss(&self, logits: &Tensor) -> cash_model::Result<Tensor> {
+        Ok(self
+            .masked(bce_with_logits(logits, &self.terminated)?)?
+            .mean_all()?)
+    }
 }
 
-/// `per_step` (`[H, B, …]`, or `[H + 1, B, …]` over the latents z_0 … z_H) times the mask
+/// `per_step` (`[H, B, 1]`, or `[H + 1, B, 1]` over the latents z_0 … z_H) times the mask
 /// `valid` (`[H, B, 1]`; `None`: unchanged). Latent z_{t+1} is real where step t is, since it is
 /// predicted from a real action; z_0 always is. A masked element's gradient is exactly zero.
 fn masked(per_step: Tensor, valid: Option<&Tensor>) -> cash_model::Result<Tensor> {
@@ -64,10 +72,6 @@ fn masked(per_step: Tensor, valid: Option<&Tensor>) -> cash_model::Result<Tensor
                 "a mask of {steps} steps cannot cover {n}"
             )))
         }
-    };
-    let valid = match per_step.rank() {
-        2 => valid.squeeze(2)?,
-        _ => valid,
     };
     Ok(per_step.broadcast_mul(&valid)?)
 }
@@ -257,9 +261,7 @@ impl Tdmpc {
         if self.model.episodic() {
             let next_latents = Tensor::stack(&latents[1..], 0)?;
             if let Some(logits) = self.model.termination_logit(&next_latents)? {
-                let loss = batch
-                    .masked(bce_with_logits(&logits, &batch.terminated)?)?
-                    .mean_all()?;
+                let loss = batch.termination_loss(&logits)?;
                 total = (total + (&loss * c.termination_coef)?)?;
                 termination_loss = scalar(&loss)?;
             }
@@ -379,8 +381,8 @@ impl Tdmpc {
         let steps = actions.dims()[0];
         let apart = (pi.action.narrow(0, 0, steps)? - actions)?
             .sqr()?
-            .sum(D::Minus1)?;
-        let apart = masked(apart, valid)?.mean(1)?;
+            .sum_keepdim(D::Minus1)?;
+        let apart = masked(apart, valid)?.mean((1, 2))?;
         let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
         Ok((loss + (behaviour * coef)?)?)
     }
@@ -410,9 +412,7 @@ impl Tdmpc {
             .model
             .termination_logit(&encoded.narrow(0, 1, horizon)?)?
         {
-            let termination = batch
-                .masked(bce_with_logits(&logits, &batch.terminated)?)?
-                .mean_all()?;
+            let termination = batch.termination_loss(&logits)?;
             loss = (loss + (termination * c.termination_coef)?)?;
         }
         Ok(loss)
