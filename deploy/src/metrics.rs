@@ -238,6 +238,9 @@ pub struct MetricsWriter {
     /// metrics.csv's columns.
     columns: Vec<String>,
     started: Instant,
+    /// The run's wall-clock before this start: the last row's `wall_s` of a continued file, so
+    /// that `wall_s` counts the run's seconds across its starts (0 for a new file).
+    carried_s: f64,
     /// How many train values the run's algorithm names.
     named: usize,
 }
@@ -254,16 +257,24 @@ impl MetricsWriter {
         algorithm: Algorithm,
     ) -> anyhow::Result<Self> {
         let header = csv_header(algorithm);
+        let mut carried_s = 0.0;
         if path.exists() {
             adopt_header(path, &header)?;
+            carried_s = continued_wall_s(path)?;
         }
         Ok(Self {
             file: cash_proto::process::append_csv(path, &header).map_err(anyhow::Error::msg)?,
             events: tensorboard_dir.map(EventWriter::create).transpose()?,
             columns: header.split(',').map(str::to_string).collect(),
             started: Instant::now(),
+            carried_s,
             named: algorithm.train_columns().len(),
         })
+    }
+
+    /// The run's wall-clock seconds: those of its earlier starts and this one's so far.
+    pub fn run_seconds(&self) -> f64 {
+        self.carried_s + self.started.elapsed().as_secs_f64()
     }
 
     /// Appends one accepted record; `env_steps` is the run's total at that moment.
@@ -284,7 +295,7 @@ impl MetricsWriter {
 
     /// The fields of a record's row, in the order of the header.
     fn fields(&self, kind: MetricKind, r: &MetricsSample, env_steps: u64) -> Vec<String> {
-        let t = self.started.elapsed().as_secs_f64();
+        let t = self.run_seconds();
         // An empty field where there is nothing to report (NaN from the learner, or a column of
         // another kind of row).
         let field = |x: f32| {
@@ -326,7 +337,7 @@ impl MetricsWriter {
         env_steps: u64,
         updates: u64,
     ) -> std::io::Result<()> {
-        let t = self.started.elapsed().as_secs_f64();
+        let t = self.run_seconds();
         let cause = cause.replace(',', ";");
         let empty = ",".repeat(self.named + 5);
         writeln!(
@@ -368,6 +379,40 @@ fn unix_seconds() -> f64 {
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap_or_default()
         .as_secs_f64()
+}
+
+/// The `wall_s` of the last row of the existing metrics.csv at `path` (0 if it has none), after
+/// cutting off a last row that a kill left without its line end: appending to it would merge
+/// the next row into it, and its fields are not all there.
+fn continued_wall_s(path: &Path) -> anyhow::Result<f64> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+    let whole = text.rfind('\n').map_or(0, |i| i + 1);
+    if whole < text.len() {
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(path)
+            .and_then(|f| f.set_len(whole as u64).map(|()| f))
+            .map_err(|e| {
+                anyhow::anyhow!("{}: cutting its unfinished last row: {e}", path.display())
+            })?;
+        file.sync_all()?;
+        tracing::warn!(path = %path.display(), row = &text[whole..], "metrics.csv's unfinished last row cut off");
+    }
+    let Some(last) = text[..whole].lines().skip(1).last() else {
+        return Ok(0.0);
+    };
+    let first = last.split(',').next().unwrap_or_default();
+    first
+        .parse::<f64>()
+        .ok()
+        .filter(|t| t.is_finite() && *t >= 0.0)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: its last row `{last}` does not begin with a wall_s in seconds",
+                path.display()
+            )
+        })
 }
 
 /// Makes the existing metrics.csv at `path` carry `header` (see [`MetricsWriter::open`]).
@@ -607,5 +652,48 @@ mod tests {
             .to_string();
         assert!(e.contains("metrics.csv") && e.contains("value_loss"), "{e}");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
+    }
+
+    #[test]
+    fn a_continued_file_counts_the_run_s_seconds_on_and_its_cut_last_row_is_dropped() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.csv");
+        let fresh = MetricsWriter::open(&path, None, Algorithm::Sac).unwrap();
+        assert!(fresh.run_seconds() < 60.0, "a new file starts at 0");
+        drop(fresh);
+        let header = csv_header(Algorithm::Sac);
+        let whole = "8331.040,episode,0,55550,0,302.5,188,,,,,,,";
+        // Killed while writing its next row: no line end.
+        std::fs::write(&path, format!("{header}\n{whole}\n9000.5,trai")).unwrap();
+        let mut csv = MetricsWriter::open(&path, None, Algorithm::Sac).unwrap();
+        let t = csv.run_seconds();
+        assert!((8331.04..8391.04).contains(&t), "{t}");
+        csv.write(
+            MetricKind::Episode,
+            &record(MetricKind::Episode, 0, 55600, 10.0),
+            55600,
+        )
+        .unwrap();
+        drop(csv);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3, "{text}");
+        assert_eq!(lines[1], whole);
+        let wall: f64 = lines[2].split(',').next().unwrap().parse().unwrap();
+        assert!((8331.04..8391.04).contains(&wall), "{}", lines[2]);
+        assert!(lines[2].contains(",episode,0,55600,"), "{}", lines[2]);
+
+        // A last row that holds no time is named, and the file left as it was.
+        let bad = format!("{header}\nsoon,episode,0,1,0,1,1,,,,,,,\n");
+        std::fs::write(&path, &bad).unwrap();
+        let e = MetricsWriter::open(&path, None, Algorithm::Sac)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("metrics.csv") && e.contains("soon,episode"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), bad);
     }
 }

@@ -23,8 +23,12 @@ pub struct StepRate {
 
 impl StepRate {
     /// Takes the run's count `steps` at `now`; the rate over the last [`RATE_WINDOW`] (`None`
-    /// until some time has passed).
+    /// until some time has passed). A count of 0 is no report yet: a resumed run's first report
+    /// is its whole count so far, which a window from 0 would take for one interval's steps.
     pub fn observe(&mut self, now: Instant, steps: u64) -> Option<f64> {
+        if steps == 0 {
+            return None;
+        }
         self.seen.push_back((now, steps));
         // Keep one sample at or beyond the window's start, so the window is always spanned.
         while self
@@ -160,9 +164,9 @@ mod tests {
     fn the_rate_spans_the_recent_window_and_the_eta_follows_from_it() {
         let t0 = Instant::now();
         let mut rate = StepRate::default();
-        assert_eq!(rate.observe(t0, 0), None, "no time has passed");
+        assert_eq!(rate.observe(t0, 10), None, "no time has passed");
         let at = |s: u64| t0 + Duration::from_secs(s);
-        assert_eq!(rate.observe(at(10), 100), Some(10.0));
+        assert_eq!(rate.observe(at(10), 110), Some(10.0));
         // A slower minute after a fast one: the rate follows the recent window, not the start.
         rate.observe(at(120), 1_200);
         let recent = rate.observe(at(240), 1_800).unwrap();
@@ -179,5 +183,16 @@ mod tests {
             "5.0 env steps/s | return - | eval 250.0 | 900 updates, 4 upd/s | ETA 0:30:00"
         );
         assert!(fields(&stats, 10_800, None).ends_with("ETA -"));
+    }
+
+    #[test]
+    fn a_resumed_run_s_rate_counts_from_its_first_report_not_from_zero() {
+        let t0 = Instant::now();
+        let at = |s: u64| t0 + Duration::from_secs(s);
+        let mut rate = StepRate::default();
+        // The actors have not reported yet, then report the 55 000 steps of the earlier starts.
+        assert_eq!(rate.observe(t0, 0), None);
+        assert_eq!(rate.observe(at(10), 55_000), None, "one report is no rate");
+        assert_eq!(rate.observe(at(20), 55_080), Some(8.0));
     }
 }

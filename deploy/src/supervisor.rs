@@ -50,11 +50,11 @@ pub struct RunOutcome {
     pub last_eval: Option<f64>,
     /// Restarts of crashed processes.
     pub restarts: u32,
-    /// Wall time in seconds.
+    /// The run's wall-clock seconds, over all its starts (metrics.csv's `wall_s`).
     pub wall_s: f64,
     /// Whether the run stopped because it was asked to (signal) before finishing.
     pub interrupted: bool,
-    /// Every restart: process, how it had exited, seconds into this session.
+    /// Every restart: process, how it had exited, the run's wall-clock seconds then.
     #[serde(default)]
     pub restart_log: Vec<(String, String, f64)>,
     /// The run had finished before this start: nothing was run, the outcome is the one recorded.
@@ -254,7 +254,6 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     )?;
     let mut stats = RunStats::new(config.actor.count, config.learner.algorithm);
     let mut progress = Progress::new(config.run.total_env_steps);
-    let started = Instant::now();
 
     for p in &mut procs {
         spawn(p, &dir, &exit_tx)?;
@@ -306,7 +305,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
                     tracing::warn!(process = %p.name, status = %exit.status, restart_in_ms = wait.as_millis() as u64, "process exited; restarting");
                     progress.println(format!("{} exited ({}); restarting in {} ms", p.name, exit.status, wait.as_millis()));
                     csv.write_restart(&p.name, &exit.status, stats.env_steps(), stats.updates)?;
-                    restart_log.push((p.name.clone(), exit.status.clone(), started.elapsed().as_secs_f64()));
+                    restart_log.push((p.name.clone(), exit.status.clone(), csv.run_seconds()));
                     p.recent_restarts.push_back(now);
                     p.restart_at = Some(now + wait);
                 }
@@ -401,7 +400,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         updates: stats.updates,
         last_eval: stats.evals.last().map(|e| e.1),
         restarts: restart_log.len() as u32,
-        wall_s: started.elapsed().as_secs_f64(),
+        wall_s: csv.run_seconds(),
         interrupted,
         restart_log,
         already_finished: false,

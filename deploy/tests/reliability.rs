@@ -326,6 +326,14 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     let event_files = std::fs::read_dir(dir.join("tb")).unwrap().count();
     assert_eq!(event_files, 2, "one event file per start");
     assert_tensorboard_matches_metrics(&dir);
+    // metrics.csv's clock counts the run's seconds on across the restart, never back.
+    let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let walls: Vec<f64> = metrics
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(walls.windows(2).all(|w| w[0] <= w[1]), "{metrics}");
 }
 
 #[test]
