@@ -148,8 +148,7 @@ impl Algorithm {
                 Ok(Some(sac.update(&batch, rng)?.values()))
             }
             Self::Tdmpc { tdmpc, replay } => {
-                let horizon = tdmpc.horizon();
-                let Some(batch) = replay.sample(batch_size, horizon, rng)? else {
+                let Some(batch) = replay.sample(batch_size, tdmpc.window_steps(), rng)? else {
                     return Ok(None);
                 };
                 Ok(Some(tdmpc.update(&batch, rng)?.values()))

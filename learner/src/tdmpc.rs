@@ -24,15 +24,16 @@ use cash_proto::TRAIN_VALUES;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
 
-/// A batch of sub-trajectories, time-major: `obs` `[H+1, B, obs]`, `actions` `[H, B, act]`,
-/// `rewards`, `terminated` (1.0 where s_{t+1} is terminal) and `valid` `[H, B, 1]`.
+/// A batch of sub-trajectories of T steps, time-major: `obs` `[T+1, B, obs]`, `actions`
+/// `[T, B, act]`, `rewards`, `terminated` (1.0 where s_{t+1} is terminal) and `valid`
+/// `[T, B, 1]`; the model trains on the first H steps, T − H more feed the n-step targets.
 #[derive(Debug)]
 pub struct SubTrajectories {
-    /// Observations s_0 … s_H.
+    /// Observations s_0 … s_T of windows of T = H + `td_steps` − 1 steps ([`Tdmpc::window_steps`]).
     pub obs: Tensor,
-    /// Actions a_0 … a_{H−1}, in [-1, 1].
+    /// Actions a_0 … a_{T−1}, in [-1, 1].
     pub actions: Tensor,
-    /// Rewards r_0 … r_{H−1}.
+    /// Rewards r_0 … r_{T−1}.
     pub rewards: Tensor,
     /// 1.0 where the step ended the episode in a terminal state.
     pub terminated: Tensor,
@@ -42,6 +43,18 @@ pub struct SubTrajectories {
 }
 
 impl SubTrajectories {
+    /// The first `steps` steps of every window (and its `steps + 1` observations).
+    fn first(&self, steps: usize) -> cash_model::Result<Self> {
+        let narrow = |t: &Tensor| t.narrow(0, 0, steps);
+        Ok(Self {
+            obs: self.obs.narrow(0, 0, steps + 1)?,
+            actions: narrow(&self.actions)?,
+            rewards: narrow(&self.rewards)?,
+            terminated: narrow(&self.terminated)?,
+            valid: self.valid.as_ref().map(narrow).transpose()?,
+        })
+    }
+
     /// `per_step` with this batch's padding zeroed ([`masked`]).
     fn masked(&self, per_step: Tensor) -> cash_model::Result<Tensor> {
         masked(per_step, self.valid.as_ref())
@@ -57,6 +70,31 @@ impl SubTrajectories {
 }
 
 /// `per_step` (`[H, B, 1]`, or `[H + 1, B, 1]` over the latents z_0 … z_H) times the mask
+/// The TD targets of the first `horizon` steps, each over `n` steps of its window:
+/// G_t = Σ_{k<n} γ^k·c_{t,k}·r_{t+k} + γ^n·c_{t,n}·V_{t+n−1}, where c_{t,k} = Π_{j<k} (1 − d_{t+j})
+/// counts a term only while no earlier step ended the episode and V_k is the bootstrap value at
+/// s_{k+1}. `rewards` and `terminated` are `[T, B, 1]` with T ≥ horizon + n − 1; `bootstrap`
+/// is `[horizon, B, 1]`, V_{n−1} … V_{n+horizon−2}. At n = 1 this is r_t + γ·(1 − d_t)·V_t,
+/// computed in that order (TD-MPC2's target, bit for bit).
+fn n_step_targets(
+    rewards: &Tensor,
+    terminated: &Tensor,
+    bootstrap: &Tensor,
+    discount: f64,
+    n: usize,
+    horizon: usize,
+) -> cash_model::Result<Tensor> {
+    let step = |t: &Tensor, k: usize| t.narrow(0, k, horizon);
+    let mut target = step(rewards, 0)?;
+    let mut alive = (1.0 - step(terminated, 0)?)?;
+    for k in 1..n {
+        let reward = (step(rewards, k)? * &alive)?.affine(discount.powi(k as i32), 0.0)?;
+        target = (target + reward)?;
+        alive = (alive * (1.0 - step(terminated, k)?)?)?;
+    }
+    Ok((target + (alive * bootstrap)?.affine(discount.powi(n as i32), 0.0)?)?)
+}
+
 /// `valid` (`[H, B, 1]`; `None`: unchanged). Latent z_{t+1} is real where step t is, since it is
 /// predicted from a real action; z_0 always is. A masked element's gradient is exactly zero.
 fn masked(per_step: Tensor, valid: Option<&Tensor>) -> cash_model::Result<Tensor> {
@@ -172,9 +210,10 @@ impl Tdmpc {
         })
     }
 
-    /// Length H of the sub-trajectories it trains on.
-    pub fn horizon(&self) -> usize {
-        self.config.horizon
+    /// Transitions of each sampled window: the H the model trains on, and n − 1 more that only
+    /// the n-step TD targets of its last steps read (`tdmpc.td_steps`).
+    pub fn window_steps(&self) -> usize {
+        self.config.horizon + self.config.td_steps - 1
     }
 
     /// Mean of two randomly chosen Qs (`min`: their minimum) at (z, a), decoded to scalars.
@@ -206,7 +245,16 @@ impl Tdmpc {
         rng: &mut StdRng,
     ) -> cash_model::Result<TdmpcStats> {
         let c = self.config.clone();
-        let horizon = batch.actions.dims()[0];
+        let (horizon, n) = (c.horizon, c.td_steps);
+        assert_eq!(
+            batch.actions.dims()[0],
+            self.window_steps(),
+            "windows are sampled with Tdmpc::window_steps"
+        );
+        let window = batch;
+        // Every loss but the TD targets reads the first H steps; the n − 1 after them are only
+        // the targets' rewards and bootstrap states.
+        let batch = &window.first(horizon)?;
         let (b, act_dim) = (batch.actions.dims()[1], self.model.shape.act_dim);
         let h = self.model.two_hot();
 
@@ -221,12 +269,27 @@ impl Tdmpc {
             None => self.model.encode(&batch.obs.narrow(0, 1, horizon)?)?,
         }
         .detach();
+        // The states the targets bootstrap at, s_n … s_{n+H−1}: the next states at n = 1.
+        let bootstrap_z = match n {
+            1 => next_z.clone(),
+            _ => self
+                .model
+                .encode(&window.obs.narrow(0, n, horizon)?)?
+                .detach(),
+        };
         let next_pi = self
             .model
-            .pi(&next_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
-        let next_q = self.two_q(&next_z, &next_pi.action.detach(), QsFor::TdTarget, rng)?;
-        let not_done = (1.0 - &batch.terminated)?;
-        let td_target = (&batch.rewards + (not_done * next_q)?.affine(c.discount, 0.0)?)?.detach();
+            .pi(&bootstrap_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
+        let next_q = self.two_q(&bootstrap_z, &next_pi.action.detach(), QsFor::TdTarget, rng)?;
+        let td_target = n_step_targets(
+            &window.rewards,
+            &window.terminated,
+            &next_q,
+            c.discount,
+            n,
+            horizon,
+        )?
+        .detach();
 
         // 2. Unroll the latent dynamics from h(s_0) (the only sequential part), then the reward
         //    and every Q on all H latents at once; the losses are ρ^t-weighted means over t.
@@ -920,5 +983,98 @@ mod tests {
                 last.reward
             );
         }
+    }
+
+    /// `[T, B, 1]` from rows of `B` values per step.
+    fn steps(rows: &[&[f32]]) -> Tensor {
+        let b = rows[0].len();
+        let flat: Vec<f32> = rows.iter().flat_map(|r| r.to_vec()).collect();
+        Tensor::from_vec(flat, (rows.len(), b, 1), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn n_step_targets_sum_the_window_s_rewards_until_a_termination_then_bootstrap() {
+        // H = 2, n = 3: windows of 4 steps. Element 0 runs on; element 1 ends at step 1.
+        let rewards = steps(&[&[1.0, 1.0], &[2.0, 2.0], &[4.0, 5.0], &[8.0, 9.0]]);
+        let terminated = steps(&[&[0.0, 0.0], &[0.0, 1.0], &[0.0, 0.0], &[0.0, 0.0]]);
+        // V_2 and V_3: the values at s_3 and s_4.
+        let bootstrap = steps(&[&[10.0, 20.0], &[30.0, 40.0]]);
+        let g = 0.5f64;
+        let got = n_step_targets(&rewards, &terminated, &bootstrap, g, 3, 2).unwrap();
+        let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+        let want = [
+            // t = 0: r0 + γ r1 + γ² r2 + γ³ V_2.
+            1.0 + 0.5 * 2.0 + 0.25 * 4.0 + 0.125 * 10.0,
+            // Element 1 ends at step 1: r0 + γ r1, nothing after.
+            1.0 + 0.5 * 2.0,
+            // t = 1: r1 + γ r2 + γ² r3 + γ³ V_3.
+            2.0 + 0.5 * 4.0 + 0.25 * 8.0 + 0.125 * 30.0,
+            2.0,
+        ];
+        for (got, want) in got.iter().zip(want) {
+            assert!((got - want).abs() < 1e-6, "{got} against {want}");
+        }
+    }
+
+    #[test]
+    fn one_step_targets_are_td_mpc2_s_bit_for_bit() {
+        let mut rng = StdRng::seed_from_u64(3);
+        let d = &Device::Cpu;
+        let r = standard_normal(&mut rng, &[3, 8, 1]).unwrap();
+        let v = standard_normal(&mut rng, &[3, 8, 1]).unwrap();
+        let flags: Vec<f32> = (0..24).map(|i| f32::from(i % 5 == 0)).collect();
+        let done = Tensor::from_vec(flags, (3, 8, 1), d).unwrap();
+        let td_mpc2 = (&r
+            + ((1.0 - &done).unwrap() * &v)
+                .unwrap()
+                .affine(0.99, 0.0)
+                .unwrap())
+        .unwrap();
+        let ours = n_step_targets(&r, &done, &v, 0.99, 1, 3).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(&ours), bits(&td_mpc2));
+    }
+
+    #[test]
+    fn the_steps_after_the_horizon_reach_only_the_value_s_targets() {
+        // td_steps = 2: windows of H + 1 = 4 steps. Two windows that differ only in the reward of
+        // their last step: the model's losses read the first 3 steps and are equal; the targets of
+        // step 2 read the last reward, so the Qs learn differently.
+        let config = TdmpcConfig {
+            td_steps: 2,
+            ..TdmpcConfig::cpu()
+        };
+        let run = |last_reward: f32| {
+            let model = WorldModel::new(&shape(TdmpcFormulation::TdMpc2), 6, &Device::Cpu).unwrap();
+            let mut learner = Tdmpc::new(model, &config).unwrap();
+            assert_eq!(learner.window_steps(), 4);
+            let mut data = batch(&mut StdRng::seed_from_u64(7), 4, 16);
+            let mut rewards: Vec<f32> = data.rewards.flatten_all().unwrap().to_vec1().unwrap();
+            rewards[3 * 16..].fill(last_reward);
+            data.rewards = Tensor::from_vec(rewards, (4, 16, 1), &Device::Cpu).unwrap();
+            let stats = learner
+                .update(&data, &mut StdRng::seed_from_u64(8))
+                .unwrap();
+            let q: Vec<Vec<f32>> = learner
+                .state_tensors()
+                .unwrap()
+                .iter()
+                .filter(|(name, _)| name.starts_with("q0."))
+                .map(|(_, t)| t.flatten_all().unwrap().to_vec1().unwrap())
+                .collect();
+            assert!(!q.is_empty());
+            (stats, q)
+        };
+        let ((a, qa), (b, qb)) = (run(-1.0), run(5.0));
+        // (The Qs' last layers start at zero, TD-MPC2's init, so a first value loss is the same
+        // for any target; its gradient is not.)
+        assert_eq!(
+            (a.consistency, a.reward, a.value),
+            (b.consistency, b.reward, b.value)
+        );
+        assert!(qa != qb, "the extra step's reward reached no target");
     }
 }

@@ -808,6 +808,15 @@ mod tests {
         let text = "[actor]\ncount = 0\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("actor.count"), "{err}");
+        for td_steps in [0, 17] {
+            let text =
+                format!("[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\ntd_steps = {td_steps}\n");
+            let err = RunConfig::parse(&text, "bad.toml").unwrap_err().to_string();
+            assert!(
+                err.starts_with("bad.toml:4: `tdmpc.td_steps` must be"),
+                "{err}"
+            );
+        }
     }
 
     #[test]

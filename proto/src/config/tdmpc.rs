@@ -7,6 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use super::preset::{self, Preset};
 
+/// The longest n-step target `tdmpc.td_steps` takes: each step lengthens every sampled window.
+const MAX_TD_STEPS: usize = 16;
+
 /// Which paper's world model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TdmpcFormulation {
@@ -105,6 +108,13 @@ pub struct TdmpcConfig {
     /// step. With this on, each fall is in H windows, once at every depth. false (default):
     /// TD-MPC2's windows.
     pub windows_end_at_terminations: bool,
+    /// n of the value's TD targets: each of the H steps' target sums n rewards of its window
+    /// before the target Q, G_t = Σ_{k<n} γ^k·r_{t+k} + γ^n·Q̄(h(s_{t+n}), π), each term counted
+    /// only while no earlier step of the n ended the episode; the windows are sampled n − 1
+    /// transitions longer for it. Why: a fall's zero value reaches the states n steps before it
+    /// in one update instead of n (MR.Q's value uses n = 3). 1 (default): TD-MPC2's one-step
+    /// targets.
+    pub td_steps: usize,
 }
 
 impl TdmpcConfig {
@@ -152,6 +162,7 @@ impl TdmpcConfig {
             behaviour_coef: 0.0,
             encoded_coef: 0.0,
             windows_end_at_terminations: false,
+            td_steps: 1,
         }
     }
 
@@ -178,9 +189,13 @@ impl TdmpcConfig {
             ("simnorm_dim", self.simnorm_dim),
             ("bins", self.bins),
             ("horizon", self.horizon),
+            ("td_steps", self.td_steps),
         ];
         if let Some((field, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return fail(field, "must be ≥ 1");
+        }
+        if self.td_steps > MAX_TD_STEPS {
+            return fail("td_steps", &format!("must be at most {MAX_TD_STEPS}"));
         }
         if !self.latent_dim.is_multiple_of(self.simnorm_dim) {
             return fail("latent_dim", "must be a multiple of tdmpc.simnorm_dim");
