@@ -259,8 +259,11 @@ impl MetricsWriter {
         let header = csv_header(algorithm);
         let mut carried_s = 0.0;
         if path.exists() {
-            adopt_header(path, &header)?;
-            carried_s = continued_wall_s(path)?;
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+            let text = without_unfinished_row(path, &text)?;
+            adopt_header(path, text, &header)?;
+            carried_s = last_wall_s(path, text)?;
         }
         Ok(Self {
             file: cash_proto::process::append_csv(path, &header).map_err(anyhow::Error::msg)?,
@@ -381,12 +384,10 @@ fn unix_seconds() -> f64 {
         .as_secs_f64()
 }
 
-/// The `wall_s` of the last row of the existing metrics.csv at `path` (0 if it has none), after
-/// cutting off a last row that a kill left without its line end: appending to it would merge
-/// the next row into it, and its fields are not all there.
-fn continued_wall_s(path: &Path) -> anyhow::Result<f64> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+/// `text`, the existing metrics.csv at `path`, up to its last line end: a last row that a kill
+/// left without one is cut off the file, since appending would merge the next row into it and
+/// its fields are not all there.
+fn without_unfinished_row<'a>(path: &Path, text: &'a str) -> anyhow::Result<&'a str> {
     let whole = text.rfind('\n').map_or(0, |i| i + 1);
     if whole < text.len() {
         let file = std::fs::OpenOptions::new()
@@ -399,7 +400,12 @@ fn continued_wall_s(path: &Path) -> anyhow::Result<f64> {
         file.sync_all()?;
         tracing::warn!(path = %path.display(), row = &text[whole..], "metrics.csv's unfinished last row cut off");
     }
-    let Some(last) = text[..whole].lines().skip(1).last() else {
+    Ok(&text[..whole])
+}
+
+/// The `wall_s` of the last row of `text`, the metrics.csv at `path` (0 if it has no row).
+fn last_wall_s(path: &Path, text: &str) -> anyhow::Result<f64> {
+    let Some(last) = text.lines().skip(1).last() else {
         return Ok(0.0);
     };
     let first = last.split(',').next().unwrap_or_default();
@@ -415,10 +421,9 @@ fn continued_wall_s(path: &Path) -> anyhow::Result<f64> {
         })
 }
 
-/// Makes the existing metrics.csv at `path` carry `header` (see [`MetricsWriter::open`]).
-fn adopt_header(path: &Path, header: &str) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+/// Makes the existing metrics.csv at `path`, whose text is `text`, carry `header` (see
+/// [`MetricsWriter::open`]).
+fn adopt_header(path: &Path, text: &str, header: &str) -> anyhow::Result<()> {
     let first = text.lines().next().unwrap_or_default();
     if first == header {
         return Ok(());

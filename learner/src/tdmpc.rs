@@ -69,7 +69,6 @@ impl SubTrajectories {
     }
 }
 
-/// `per_step` (`[H, B, 1]`, or `[H + 1, B, 1]` over the latents z_0 … z_H) times the mask
 /// The TD targets of the first `horizon` steps, each over `n` steps of its window:
 /// G_t = Σ_{k<n} γ^k·c_{t,k}·r_{t+k} + γ^n·c_{t,n}·V_{t+n−1}, where c_{t,k} = Π_{j<k} (1 − d_{t+j})
 /// counts a term only while no earlier step ended the episode and V_k is the bootstrap value at
@@ -95,6 +94,7 @@ fn n_step_targets(
     Ok((target + (alive * bootstrap)?.affine(discount.powi(n as i32), 0.0)?)?)
 }
 
+/// `per_step` (`[H, B, 1]`, or `[H + 1, B, 1]` over the latents z_0 … z_H) times the mask
 /// `valid` (`[H, B, 1]`; `None`: unchanged). Latent z_{t+1} is real where step t is, since it is
 /// predicted from a real action; z_0 always is. A masked element's gradient is exactly zero.
 fn masked(per_step: Tensor, valid: Option<&Tensor>) -> cash_model::Result<Tensor> {
@@ -264,19 +264,26 @@ impl Tdmpc {
         let encoded = (c.encoded_coef > 0.0)
             .then(|| self.model.encode(&batch.obs))
             .transpose()?;
-        let next_z = match &encoded {
-            Some(all) => all.narrow(0, 1, horizon)?,
-            None => self.model.encode(&batch.obs.narrow(0, 1, horizon)?)?,
+        // h(s_1 … s_{H+n−1}), each observation encoded once: the consistency targets read the
+        // first H, the TD targets bootstrap at the last H, s_n … s_{n+H−1} (the same at n = 1).
+        let encoded_next = match &encoded {
+            Some(all) if n == 1 => all.narrow(0, 1, horizon)?,
+            Some(all) => Tensor::cat(
+                &[
+                    &all.narrow(0, 1, horizon)?,
+                    &self
+                        .model
+                        .encode(&window.obs.narrow(0, horizon + 1, n - 1)?)?,
+                ],
+                0,
+            )?,
+            None => self
+                .model
+                .encode(&window.obs.narrow(0, 1, horizon + n - 1)?)?,
         }
         .detach();
-        // The states the targets bootstrap at, s_n … s_{n+H−1}: the next states at n = 1.
-        let bootstrap_z = match n {
-            1 => next_z.clone(),
-            _ => self
-                .model
-                .encode(&window.obs.narrow(0, n, horizon)?)?
-                .detach(),
-        };
+        let next_z = encoded_next.narrow(0, 0, horizon)?;
+        let bootstrap_z = encoded_next.narrow(0, n - 1, horizon)?;
         let next_pi = self
             .model
             .pi(&bootstrap_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
