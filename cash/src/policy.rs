@@ -218,7 +218,8 @@ impl CachedPolicy {
     /// The network's tensors with every Q negated and everything else as it is: the study's
     /// adversary, which ranks every state's actions in reverse while acting as this policy acts.
     /// A TD-MPC2 head's outputs are logits over bins symmetric about 0, so reversing their order
-    /// negates the decoded value exactly; a squared-error head (TD-MPC) and a table are negated.
+    /// negates the decoded value exactly; a squared-error head (TD-MPC, or a renormalised critic's
+    /// last layer) and a table are negated.
     /// Refused for two-hot bins that are not symmetric (`vmin ≠ −vmax`).
     pub fn q_negated_tensors(&self) -> Result<HashMap<String, Tensor>, String> {
         let mut tensors: HashMap<String, Tensor> = self.named_tensors().into_iter().collect();
@@ -228,7 +229,12 @@ impl CachedPolicy {
         match self {
             Self::Tdmpc(model) => {
                 let c = &model.shape.config;
-                let bins = model.two_hot().bins;
+                // A renormalised critic's Qs are scalar, their linear layers `l<k>` (its
+                // normalisations sit before each layer, so negating the last one negates Q).
+                let (bins, layer) = match model.renorm_critic() {
+                    true => (1, "l"),
+                    false => (model.two_hot().bins, ""),
+                };
                 if bins > 1 && c.vmin != -c.vmax {
                     return Err(format!(
                         "two-hot bins over [{}, {}] are not symmetric about 0",
@@ -240,11 +246,14 @@ impl CachedPolicy {
                     let prefix = format!("q{i}.");
                     let last: usize = tensors
                         .keys()
-                        .filter_map(|n| n.strip_prefix(&prefix)?.split('.').next()?.parse().ok())
+                        .filter_map(|n| {
+                            let block = n.strip_prefix(&prefix)?.split('.').next()?;
+                            block.strip_prefix(layer)?.parse().ok()
+                        })
                         .max()
                         .ok_or_else(|| format!("no tensors of Q {i}"))?;
                     for part in ["weight", "bias"] {
-                        let name = format!("q{i}.{last}.{part}");
+                        let name = format!("q{i}.{layer}{last}.{part}");
                         let t = &tensors[&name];
                         // Outputs are the first axis of a weight [out, in] and of a bias [out].
                         let flipped = if bins > 1 {

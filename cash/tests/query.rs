@@ -148,17 +148,27 @@ fn malformed_queries_are_refused_by_field() {
 
 #[test]
 fn a_world_model_ranks_itself_at_distance_zero_and_its_negation_last() {
-    for formulation in [TdmpcFormulation::TdMpc2, TdmpcFormulation::TdMpc] {
-        world_model_and_its_negation(formulation);
+    use cash_proto::config::TdmpcCritic::{BatchRenorm, Ensemble};
+    for (formulation, critic) in [
+        (TdmpcFormulation::TdMpc2, Ensemble),
+        (TdmpcFormulation::TdMpc, Ensemble),
+        (TdmpcFormulation::TdMpc2, BatchRenorm),
+    ] {
+        world_model_and_its_negation(formulation, critic);
     }
 }
 
-fn world_model_and_its_negation(formulation: TdmpcFormulation) {
+fn world_model_and_its_negation(
+    formulation: TdmpcFormulation,
+    critic: cash_proto::config::TdmpcCritic,
+) {
     let config = cash_proto::config::TdmpcConfig {
         latent_dim: 16,
         enc_dim: 32,
         mlp_dim: 32,
         formulation,
+        critic,
+        critic_dim: 32,
         ..Default::default()
     };
     let kind = NetworkKind::Tdmpc {
@@ -171,9 +181,20 @@ fn world_model_and_its_negation(formulation: TdmpcFormulation) {
     // Random but finite parameters: the untrained model's heads are zero, so perturb them all.
     let mut model = CachedPolicy::untrained(&kind).unwrap();
     let len = model.layout().len();
-    let params: Vec<f32> = (0..len)
+    let mut params: Vec<f32> = (0..len)
         .map(|i| ((i * 7919 % 1000) as f32 / 1000.0 - 0.5) * 0.3)
         .collect();
+    // A renormalised critic's running variances must stay variances.
+    let mut at = 0;
+    for (name, shape) in model.layout().entries() {
+        let n: usize = shape.iter().product();
+        if name.ends_with("running_var") {
+            params[at..at + n]
+                .iter_mut()
+                .for_each(|v| *v = v.abs() + 0.5);
+        }
+        at += n;
+    }
     let header = ParamsHeader {
         layout_hash: model.layout().hash(),
         len: len as u32,

@@ -12,6 +12,11 @@
 //!   out of every loss above and of the policy's (`SubTrajectories::valid`; ours: TD-MPC2 samples
 //!   whole windows of one episode only);
 //!
+//! With `critic = "batch_renorm"` (ours; CrossQ's critic on this latent) the value is not one
+//! of the model's losses: after the model's step, renormalised Qs learn by squared error on the
+//! detached encodings h(s_0 … s_{H−1}), their targets from their own training-mode pass over
+//! (h(s_{t+n}), π) (`Tdmpc::renorm_critic_update`), and the policy learns on those encodings.
+//!
 //! then the policy on the detached latents, maximising Q (scaled by its running 5–95 % range, as
 //! TD-MPC2 does so that one entropy weight fits every task's reward scale) plus an entropy bonus.
 //! Every hyperparameter is a field of `[tdmpc]`.
@@ -182,6 +187,9 @@ pub struct Tdmpc {
     encoder_opt: Adam,
     model_opt: Adam,
     policy_opt: Adam,
+    /// The renormalised critic's optimiser (`tdmpc.critic = "batch_renorm"`); `None` for the
+    /// ensemble, which `model_opt` steps with the model.
+    critic_opt: Option<Adam>,
     model_vars: Vec<Var>,
     scale: RunningScale,
     config: TdmpcConfig,
@@ -196,7 +204,17 @@ impl Tdmpc {
         let policy = model.policy_vars();
         let mut model_vars = encoder.clone();
         model_vars.extend(rest.iter().cloned());
+        let critic_opt = model
+            .renorm_critic()
+            .then(|| {
+                Ok::<_, cash_model::ModelError>(
+                    Adam::new(model.renorm_critic_vars(), config.critic_lr)?
+                        .with_beta1(config.critic_beta1),
+                )
+            })
+            .transpose()?;
         Ok(Self {
+            critic_opt,
             encoder_opt: Adam::new(encoder, config.lr * config.enc_lr_scale)?,
             model_opt: Adam::new(rest, config.lr)?,
             policy_opt: Adam::new(policy, config.lr)?,
@@ -287,16 +305,24 @@ impl Tdmpc {
         let next_pi = self
             .model
             .pi(&bootstrap_z, &standard_normal(rng, &[horizon, b, act_dim])?)?;
-        let next_q = self.two_q(&bootstrap_z, &next_pi.action.detach(), QsFor::TdTarget, rng)?;
-        let td_target = n_step_targets(
-            &window.rewards,
-            &window.terminated,
-            &next_q,
-            c.discount,
-            n,
-            horizon,
-        )?
-        .detach();
+        let renorm = self.model.renorm_critic();
+        // The ensemble's TD targets, from its target Qs (a renormalised critic takes its own in
+        // its training pass, step 4).
+        let td_target = if renorm {
+            None
+        } else {
+            let next_q =
+                self.two_q(&bootstrap_z, &next_pi.action.detach(), QsFor::TdTarget, rng)?;
+            let targets = n_step_targets(
+                &window.rewards,
+                &window.terminated,
+                &next_q,
+                c.discount,
+                n,
+                horizon,
+            )?;
+            Some(targets.detach())
+        };
 
         // 2. Unroll the latent dynamics from h(s_0) (the only sequential part), then the reward
         //    and every Q on all H latents at once; the losses are ρ^t-weighted means over t.
@@ -321,10 +347,13 @@ impl Tdmpc {
             &self.model.reward_logits(&zs, &batch.actions)?,
             &batch.rewards,
         )?)?;
-        let value_loss = self.value_loss(&zs, &batch.actions, &td_target, rng, weighted)?;
-        let mut total = ((&consistency * c.consistency_coef)?
-            + (&reward_loss * c.reward_coef)?
-            + (&value_loss * c.value_coef)?)?;
+        let mut total = ((&consistency * c.consistency_coef)? + (&reward_loss * c.reward_coef)?)?;
+        let mut value_loss = f32::NAN;
+        if let Some(td_target) = &td_target {
+            let loss = self.value_loss(&zs, &batch.actions, td_target, rng, weighted)?;
+            total = (total + (&loss * c.value_coef)?)?;
+            value_loss = scalar(&loss)?;
+        }
         // Episodic mode, as TD-MPC2: the head on the predicted next latents z_1..z_H learns each
         // step's flag by binary cross-entropy, a plain mean over steps (not ρ-weighted).
         let mut termination_loss = f32::NAN;
@@ -336,8 +365,8 @@ impl Tdmpc {
                 termination_loss = scalar(&loss)?;
             }
         }
-        if let Some(all) = &encoded {
-            let loss = self.encoded_loss(all, batch, &td_target, rng)?;
+        if let (Some(all), Some(td_target)) = (&encoded, &td_target) {
+            let loss = self.encoded_loss(all, batch, td_target, rng)?;
             total = (total + (loss * c.encoded_coef)?)?;
         }
         let mut grads = total.backward()?;
@@ -345,19 +374,55 @@ impl Tdmpc {
         self.encoder_opt.step(&grads)?;
         self.model_opt.step(&grads)?;
 
-        // 3. Policy on the detached latents: maximise scaled Q + entropy, ρ-weighted over time.
-        let policy_loss = self.policy_loss(&latents, &batch.actions, batch.valid.as_ref(), rng)?;
+        // 3. A renormalised critic's own step, on the real states' encodings h(s_0 … s_{H−1}):
+        //    h(s_0) is the unroll's first latent, the others the consistency targets.
+        let encoded_states = Tensor::cat(
+            &[
+                &latents[0].detach().unsqueeze(0)?,
+                &next_z.narrow(0, 0, horizon - 1)?,
+            ],
+            0,
+        )?;
+        if renorm {
+            let loss = self.renorm_critic_update(
+                window,
+                &encoded_states,
+                (&bootstrap_z, &next_pi.action),
+                rng,
+            )?;
+            value_loss = scalar(&loss)?;
+        }
+
+        // 4. Policy on detached latents, maximising scaled Q + entropy: TD-MPC2's on the unrolled
+        //    latents z_0 … z_H, ρ-weighted; beside a renormalised critic on the encodings it
+        //    learns on, a plain mean (an encoding has no compounding error for ρ to discount).
+        let (policy_states, policy_weights) = if renorm {
+            (
+                encoded_states,
+                Tensor::ones(horizon, cash_model::DType::F32, &Device::Cpu)?,
+            )
+        } else {
+            let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
+            (zs, self.rho_weights(horizon + 1)?)
+        };
+        let policy_loss = self.policy_loss(
+            &policy_states,
+            &policy_weights,
+            &batch.actions,
+            batch.valid.as_ref(),
+            rng,
+        )?;
         let mut grads = policy_loss.backward()?;
         clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
         self.policy_opt.step(&grads)?;
 
-        // 4. Targets: Q̄ ← (1 − τ)·Q̄ + τ·Q.
+        // 5. The ensemble's targets: Q̄ ← (1 − τ)·Q̄ + τ·Q.
         self.model.update_targets(c.tau)?;
 
         Ok(TdmpcStats {
             consistency: scalar(&consistency)?,
             reward: scalar(&reward_loss)?,
-            value: scalar(&value_loss)?,
+            value: value_loss,
             policy: scalar(&policy_loss)?,
             termination: termination_loss,
             grad_norm: grad_norm as f32,
@@ -375,6 +440,9 @@ impl Tdmpc {
         out.extend(self.encoder_opt.state("adam.encoder"));
         out.extend(self.model_opt.state("adam.model"));
         out.extend(self.policy_opt.state("adam.policy"));
+        if let Some(opt) = &self.critic_opt {
+            out.extend(opt.state("adam.critic"));
+        }
         out.push((
             "q_scale".into(),
             Tensor::new(&[self.scale.value as f32], &Device::Cpu)?,
@@ -413,6 +481,10 @@ impl Tdmpc {
             .load_state("adam.model", &get, optimizer_steps[1])?;
         self.policy_opt
             .load_state("adam.policy", &get, optimizer_steps[2])?;
+        if let Some(opt) = &mut self.critic_opt {
+            // It steps once per update, as the model's optimiser does.
+            opt.load_state("adam.critic", &get, optimizer_steps[1])?;
+        }
         let scale = get("q_scale").ok_or_else(|| {
             cash_model::ModelError::Layout("checkpoint lacks tensor q_scale".into())
         })?;
@@ -420,30 +492,31 @@ impl Tdmpc {
         Ok(())
     }
 
-    /// `mean_t ρ^t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over detached
-    /// latents (only the policy's optimiser steps on it), plus `behaviour_coef` times the
-    /// ρ-weighted mean of ‖π(z_t) − a_t‖² over the steps that have a replay action `actions`
-    /// (`[H, B, act]`; `tdmpc.behaviour_coef`); the padding that `valid` marks is left out of both.
+    /// `mean_t w_t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over the
+    /// detached latents `zs` (`[T, B, latent]`; only the policy's optimiser steps on it) with
+    /// `weights` w (`[T]`), plus `behaviour_coef` times the ρ-weighted mean of ‖π(z_t) − a_t‖²
+    /// over the steps that have a replay action `actions` (`[H, B, act]`;
+    /// `tdmpc.behaviour_coef`); the padding that `valid` marks is left out of both.
     pub fn policy_loss(
         &mut self,
-        latents: &[Tensor],
+        zs: &Tensor,
+        weights: &Tensor,
         actions: &Tensor,
         valid: Option<&Tensor>,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let entropy_coef = self.config.entropy_coef;
-        let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
         let dims = zs.dims().to_vec();
         let pi = self.model.pi(
-            &zs,
+            zs,
             &standard_normal(rng, &[dims[0], dims[1], self.model.shape.act_dim])?,
         )?;
-        let q = self.two_q(&zs, &pi.action, QsFor::PolicyLoss, rng)?;
+        let q = self.two_q(zs, &pi.action, QsFor::PolicyLoss, rng)?;
         let first: Vec<f32> = q.get(0)?.flatten_all()?.to_vec1()?;
         let scale = self.scale.update(&first);
         let per_element = ((pi.log_prob * entropy_coef)? - (q / scale)?)?;
         let per_step = masked(per_element, valid)?.mean((1, 2))?;
-        let loss = (per_step * self.rho_weights(dims[0])?)?.mean_all()?;
+        let loss = (per_step * weights)?.mean_all()?;
         let coef = self.config.behaviour_coef;
         if coef == 0.0 {
             return Ok(loss);
@@ -455,6 +528,53 @@ impl Tdmpc {
         let apart = masked(apart, valid)?.mean((1, 2))?;
         let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
         Ok((loss + (behaviour * coef)?)?)
+    }
+
+    /// One step of the renormalised critic (`tdmpc.critic = "batch_renorm"`), CrossQ's update
+    /// on TD-MPC's latent: every Q by squared error at (h(s_t), a_t) for the window's first H
+    /// steps (`states`, detached encodings) against the n-step targets whose bootstrap is the
+    /// smaller of two random Qs at `next` = (h(s_{t+n}), π(h(s_{t+n}))), taken in the same
+    /// training-mode pass; a plain mean over steps and the batch's real elements, then the mean
+    /// over the Qs. No gradient clipping (CrossQ has none). Returns the loss.
+    fn renorm_critic_update(
+        &mut self,
+        window: &SubTrajectories,
+        states: &Tensor,
+        next: (&Tensor, &Tensor),
+        rng: &mut StdRng,
+    ) -> cash_model::Result<Tensor> {
+        let c = &self.config;
+        let horizon = states.dims()[0];
+        let pair = sample(rng, self.model.shape.config.num_q, 2);
+        let which = [pair.index(0), pair.index(1)];
+        let opt = self
+            .critic_opt
+            .as_mut()
+            .expect("a renormalised critic has its optimiser");
+        let actions = window.actions.narrow(0, 0, horizon)?;
+        let (qs, next_min) =
+            self.model
+                .renorm_joint((states, &actions), next, opt.steps(), which)?;
+        let target = n_step_targets(
+            &window.rewards,
+            &window.terminated,
+            &next_min,
+            c.discount,
+            c.td_steps,
+            horizon,
+        )?;
+        let valid = window
+            .valid
+            .as_ref()
+            .map(|v| v.narrow(0, 0, horizon))
+            .transpose()?;
+        let mut losses = Vec::with_capacity(qs.len());
+        for q in &qs {
+            losses.push(masked((q - &target)?.sqr()?, valid.as_ref())?.mean_all()?);
+        }
+        let loss = Tensor::stack(&losses, 0)?.mean_all()?;
+        opt.step(&loss.backward()?)?;
+        Ok(loss)
     }
 
     /// `tdmpc.encoded_coef`'s term: the value loss (weight `value_coef`) of every Q at the
@@ -706,7 +826,8 @@ mod tests {
             let model_grads = loss.backward().unwrap();
             let policy_grads = learner
                 .policy_loss(
-                    &[z.detach()],
+                    &z.detach().unsqueeze(0).unwrap(),
+                    &Tensor::ones(1, cash_model::DType::F32, &Device::Cpu).unwrap(),
                     &data.actions.narrow(0, 0, 1).unwrap(),
                     None,
                     &mut rng,
@@ -927,44 +1048,137 @@ mod tests {
         assert_ne!(a.0, c.0, "the mask changes nothing");
     }
 
+    /// [`shape`] with CrossQ's critic, 64 wide, and its two Qs.
+    fn renormalised(shape: &TdmpcShape) -> TdmpcShape {
+        let mut s = shape.clone();
+        s.config.critic = cash_proto::config::TdmpcCritic::BatchRenorm;
+        s.config.critic_dim = 64;
+        s.config.num_q = 2;
+        s
+    }
+
     #[test]
     fn a_restored_checkpoint_continues_exactly() {
-        let mut rng = StdRng::seed_from_u64(5);
-        let config = TdmpcConfig::cpu();
-        let new = || {
-            let model = WorldModel::new(&shape(TdmpcFormulation::TdMpc2), 6, &Device::Cpu).unwrap();
-            Tdmpc::new(model, &config).unwrap()
-        };
-        let mut a = new();
-        let data = batch(&mut rng, 3, 32);
-        for _ in 0..5 {
-            a.update(&data, &mut rng).unwrap();
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("learner.safetensors");
-        cash_model::checkpoint::save(&path, &a.state_tensors().unwrap(), &serde_json::json!({}))
+        for s in [
+            shape(TdmpcFormulation::TdMpc2),
+            renormalised(&shape(TdmpcFormulation::TdMpc2)),
+        ] {
+            let mut rng = StdRng::seed_from_u64(5);
+            let config = TdmpcConfig {
+                // Past the warm-up, so the renormalisation's corrections read the statistics.
+                renorm_warmup: 3,
+                ..s.config.clone()
+            };
+            let new = || {
+                let model = WorldModel::new(&s, 6, &Device::Cpu).unwrap();
+                Tdmpc::new(model, &config).unwrap()
+            };
+            let mut a = new();
+            let data = batch(&mut rng, 3, 32);
+            for _ in 0..5 {
+                a.update(&data, &mut rng).unwrap();
+            }
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("learner.safetensors");
+            let meta = serde_json::json!({});
+            cash_model::checkpoint::save(&path, &a.state_tensors().unwrap(), &meta).unwrap();
+            let mut b = new();
+            b.restore(
+                &cash_model::checkpoint::load(&path).unwrap(),
+                a.optimizer_steps(),
+            )
             .unwrap();
-        let mut b = new();
-        b.restore(
-            &cash_model::checkpoint::load(&path).unwrap(),
-            a.optimizer_steps(),
-        )
-        .unwrap();
-        let (mut ra, mut rb) = (StdRng::seed_from_u64(9), StdRng::seed_from_u64(9));
-        for _ in 0..3 {
-            let (sa, sb) = (
-                a.update(&data, &mut ra).unwrap(),
-                b.update(&data, &mut rb).unwrap(),
-            );
-            assert_eq!(
-                (sa.consistency, sa.reward, sa.value, sa.policy),
-                (sb.consistency, sb.reward, sb.value, sb.policy)
-            );
+            let (mut ra, mut rb) = (StdRng::seed_from_u64(9), StdRng::seed_from_u64(9));
+            for _ in 0..3 {
+                let (sa, sb) = (
+                    a.update(&data, &mut ra).unwrap(),
+                    b.update(&data, &mut rb).unwrap(),
+                );
+                assert_eq!(
+                    (sa.consistency, sa.reward, sa.value, sa.policy),
+                    (sb.consistency, sb.reward, sb.value, sb.policy),
+                    "{:?}",
+                    s.config.critic
+                );
+            }
+            let mut names = vec!["q0.0.weight"];
+            if a.model.renorm_critic() {
+                names = vec!["q0.l0.weight", "q1.bn2.running_var", "adam.critic.m0"];
+            }
+            for name in names {
+                let mut broken = cash_model::checkpoint::load(&path).unwrap();
+                assert!(broken.tensors.remove(name).is_some(), "{name} is saved");
+                let err = new().restore(&broken, a.optimizer_steps()).unwrap_err();
+                assert!(err.to_string().contains(name), "{err}");
+            }
         }
-        let mut broken = cash_model::checkpoint::load(&path).unwrap();
-        broken.tensors.remove("q0.0.weight");
-        let err = new().restore(&broken, a.optimizer_steps()).unwrap_err();
-        assert!(err.to_string().contains("q0.0.weight"), "{err}");
+    }
+
+    #[test]
+    fn a_renormalised_critic_learns_the_values_before_a_fall() {
+        // Windows of three steps whose states carry their step t; rewards 1, 2, −5 (so that the
+        // model's reward loss makes the latent tell the steps apart: the critic's gradient does
+        // not reach it) and the third step a fall, so the values are known: Q(s_2) = −5,
+        // Q(s_1) = 2 + γ·(−5), Q(s_0) = 1 + γ·Q(s_1). Q(s_0) and Q(s_1) are reached only
+        // through the critic's own bootstrap at (h(s_{t+1}), π), taken in its training pass.
+        let mut rng = StdRng::seed_from_u64(12);
+        let mut s = renormalised(&episodic(&shape(TdmpcFormulation::TdMpc2)));
+        // Running statistics that follow within ~10 updates: at CrossQ's 0.01 they lag a critic
+        // (and an encoder) that changes this fast on 400 updates, and inference mode reads them.
+        s.config.renorm_momentum = 0.1;
+        // The replay's actions are uniform and the value does not depend on them; the behaviour
+        // term holds π inside them, so that the bootstrap reads Q where it was trained (a free
+        // π finds the actions where an untrained Q extrapolates high).
+        s.config.behaviour_coef = 10.0;
+        let model = WorldModel::new(&s, 3, &Device::Cpu).unwrap();
+        let mut learner = Tdmpc::new(model, &s.config).unwrap();
+        let before: Vec<Vec<f32>> = learner
+            .model
+            .renorm_critic_vars()
+            .iter()
+            .map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        let rewards = |b: usize| {
+            let column = Tensor::new(&[1f32, 2.0, -5.0], &Device::Cpu).unwrap();
+            column
+                .reshape((3, 1, 1))
+                .unwrap()
+                .repeat((1, b, 1))
+                .unwrap()
+        };
+        let falling = |rng: &mut StdRng, b: usize| SubTrajectories {
+            rewards: rewards(b),
+            ..falling_batch(rng, 3, b)
+        };
+        for _ in 0..800 {
+            let stats = learner.update(&falling(&mut rng, 64), &mut rng).unwrap();
+            assert!(stats.value.is_finite());
+        }
+        let after = learner.model.renorm_critic_vars();
+        for (b, a) in before.iter().zip(&after) {
+            let a: Vec<f32> = a.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            assert_ne!(b, &a, "every parameter of the critic is trained");
+        }
+        let gamma = s.config.discount as f32;
+        let q1 = 2.0 + gamma * -5.0;
+        let data = falling(&mut rng, 256);
+        for (t, want) in [(2, -5.0), (1, q1), (0, 1.0 + gamma * q1)] {
+            let z = learner.model.encode(&data.obs.get(t).unwrap()).unwrap();
+            let q = learner
+                .model
+                .q_mean(&z, &data.actions.get(t).unwrap())
+                .unwrap();
+            let error = scalar(
+                &(q - f64::from(want))
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .mean_all()
+                    .unwrap(),
+            )
+            .unwrap();
+            assert!(error < 0.5, "step {t}: Q is off by {error} from {want}");
+        }
     }
 
     #[test]

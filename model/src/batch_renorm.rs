@@ -182,17 +182,43 @@ impl RenormMlp {
         self.forward_with(x, BatchRenorm::forward_eval)
     }
 
+    /// Inference-mode forward pass with every parameter and statistic as a constant: the
+    /// gradient reaches `x` only (a policy's loss, which would discard the critic's own).
+    pub fn forward_eval_constant(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_detached(x, true, |bn, h| {
+            let (a, c) = bn.inference_affine()?;
+            Ok(h.broadcast_mul(&a.detach().unsqueeze(0)?)?
+                .broadcast_add(&c.detach().unsqueeze(0)?)?)
+        })
+    }
+
     fn forward_with(
         &self,
         x: &Tensor,
         norm: impl Fn(&BatchRenorm, &Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
+        self.forward_detached(x, false, norm)
+    }
+
+    fn forward_detached(
+        &self,
+        x: &Tensor,
+        detach: bool,
+        norm: impl Fn(&BatchRenorm, &Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         let layers = self.linear.vars();
         let last = self.norms.len() - 1;
+        let param = |v: &Var| {
+            if detach {
+                v.as_tensor().detach()
+            } else {
+                v.as_tensor().clone()
+            }
+        };
         let mut h = x.clone();
         for (i, (bn, wb)) in self.norms.iter().zip(layers.chunks_exact(2)).enumerate() {
             h = norm(bn, &h)?;
-            h = crate::fused::linear(&h, wb[0].as_tensor(), wb[1].as_tensor())?;
+            h = crate::fused::linear(&h, &param(wb[0]), &param(wb[1]))?;
             if i < last {
                 h = h.relu()?;
             }

@@ -6,6 +6,11 @@
 //! - **TD-MPC**: ELU hidden layers without normalisation, unnormalised latents, scalar reward and Q
 //!   heads trained by squared error (`bins = 1`).
 //!
+//! With `tdmpc.critic = "batch_renorm"` the Qs are CrossQ's instead (ours on this latent): scalar
+//! Batch-Renormalized MLPs without target copies ([`RenormMlp`]); readers (the planner, the cache)
+//! evaluate them in inference mode through the same [`WorldModel::q_values`] and
+//! [`WorldModel::q_mean`].
+//!
 //! In episodic mode (`tdmpc.episodic`, TD-MPC2's `episodic`) a termination head T(z') gives the
 //! logit that the episode ends at latent z'; as in TD-MPC2 it is an MLP on the latent alone (two
 //! hidden layers of `mlp_dim`), not zero-initialised.
@@ -13,7 +18,9 @@
 use candle_core::{Device, Tensor, Var, D};
 use rand::SeedableRng;
 
-use cash_proto::config::{TdmpcConfig, TdmpcFormulation};
+use cash_proto::config::{TdmpcConfig, TdmpcCritic, TdmpcFormulation};
+
+use crate::batch_renorm::{RenormMlp, RenormSettings};
 
 use crate::flat::FlatLayout;
 use crate::layers::{Activation, Net, NetStyle};
@@ -43,6 +50,15 @@ pub struct PolicyOutput {
     pub log_prob: Tensor,
 }
 
+/// The Qs of the model (`tdmpc.critic`).
+#[derive(Debug)]
+enum Critic {
+    /// TD-MPC2's ensemble and its Polyak-averaged target copies.
+    Ensemble { qs: Vec<Net>, targets: Vec<Net> },
+    /// CrossQ's renormalised Qs (scalar outputs), which are their own targets.
+    Renorm(Vec<RenormMlp>),
+}
+
 /// The world model.
 #[derive(Debug)]
 pub struct WorldModel {
@@ -52,8 +68,7 @@ pub struct WorldModel {
     dynamics: Net,
     reward: Net,
     policy: Net,
-    qs: Vec<Net>,
-    target_qs: Vec<Net>,
+    critic: Critic,
     termination: Option<Net>,
 }
 
@@ -98,12 +113,33 @@ impl WorldModel {
         let dynamics = net("dynamics", &two(za, s.latent_dim), latent)?;
         let reward = net("reward", &two(za, out), head)?;
         let policy = net("policy", &two(s.latent_dim, 2 * act_dim), hidden)?;
-        let qs = (0..s.num_q)
-            .map(|i| net(&format!("q{i}"), &two(za, out), q_style))
-            .collect::<Result<Vec<_>>>()?;
-        let target_qs = (0..s.num_q)
-            .map(|i| net(&format!("target_q{i}"), &two(za, out), q_style))
-            .collect::<Result<Vec<_>>>()?;
+        let critic = match s.critic {
+            TdmpcCritic::Ensemble => Critic::Ensemble {
+                qs: (0..s.num_q)
+                    .map(|i| net(&format!("q{i}"), &two(za, out), q_style))
+                    .collect::<Result<Vec<_>>>()?,
+                targets: (0..s.num_q)
+                    .map(|i| net(&format!("target_q{i}"), &two(za, out), q_style))
+                    .collect::<Result<Vec<_>>>()?,
+            },
+            TdmpcCritic::BatchRenorm => {
+                let settings = RenormSettings {
+                    momentum: s.renorm_momentum,
+                    eps: s.renorm_eps,
+                    warmup: s.renorm_warmup,
+                };
+                let sizes = [za, s.critic_dim, s.critic_dim, 1];
+                let qs = (0..s.num_q)
+                    .map(|i| {
+                        // Seeded apart from the other networks' draws, which stay as the
+                        // ensemble's would be.
+                        let q_seed = seed ^ (0x5eed_c0de << 8) ^ i as u64;
+                        RenormMlp::new(&format!("q{i}"), &sizes, settings, q_seed, device)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Critic::Renorm(qs)
+            }
+        };
         // Drawn last, so that the other networks start the same with and without it.
         let termination = match s.episodic {
             Some(true) => Some(net("termination", &two(s.latent_dim, 1), hidden)?),
@@ -115,8 +151,7 @@ impl WorldModel {
             dynamics,
             reward,
             policy,
-            qs,
-            target_qs,
+            critic,
             termination,
         };
         model.update_targets(1.0)?;
@@ -167,8 +202,23 @@ impl WorldModel {
             .transpose()
     }
 
-    /// Logits of every Q (or every target Q) at (z, a); `dropout` (training) supplies the
-    /// dropout masks.
+    /// The ensemble's Qs and target Qs; an error naming the critic for a renormalised one.
+    fn ensemble(&self) -> Result<(&[Net], &[Net])> {
+        match &self.critic {
+            Critic::Ensemble { qs, targets } => Ok((qs, targets)),
+            Critic::Renorm(_) => Err(crate::ModelError::Layout(
+                "a batch_renorm critic has no ensemble logits or targets (tdmpc.critic)".into(),
+            )),
+        }
+    }
+
+    /// Whether the Qs are CrossQ's renormalised ones (`tdmpc.critic = "batch_renorm"`).
+    pub fn renorm_critic(&self) -> bool {
+        matches!(self.critic, Critic::Renorm(_))
+    }
+
+    /// Logits of every Q (or every target Q) of the ensemble at (z, a); `dropout` (training)
+    /// supplies the dropout masks. Refused for a renormalised critic, which has no logits.
     pub fn q_logits(
         &self,
         z: &Tensor,
@@ -177,14 +227,16 @@ impl WorldModel {
         mut dropout: Option<&mut rand::rngs::StdRng>,
     ) -> Result<Vec<Tensor>> {
         let za = Tensor::cat(&[z, a], D::Minus1)?;
-        let nets = if target { &self.target_qs } else { &self.qs };
+        let (qs, targets) = self.ensemble()?;
+        let nets = if target { targets } else { qs };
         nets.iter()
             .map(|q| q.forward(&za, dropout.as_deref_mut()))
             .collect()
     }
 
     /// The values of Qs `which` (or of those target Qs) at (z, a), decoded: only those two
-    /// networks run (targets and the planner's terminal value use two of the ensemble).
+    /// networks run (targets and the planner's terminal value use two of the ensemble). A
+    /// renormalised critic answers in inference mode, and for `target` too: it is its own target.
     pub fn q_values(
         &self,
         z: &Tensor,
@@ -193,12 +245,20 @@ impl WorldModel {
         which: [usize; 2],
     ) -> Result<[Tensor; 2]> {
         let za = Tensor::cat(&[z, a], D::Minus1)?;
-        let nets = if target { &self.target_qs } else { &self.qs };
-        let h = self.two_hot();
-        Ok([
-            h.decode(&nets[which[0]].forward(&za, None)?)?,
-            h.decode(&nets[which[1]].forward(&za, None)?)?,
-        ])
+        match &self.critic {
+            Critic::Ensemble { qs, targets } => {
+                let nets = if target { targets } else { qs };
+                let h = self.two_hot();
+                Ok([
+                    h.decode(&nets[which[0]].forward(&za, None)?)?,
+                    h.decode(&nets[which[1]].forward(&za, None)?)?,
+                ])
+            }
+            Critic::Renorm(qs) => Ok([
+                renorm_eval(&qs[which[0]], &za)?,
+                renorm_eval(&qs[which[1]], &za)?,
+            ]),
+        }
     }
 
     /// Two online Qs' decoded values at (z, a) with their parameters as constants: the gradient
@@ -210,24 +270,81 @@ impl WorldModel {
         which: [usize; 2],
     ) -> Result<[Tensor; 2]> {
         let za = Tensor::cat(&[z, a], D::Minus1)?;
-        let h = self.two_hot();
-        Ok([
-            h.decode(&self.qs[which[0]].forward_constant(&za)?)?,
-            h.decode(&self.qs[which[1]].forward_constant(&za)?)?,
-        ])
+        match &self.critic {
+            Critic::Ensemble { qs, .. } => {
+                let h = self.two_hot();
+                Ok([
+                    h.decode(&qs[which[0]].forward_constant(&za)?)?,
+                    h.decode(&qs[which[1]].forward_constant(&za)?)?,
+                ])
+            }
+            Critic::Renorm(qs) => {
+                let eval = |q: &RenormMlp| on_rows(&za, |x| q.forward_eval_constant(x));
+                Ok([eval(&qs[which[0]])?, eval(&qs[which[1]])?])
+            }
+        }
     }
 
     /// The mean of every Q's decoded value at (z, a), `[n, 1]`: the ensemble's estimate of the
     /// action value (what the cache ranks by and CASH bootstraps with).
     pub fn q_mean(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
-        let h = self.two_hot();
-        let logits = self.q_logits(z, a, false, None)?;
-        let n = logits.len() as f64;
-        let mut sum = h.decode(&logits[0])?;
-        for l in &logits[1..] {
-            sum = (sum + h.decode(l)?)?;
+        let values = match &self.critic {
+            Critic::Ensemble { .. } => {
+                let h = self.two_hot();
+                self.q_logits(z, a, false, None)?
+                    .iter()
+                    .map(|l| h.decode(l))
+                    .collect::<Result<Vec<_>>>()?
+            }
+            Critic::Renorm(qs) => {
+                let za = Tensor::cat(&[z, a], D::Minus1)?;
+                qs.iter()
+                    .map(|q| renorm_eval(q, &za))
+                    .collect::<Result<Vec<_>>>()?
+            }
+        };
+        let n = values.len() as f64;
+        let mut sum = values[0].clone();
+        for v in &values[1..] {
+            sum = (sum + v)?;
         }
         Ok((sum / n)?)
+    }
+
+    /// The renormalised critic's training-mode pass (CrossQ's): every Q over the rows of
+    /// (z, a) stacked on those of (z′, a′), so that both share the batch statistics. Gives each
+    /// Q's values at (z, a), shaped as `z` with one feature, and the smaller of Qs `which` at
+    /// (z′, a′), detached (the TD target's bootstrap). `step` is the critic's update count.
+    pub fn renorm_joint(
+        &self,
+        current: (&Tensor, &Tensor),
+        next: (&Tensor, &Tensor),
+        step: u64,
+        which: [usize; 2],
+    ) -> Result<(Vec<Tensor>, Tensor)> {
+        let Critic::Renorm(qs) = &self.critic else {
+            return Err(crate::ModelError::Layout(
+                "the joint pass needs tdmpc.critic = \"batch_renorm\"".into(),
+            ));
+        };
+        let rows = |(z, a): (&Tensor, &Tensor)| -> Result<Tensor> {
+            let za = Tensor::cat(&[z, a], D::Minus1)?;
+            let features = za.dim(D::Minus1)?;
+            Ok(za.reshape(((), features))?)
+        };
+        let n = current.0.elem_count() / current.0.dim(D::Minus1)?;
+        let x = Tensor::cat(&[rows(current)?, rows((next.0, &next.1.detach()))?], 0)?;
+        let mut shape = current.0.dims().to_vec();
+        *shape.last_mut().expect("a latent has a feature axis") = 1;
+        let mut online = Vec::with_capacity(qs.len());
+        let mut bootstrap = Vec::with_capacity(qs.len());
+        for q in qs {
+            let out = q.forward_train(&x, step)?;
+            online.push(out.narrow(0, 0, n)?.reshape(shape.as_slice())?);
+            bootstrap.push(out.narrow(0, n, n)?.reshape(shape.as_slice())?);
+        }
+        let next_min = bootstrap[which[0]].minimum(&bootstrap[which[1]])?.detach();
+        Ok((online, next_min))
     }
 
     /// π's squashed mean at z, the deterministic action (no noise drawn).
@@ -258,9 +375,13 @@ impl WorldModel {
         })
     }
 
-    /// target ← (1 − τ)·target + τ·Q for every Q.
+    /// target ← (1 − τ)·target + τ·Q for every Q of the ensemble (a renormalised critic has no
+    /// targets: nothing to do).
     pub fn update_targets(&self, tau: f64) -> Result<()> {
-        for (target, online) in self.target_qs.iter().zip(&self.qs) {
+        let Critic::Ensemble { qs, targets } = &self.critic else {
+            return Ok(());
+        };
+        for (target, online) in targets.iter().zip(qs) {
             for ((_, t), (_, o)) in target.named_vars().iter().zip(online.named_vars()) {
                 let mixed = ((t.as_tensor() * (1.0 - tau))? + (o.as_tensor() * tau)?)?;
                 t.set(&mixed)?;
@@ -269,15 +390,34 @@ impl WorldModel {
         Ok(())
     }
 
+    /// The critic's tensors with their names: `trained` its parameters, otherwise what readers
+    /// load besides them (the ensemble's target Qs, the renormalised Qs' running statistics).
+    fn critic_vars(&self, trained: bool) -> Vec<(String, &Var)> {
+        match &self.critic {
+            Critic::Ensemble { qs, targets } => {
+                let nets = if trained { qs } else { targets };
+                nets.iter().flat_map(Net::named_vars).collect()
+            }
+            Critic::Renorm(qs) => qs
+                .iter()
+                .flat_map(RenormMlp::named_vars)
+                .filter(|(name, _)| name.contains(".running_") != trained)
+                .map(|(name, v)| (name.to_owned(), v))
+                .collect(),
+        }
+    }
+
     /// Every trained parameter with its name, in layout order: encoder, dynamics, reward, policy,
-    /// Qs, then the termination head in episodic mode (the target Qs are not trained).
+    /// Qs, then the termination head in episodic mode (the target Qs and a renormalised critic's
+    /// running statistics are not trained).
     pub fn named_vars(&self) -> Vec<(String, &Var)> {
         let mut v = Vec::new();
         for net in [&self.encoder, &self.dynamics, &self.reward, &self.policy] {
             v.extend(net.named_vars());
         }
-        for q in self.qs.iter().chain(&self.termination) {
-            v.extend(q.named_vars());
+        v.extend(self.critic_vars(true));
+        if let Some(head) = &self.termination {
+            v.extend(head.named_vars());
         }
         v
     }
@@ -287,15 +427,29 @@ impl WorldModel {
         vars_of([&self.encoder])
     }
 
-    /// The dynamics', reward's, Qs' and termination head's parameters (trained at the full
-    /// learning rate), in [`WorldModel::named_vars`] order.
+    /// The dynamics', reward's, the ensemble's Qs' and termination head's parameters (trained at
+    /// the full learning rate), in [`WorldModel::named_vars`] order; a renormalised critic's are
+    /// [`WorldModel::renorm_critic_vars`].
     pub fn dynamics_reward_q_vars(&self) -> Vec<Var> {
+        let qs = match &self.critic {
+            Critic::Ensemble { qs, .. } => qs.as_slice(),
+            Critic::Renorm(_) => &[],
+        };
         vars_of(
             [&self.dynamics, &self.reward]
                 .into_iter()
-                .chain(&self.qs)
+                .chain(qs)
                 .chain(&self.termination),
         )
+    }
+
+    /// A renormalised critic's trained parameters (its own optimiser steps them); empty for
+    /// the ensemble.
+    pub fn renorm_critic_vars(&self) -> Vec<Var> {
+        match &self.critic {
+            Critic::Ensemble { .. } => Vec::new(),
+            Critic::Renorm(qs) => qs.iter().flat_map(RenormMlp::vars).collect(),
+        }
     }
 
     /// The policy's parameters (trained by their own optimiser on the policy loss).
@@ -304,13 +458,13 @@ impl WorldModel {
     }
 
     /// Everything the planner, actors and cache-server load, with names: the trained parameters
-    /// and the target Qs (the planner's terminal value).
+    /// and the target Qs (the planner's terminal value), or a renormalised critic's running
+    /// statistics (its inference mode).
     pub fn named_published_vars(&self) -> Vec<(String, &Var)> {
         let mut v = self.named_vars();
-        v.extend(self.target_qs.iter().flat_map(Net::named_vars));
+        v.extend(self.critic_vars(false));
         v
     }
-
     /// The flat layout of [`WorldModel::named_published_vars`].
     pub fn layout(&self) -> FlatLayout {
         let all = self.named_published_vars();
@@ -331,6 +485,20 @@ impl WorldModel {
             .map(|(_, v)| v)
             .collect()
     }
+}
+
+/// A renormalised Q in inference mode over rows of any leading shape.
+fn renorm_eval(q: &RenormMlp, za: &Tensor) -> Result<Tensor> {
+    on_rows(za, |x| q.forward_eval(x))
+}
+
+/// `f` on `x` flattened to rows `[n, features]`, its `[n, 1]` answer shaped back as `x`'s
+/// leading axes with one feature (Batch Renormalization's layers take rows).
+fn on_rows(x: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let features = x.dim(D::Minus1)?;
+    let mut shape = x.dims().to_vec();
+    *shape.last_mut().expect("a feature axis") = 1;
+    Ok(f(&x.reshape(((), features))?)?.reshape(shape.as_slice())?)
 }
 
 fn vars_of<'a>(nets: impl IntoIterator<Item = &'a Net>) -> Vec<Var> {

@@ -41,17 +41,23 @@ fn model_of(model: WorldModel, seed: u64) -> WorldModel {
 
 /// A freshly initialised model (reward and Q heads zero).
 fn fresh_model(seed: u64, episodic: bool) -> WorldModel {
+    model_with(seed, |c| c.episodic = Some(episodic))
+}
+
+/// A small model with its config changed by `change`.
+fn model_with(seed: u64, change: impl FnOnce(&mut TdmpcConfig)) -> WorldModel {
+    let mut config = TdmpcConfig {
+        latent_dim: 16,
+        enc_dim: 32,
+        mlp_dim: 32,
+        bins: 21,
+        ..TdmpcConfig::cpu()
+    };
+    change(&mut config);
     let shape = TdmpcShape {
         obs_dim: 4,
         act_dim: 2,
-        config: TdmpcConfig {
-            latent_dim: 16,
-            enc_dim: 32,
-            mlp_dim: 32,
-            bins: 21,
-            episodic: Some(episodic),
-            ..TdmpcConfig::cpu()
-        },
+        config,
     };
     WorldModel::new(&shape, seed, &Device::Cpu).unwrap()
 }
@@ -84,6 +90,19 @@ const STEP: PlanStep = PlanStep {
 #[test]
 fn a_plan_does_not_depend_on_the_batch_it_is_in() {
     batching_never_changes_a_plan(&model(1));
+}
+
+#[test]
+fn a_plan_over_a_renormalised_critic_does_not_depend_on_the_batch_it_is_in() {
+    // CrossQ's Qs (`tdmpc.critic = "batch_renorm"`) give the terminal value in inference mode,
+    // a per-feature map of each row: no batch statistic reaches a plan.
+    let fresh = model_with(1, |c| {
+        c.critic = cash_proto::config::TdmpcCritic::BatchRenorm;
+        c.critic_dim = 32;
+        c.num_q = 2;
+    });
+    assert!(fresh.renorm_critic());
+    batching_never_changes_a_plan(&model_of(fresh, 1));
 }
 
 #[test]

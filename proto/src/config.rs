@@ -59,7 +59,7 @@ pub use loop_sac::LoopConfig;
 pub use planner::PlannerConfig;
 pub use preset::Preset;
 pub use sac::{SacConfig, SacCritic};
-pub use tdmpc::{TdmpcConfig, TdmpcFormulation};
+pub use tdmpc::{TdmpcConfig, TdmpcCritic, TdmpcFormulation};
 
 /// `Ok` if `ok`, else the `(field, message)` that validation reports.
 fn check(ok: bool, field: &str, message: &str) -> Result<(), (String, String)> {
@@ -817,6 +817,13 @@ mod tests {
                 "{err}"
             );
         }
+        let text = "[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\ncritic = \"batch_renorm\"\n\
+                    encoded_coef = 1.0\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("`tdmpc.encoded_coef` must be 0"), "{err}");
+        let text = "[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\ncritic = \"renorm\"\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("critic"), "{err}");
     }
 
     #[test]

@@ -21,6 +21,16 @@ pub enum TdmpcFormulation {
     TdMpc,
 }
 
+/// How TD-MPC's Qs are made and trained (see [`TdmpcConfig::critic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TdmpcCritic {
+    /// TD-MPC2's: an ensemble of `num_q` Qs on the unrolled latents, Polyak-averaged targets.
+    Ensemble,
+    /// CrossQ's: `num_q` Batch-Renormalized scalar Qs on the encoded latents, no targets.
+    BatchRenorm,
+}
+
 /// The world model and how it trains (learner algorithm `tdmpc`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -115,6 +125,35 @@ pub struct TdmpcConfig {
     /// in one update instead of n (MR.Q's value uses n = 3). 1 (default): TD-MPC2's one-step
     /// targets.
     pub td_steps: usize,
+    /// `"ensemble"` (default): TD-MPC2's Qs — LayerNorm + Mish MLPs in the model's value
+    /// regression (two-hot or squared error), trained on the unrolled latents z_t with the
+    /// world model's losses (their gradient shapes the latent), targets from Polyak copies.
+    /// `"batch_renorm"` (ours; CrossQ's critic, Bhatt et al. 2024, on TD-MPC's latent): `num_q`
+    /// MLPs with Batch Renormalization before every linear layer and ReLU, `critic_dim` wide,
+    /// scalar values by squared error, no target copies — each target is the critics' own value
+    /// of (h(s_{t+n}), π), taken in the same training-mode pass as (h(s_t), a_t). They learn on
+    /// the detached encodings h(s_t) of the window's real states, with their own optimiser and
+    /// no gradient clipping (CrossQ's), and the policy's loss reads them in inference mode on
+    /// the same encodings; the world model learns from consistency, reward and termination
+    /// alone (MR.Q's split: its value sits on a latent the value does not train). Why: our SAC
+    /// with this critic walks Walker2d-v5 (CrossQ 4 121 at 100k, SAC 968), and TD-MPC's value
+    /// does not see a fall coming (docs/results.md). With it `value_coef`, `tau` and `dropout`
+    /// are not read; windows that end at a fall keep their padding (copies of the terminal
+    /// step) out of its loss but not out of its batch statistics.
+    pub critic: TdmpcCritic,
+    /// `batch_renorm` critic: hidden width of its two hidden layers (our CrossQ's 512).
+    pub critic_dim: usize,
+    /// `batch_renorm` critic: its Adam learning rate (CrossQ: 1e-3).
+    pub critic_lr: f64,
+    /// `batch_renorm` critic: its Adam β₁ (CrossQ: 0.5).
+    pub critic_beta1: f64,
+    /// `batch_renorm` critic: rate at which the running statistics follow the batch's.
+    pub renorm_momentum: f64,
+    /// `batch_renorm` critic: added to the variance before its square root.
+    pub renorm_eps: f64,
+    /// `batch_renorm` critic: critic updates of plain batch normalisation before the
+    /// renormalisation's corrections start (CrossQ: 100 000).
+    pub renorm_warmup: u64,
 }
 
 impl TdmpcConfig {
@@ -163,6 +202,13 @@ impl TdmpcConfig {
             encoded_coef: 0.0,
             windows_end_at_terminations: false,
             td_steps: 1,
+            critic: TdmpcCritic::Ensemble,
+            critic_dim: 512,
+            critic_lr: 1e-3,
+            critic_beta1: 0.5,
+            renorm_momentum: 0.01,
+            renorm_eps: 1e-3,
+            renorm_warmup: 100_000,
         }
     }
 
@@ -190,6 +236,7 @@ impl TdmpcConfig {
             ("bins", self.bins),
             ("horizon", self.horizon),
             ("td_steps", self.td_steps),
+            ("critic_dim", self.critic_dim),
         ];
         if let Some((field, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return fail(field, "must be ≥ 1");
@@ -218,8 +265,19 @@ impl TdmpcConfig {
         {
             return fail("log_std_min", "must be finite and below tdmpc.log_std_max");
         }
+        if !(0.0..1.0).contains(&self.critic_beta1) {
+            return fail("critic_beta1", "must lie in [0, 1)");
+        }
+        if self.critic == TdmpcCritic::BatchRenorm && self.encoded_coef > 0.0 {
+            return fail(
+                "encoded_coef",
+                "must be 0 with tdmpc.critic = \"batch_renorm\" (that critic already learns on \
+                 the encoded latents; the term repeats the ensemble's value loss there)",
+            );
+        }
         for (field, v) in [
             ("rho", self.rho),
+            ("renorm_momentum", self.renorm_momentum),
             ("tau", self.tau),
             ("discount", self.discount),
         ] {
@@ -229,6 +287,8 @@ impl TdmpcConfig {
         }
         for (field, v) in [
             ("lr", self.lr),
+            ("critic_lr", self.critic_lr),
+            ("renorm_eps", self.renorm_eps),
             ("enc_lr_scale", self.enc_lr_scale),
             ("grad_clip_norm", self.grad_clip_norm),
         ] {
