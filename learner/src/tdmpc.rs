@@ -14,7 +14,7 @@
 //!
 //! With `critic = "batch_renorm"` (ours; CrossQ's critic on this latent) the value is not one
 //! of the model's losses: after the model's step, renormalised Qs learn by squared error on the
-//! detached encodings h(s_0 … s_{H−1}), their targets from their own training-mode pass over
+//! detached encodings h(s_0 … s_{k−1}) (`critic_steps`), their targets from their own pass over
 //! (h(s_{t+n}), π) (`Tdmpc::renorm_critic_update`), and the policy learns on those encodings.
 //!
 //! then the policy on the detached latents, maximising Q (scaled by its running 5–95 % range, as
@@ -374,44 +374,44 @@ impl Tdmpc {
         self.encoder_opt.step(&grads)?;
         self.model_opt.step(&grads)?;
 
-        // 3. A renormalised critic's own step, on the real states' encodings h(s_0 … s_{H−1}):
-        //    h(s_0) is the unroll's first latent, the others the consistency targets.
+        // 3. A renormalised critic's own step, on the encodings of the window's first k real
+        //    states h(s_0 … s_{k−1}) (`critic_steps`): h(s_0) is the unroll's first latent, the
+        //    others the consistency targets.
+        let k = c.critic_steps.min(horizon);
         let encoded_states = Tensor::cat(
             &[
                 &latents[0].detach().unsqueeze(0)?,
-                &next_z.narrow(0, 0, horizon - 1)?,
+                &next_z.narrow(0, 0, k - 1)?,
             ],
             0,
         )?;
         if renorm {
-            let loss = self.renorm_critic_update(
-                window,
-                &encoded_states,
-                (&bootstrap_z, &next_pi.action),
-                rng,
-            )?;
+            let next = (
+                &bootstrap_z.narrow(0, 0, k)?,
+                &next_pi.action.narrow(0, 0, k)?,
+            );
+            let loss = self.renorm_critic_update(window, &encoded_states, next, rng)?;
             value_loss = scalar(&loss)?;
         }
 
         // 4. Policy on detached latents, maximising scaled Q + entropy: TD-MPC2's on the unrolled
         //    latents z_0 … z_H, ρ-weighted; beside a renormalised critic on the encodings it
         //    learns on, a plain mean (an encoding has no compounding error for ρ to discount).
-        let (policy_states, policy_weights) = if renorm {
-            (
-                encoded_states,
-                Tensor::ones(horizon, cash_model::DType::F32, &Device::Cpu)?,
-            )
+        let policy_loss = if renorm {
+            let first = batch.first(k)?;
+            let weights = Tensor::ones(k, cash_model::DType::F32, &Device::Cpu)?;
+            self.policy_loss(
+                &encoded_states,
+                &weights,
+                &first.actions,
+                first.valid.as_ref(),
+                rng,
+            )?
         } else {
             let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
-            (zs, self.rho_weights(horizon + 1)?)
+            let weights = self.rho_weights(horizon + 1)?;
+            self.policy_loss(&zs, &weights, &batch.actions, batch.valid.as_ref(), rng)?
         };
-        let policy_loss = self.policy_loss(
-            &policy_states,
-            &policy_weights,
-            &batch.actions,
-            batch.valid.as_ref(),
-            rng,
-        )?;
         let mut grads = policy_loss.backward()?;
         clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
         self.policy_opt.step(&grads)?;
@@ -1054,14 +1054,19 @@ mod tests {
         s.config.critic = cash_proto::config::TdmpcCritic::BatchRenorm;
         s.config.critic_dim = 64;
         s.config.num_q = 2;
+        // Every step of the window, so that tests see the critic at each depth before a fall.
+        s.config.critic_steps = 3;
         s
     }
 
     #[test]
     fn a_restored_checkpoint_continues_exactly() {
+        let mut first_step_only = renormalised(&shape(TdmpcFormulation::TdMpc2));
+        first_step_only.config.critic_steps = 1;
         for s in [
             shape(TdmpcFormulation::TdMpc2),
             renormalised(&shape(TdmpcFormulation::TdMpc2)),
+            first_step_only,
         ] {
             let mut rng = StdRng::seed_from_u64(5);
             let config = TdmpcConfig {
@@ -1097,8 +1102,9 @@ mod tests {
                 assert_eq!(
                     (sa.consistency, sa.reward, sa.value, sa.policy),
                     (sb.consistency, sb.reward, sb.value, sb.policy),
-                    "{:?}",
-                    s.config.critic
+                    "{:?}, {} steps",
+                    s.config.critic,
+                    s.config.critic_steps
                 );
             }
             let mut names = vec!["q0.0.weight"];

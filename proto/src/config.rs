@@ -821,6 +821,12 @@ mod tests {
                     encoded_coef = 1.0\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("`tdmpc.encoded_coef` must be 0"), "{err}");
+        let text = "[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\nhorizon = 3\ncritic_steps = 4\n";
+        let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
+        assert!(
+            err.contains("`tdmpc.critic_steps` must be at most"),
+            "{err}"
+        );
         let text = "[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\ncritic = \"renorm\"\n";
         let err = RunConfig::parse(text, "bad.toml").unwrap_err().to_string();
         assert!(err.contains("critic"), "{err}");

@@ -132,7 +132,7 @@ pub struct TdmpcConfig {
     /// MLPs with Batch Renormalization before every linear layer and ReLU, `critic_dim` wide,
     /// scalar values by squared error, no target copies — each target is the critics' own value
     /// of (h(s_{t+n}), π), taken in the same training-mode pass as (h(s_t), a_t). They learn on
-    /// the detached encodings h(s_t) of the window's real states, with their own optimiser and
+    /// the detached encodings h(s_t) of the window's first `critic_steps` real states, with their own optimiser and
     /// no gradient clipping (CrossQ's), and the policy's loss reads them in inference mode on
     /// the same encodings; the world model learns from consistency, reward and termination
     /// alone (MR.Q's split: its value sits on a latent the value does not train). Why: our SAC
@@ -143,6 +143,11 @@ pub struct TdmpcConfig {
     pub critic: TdmpcCritic,
     /// `batch_renorm` critic: hidden width of its two hidden layers (our CrossQ's 512).
     pub critic_dim: usize,
+    /// `batch_renorm` critic: how many of a window's first steps it and the policy learn on,
+    /// 1 ..= `horizon`. 1 (default): each window's first transition, CrossQ's batch of
+    /// `batch_size` transitions per update; H: every real step of the window (H times the
+    /// critic's work per update, on transitions that overlap between windows).
+    pub critic_steps: usize,
     /// `batch_renorm` critic: its Adam learning rate (CrossQ: 1e-3).
     pub critic_lr: f64,
     /// `batch_renorm` critic: its Adam β₁ (CrossQ: 0.5).
@@ -204,6 +209,7 @@ impl TdmpcConfig {
             td_steps: 1,
             critic: TdmpcCritic::Ensemble,
             critic_dim: 512,
+            critic_steps: 1,
             critic_lr: 1e-3,
             critic_beta1: 0.5,
             renorm_momentum: 0.01,
@@ -237,6 +243,7 @@ impl TdmpcConfig {
             ("horizon", self.horizon),
             ("td_steps", self.td_steps),
             ("critic_dim", self.critic_dim),
+            ("critic_steps", self.critic_steps),
         ];
         if let Some((field, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return fail(field, "must be ≥ 1");
@@ -264,6 +271,9 @@ impl TdmpcConfig {
             && self.log_std_min < self.log_std_max)
         {
             return fail("log_std_min", "must be finite and below tdmpc.log_std_max");
+        }
+        if self.critic_steps > self.horizon {
+            return fail("critic_steps", "must be at most tdmpc.horizon");
         }
         if !(0.0..1.0).contains(&self.critic_beta1) {
             return fail("critic_beta1", "must lie in [0, 1)");
