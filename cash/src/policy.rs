@@ -231,9 +231,10 @@ impl CachedPolicy {
                 let c = &model.shape.config;
                 // A renormalised critic's Qs are scalar, their linear layers `l<k>` (its
                 // normalisations sit before each layer, so negating the last one negates Q).
-                let (bins, layer) = match model.renorm_critic() {
-                    true => (1, "l"),
-                    false => (model.two_hot().bins, ""),
+                let (bins, layer) = if model.renorm_critic() {
+                    (1, "l")
+                } else {
+                    (model.two_hot().bins, "")
                 };
                 if bins > 1 && c.vmin != -c.vmax {
                     return Err(format!(

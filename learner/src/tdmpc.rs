@@ -204,15 +204,12 @@ impl Tdmpc {
         let policy = model.policy_vars();
         let mut model_vars = encoder.clone();
         model_vars.extend(rest.iter().cloned());
-        let critic_opt = model
-            .renorm_critic()
-            .then(|| {
-                Ok::<_, cash_model::ModelError>(
-                    Adam::new(model.renorm_critic_vars(), config.critic_lr)?
-                        .with_beta1(config.critic_beta1),
-                )
-            })
-            .transpose()?;
+        let critic_opt = if model.renorm_critic() {
+            let opt = Adam::new(model.renorm_critic_vars(), config.critic_lr)?;
+            Some(opt.with_beta1(config.critic_beta1))
+        } else {
+            None
+        };
         Ok(Self {
             critic_opt,
             encoder_opt: Adam::new(encoder, config.lr * config.enc_lr_scale)?,
@@ -376,37 +373,28 @@ impl Tdmpc {
 
         // 3. A renormalised critic's own step, on the encodings of the window's first k real
         //    states h(s_0 … s_{k−1}) (`critic_steps`): h(s_0) is the unroll's first latent, the
-        //    others the consistency targets.
-        let k = c.critic_steps.min(horizon);
-        let encoded_states = Tensor::cat(
-            &[
-                &latents[0].detach().unsqueeze(0)?,
-                &next_z.narrow(0, 0, k - 1)?,
-            ],
-            0,
-        )?;
-        if renorm {
+        //    others the consistency targets. Then (4.) the policy on the same encodings, a plain
+        //    mean over them (an encoding has no compounding error for ρ to discount); beside the
+        //    ensemble it is TD-MPC2's, on the unrolled latents z_0 … z_H, ρ-weighted. Both
+        //    maximise scaled Q + entropy on detached latents.
+        let policy_loss = if renorm {
+            let k = c.critic_steps.min(horizon);
+            let first = batch.first(k)?;
+            let states = Tensor::cat(
+                &[
+                    &latents[0].detach().unsqueeze(0)?,
+                    &next_z.narrow(0, 0, k - 1)?,
+                ],
+                0,
+            )?;
             let next = (
                 &bootstrap_z.narrow(0, 0, k)?,
                 &next_pi.action.narrow(0, 0, k)?,
             );
-            let loss = self.renorm_critic_update(window, &encoded_states, next, rng)?;
+            let loss = self.renorm_critic_update(window, &first, &states, next, rng)?;
             value_loss = scalar(&loss)?;
-        }
-
-        // 4. Policy on detached latents, maximising scaled Q + entropy: TD-MPC2's on the unrolled
-        //    latents z_0 … z_H, ρ-weighted; beside a renormalised critic on the encodings it
-        //    learns on, a plain mean (an encoding has no compounding error for ρ to discount).
-        let policy_loss = if renorm {
-            let first = batch.first(k)?;
             let weights = Tensor::ones(k, cash_model::DType::F32, &Device::Cpu)?;
-            self.policy_loss(
-                &encoded_states,
-                &weights,
-                &first.actions,
-                first.valid.as_ref(),
-                rng,
-            )?
+            self.policy_loss(&states, &weights, &first.actions, first.valid.as_ref(), rng)?
         } else {
             let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
             let weights = self.rho_weights(horizon + 1)?;
@@ -531,46 +519,41 @@ impl Tdmpc {
     }
 
     /// One step of the renormalised critic (`tdmpc.critic = "batch_renorm"`), CrossQ's update
-    /// on TD-MPC's latent: every Q by squared error at (h(s_t), a_t) for the window's first H
-    /// steps (`states`, detached encodings) against the n-step targets whose bootstrap is the
-    /// smaller of two random Qs at `next` = (h(s_{t+n}), π(h(s_{t+n}))), taken in the same
-    /// training-mode pass; a plain mean over steps and the batch's real elements, then the mean
-    /// over the Qs. No gradient clipping (CrossQ has none). Returns the loss.
+    /// on TD-MPC's latent: every Q by squared error at (h(s_t), a_t) for the k steps of `first`
+    /// (the window's first k; `states` their detached encodings) against the n-step targets over
+    /// `window`'s rewards, whose bootstrap is the smaller of two random Qs at `next` =
+    /// (h(s_{t+n}), π(h(s_{t+n}))), taken in the same training-mode pass; a plain mean over
+    /// steps and the batch's real elements, then the mean over the Qs. No gradient clipping
+    /// (CrossQ has none). Returns the loss.
     fn renorm_critic_update(
         &mut self,
         window: &SubTrajectories,
+        first: &SubTrajectories,
         states: &Tensor,
         next: (&Tensor, &Tensor),
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
         let c = &self.config;
-        let horizon = states.dims()[0];
         let pair = sample(rng, self.model.shape.config.num_q, 2);
         let which = [pair.index(0), pair.index(1)];
         let opt = self
             .critic_opt
             .as_mut()
             .expect("a renormalised critic has its optimiser");
-        let actions = window.actions.narrow(0, 0, horizon)?;
         let (qs, next_min) =
             self.model
-                .renorm_joint((states, &actions), next, opt.steps(), which)?;
+                .renorm_joint((states, &first.actions), next, opt.steps(), which)?;
         let target = n_step_targets(
             &window.rewards,
             &window.terminated,
             &next_min,
             c.discount,
             c.td_steps,
-            horizon,
+            first.actions.dims()[0],
         )?;
-        let valid = window
-            .valid
-            .as_ref()
-            .map(|v| v.narrow(0, 0, horizon))
-            .transpose()?;
         let mut losses = Vec::with_capacity(qs.len());
         for q in &qs {
-            losses.push(masked((q - &target)?.sqr()?, valid.as_ref())?.mean_all()?);
+            losses.push(first.masked((q - &target)?.sqr()?)?.mean_all()?);
         }
         let loss = Tensor::stack(&losses, 0)?.mean_all()?;
         opt.step(&loss.backward()?)?;

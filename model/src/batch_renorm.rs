@@ -10,6 +10,7 @@
 
 use candle_core::{Device, Tensor, Var};
 
+use crate::layers::Params;
 use crate::mlp::Mlp;
 use crate::Result;
 
@@ -117,7 +118,17 @@ impl BatchRenorm {
     /// Inference mode: normalises by the running statistics, as the per-feature map of
     /// [`BatchRenorm::inference_affine`] (the one the folded MLP holds too).
     pub fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
+        self.eval_with(x, Params::Trained)
+    }
+
+    /// [`BatchRenorm::forward_eval`] with the map's parameters and statistics entering as
+    /// `params` says.
+    fn eval_with(&self, x: &Tensor, params: Params) -> Result<Tensor> {
         let (a, c) = self.inference_affine()?;
+        let (a, c) = match params {
+            Params::Trained => (a, c),
+            Params::Constant => (a.detach(), c.detach()),
+        };
         Ok(x.broadcast_mul(&a.unsqueeze(0)?)?
             .broadcast_add(&c.unsqueeze(0)?)?)
     }
@@ -174,51 +185,35 @@ impl RenormMlp {
 
     /// Training-mode forward pass (see [`BatchRenorm::forward_train`]).
     pub fn forward_train(&self, x: &Tensor, step: u64) -> Result<Tensor> {
-        self.forward_with(x, |norm, h| norm.forward_train(h, step))
+        self.forward_with(x, Params::Trained, |norm, h| norm.forward_train(h, step))
     }
 
     /// Inference-mode forward pass.
     pub fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, BatchRenorm::forward_eval)
+        self.forward_with(x, Params::Trained, BatchRenorm::forward_eval)
     }
 
     /// Inference-mode forward pass with every parameter and statistic as a constant: the
     /// gradient reaches `x` only (a policy's loss, which would discard the critic's own).
     pub fn forward_eval_constant(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_detached(x, true, |bn, h| {
-            let (a, c) = bn.inference_affine()?;
-            Ok(h.broadcast_mul(&a.detach().unsqueeze(0)?)?
-                .broadcast_add(&c.detach().unsqueeze(0)?)?)
+        self.forward_with(x, Params::Constant, |norm, h| {
+            norm.eval_with(h, Params::Constant)
         })
     }
 
+    /// The layers in turn, each linear layer's parameters entering as `params` says.
     fn forward_with(
         &self,
         x: &Tensor,
-        norm: impl Fn(&BatchRenorm, &Tensor) -> Result<Tensor>,
-    ) -> Result<Tensor> {
-        self.forward_detached(x, false, norm)
-    }
-
-    fn forward_detached(
-        &self,
-        x: &Tensor,
-        detach: bool,
+        params: Params,
         norm: impl Fn(&BatchRenorm, &Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
         let layers = self.linear.vars();
         let last = self.norms.len() - 1;
-        let param = |v: &Var| {
-            if detach {
-                v.as_tensor().detach()
-            } else {
-                v.as_tensor().clone()
-            }
-        };
         let mut h = x.clone();
         for (i, (bn, wb)) in self.norms.iter().zip(layers.chunks_exact(2)).enumerate() {
             h = norm(bn, &h)?;
-            h = crate::fused::linear(&h, &param(wb[0]), &param(wb[1]))?;
+            h = crate::fused::linear(&h, &params.of(wb[0]), &params.of(wb[1]))?;
             if i < last {
                 h = h.relu()?;
             }

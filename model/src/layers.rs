@@ -33,7 +33,7 @@ impl Activation {
 
 /// Whether a forward pass differentiates the parameters (see [`Net::forward_constant`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Params {
+pub(crate) enum Params {
     /// Gradients reach the parameters.
     Trained,
     /// The parameters enter as constants.
@@ -41,7 +41,7 @@ enum Params {
 }
 
 impl Params {
-    fn of(self, var: &Var) -> Tensor {
+    pub(crate) fn of(self, var: &Var) -> Tensor {
         match self {
             Params::Trained => var.as_tensor().clone(),
             // A detached view shares the storage: no copy.

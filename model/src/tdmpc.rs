@@ -312,9 +312,10 @@ impl WorldModel {
     }
 
     /// The renormalised critic's training-mode pass (CrossQ's): every Q over the rows of
-    /// (z, a) stacked on those of (z′, a′), so that both share the batch statistics. Gives each
-    /// Q's values at (z, a), shaped as `z` with one feature, and the smaller of Qs `which` at
-    /// (z′, a′), detached (the TD target's bootstrap). `step` is the critic's update count.
+    /// (z, a) stacked on those of (z′, a′) (both `[T, …]` alike but for T), so that both share
+    /// the batch statistics. Gives each Q's values at (z, a), shaped as `z` with one feature, and
+    /// the smaller of Qs `which` at (z′, a′), detached (the TD target's bootstrap). `step` is the
+    /// critic's update count.
     pub fn renorm_joint(
         &self,
         current: (&Tensor, &Tensor),
@@ -327,21 +328,15 @@ impl WorldModel {
                 "the joint pass needs tdmpc.critic = \"batch_renorm\"".into(),
             ));
         };
-        let rows = |(z, a): (&Tensor, &Tensor)| -> Result<Tensor> {
-            let za = Tensor::cat(&[z, a], D::Minus1)?;
-            let features = za.dim(D::Minus1)?;
-            Ok(za.reshape(((), features))?)
-        };
-        let n = current.0.elem_count() / current.0.dim(D::Minus1)?;
-        let x = Tensor::cat(&[rows(current)?, rows((next.0, &next.1.detach()))?], 0)?;
-        let mut shape = current.0.dims().to_vec();
-        *shape.last_mut().expect("a latent has a feature axis") = 1;
+        let za = |(z, a): (&Tensor, &Tensor)| Tensor::cat(&[z, a], D::Minus1);
+        let x = Tensor::cat(&[za(current)?, za((next.0, &next.1.detach()))?], 0)?;
+        let n = current.0.dim(0)?;
         let mut online = Vec::with_capacity(qs.len());
         let mut bootstrap = Vec::with_capacity(qs.len());
         for q in qs {
-            let out = q.forward_train(&x, step)?;
-            online.push(out.narrow(0, 0, n)?.reshape(shape.as_slice())?);
-            bootstrap.push(out.narrow(0, n, n)?.reshape(shape.as_slice())?);
+            let out = on_rows(&x, |rows| q.forward_train(rows, step))?;
+            online.push(out.narrow(0, 0, n)?);
+            bootstrap.push(out.narrow(0, n, next.0.dim(0)?)?);
         }
         let next_min = bootstrap[which[0]].minimum(&bootstrap[which[1]])?.detach();
         Ok((online, next_min))
@@ -465,6 +460,7 @@ impl WorldModel {
         v.extend(self.critic_vars(false));
         v
     }
+
     /// The flat layout of [`WorldModel::named_published_vars`].
     pub fn layout(&self) -> FlatLayout {
         let all = self.named_published_vars();
