@@ -38,8 +38,10 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "tdmpc-dmc-walker-stand",
             "tdmpc-dmc-walker-walk",
             "tdmpc-humanoid",
+            "tdmpc-humanoid-prior-nstep",
             "tdmpc-pendulum",
-            "tdmpc-walker2d"
+            "tdmpc-walker2d",
+            "tdmpc-walker2d-prior-nstep"
         ]
     );
 }
@@ -57,5 +59,26 @@ fn every_committed_run_config_still_loads() {
     for path in found {
         cash_proto::config::RunConfig::load(&path)
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    }
+}
+
+/// The shipped config of TD-MPC's best Walker2d-v5 setting is the one its reported runs resolved
+/// (their config.toml under docs/runs/, written by the supervisor with every default filled in):
+/// a default changed since, or an edit of the file, would make its command run something else.
+#[test]
+fn the_best_tdmpc_walker2d_config_is_the_one_its_runs_used() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let load = |path: String| {
+        cash_proto::config::RunConfig::load(std::path::Path::new(&path))
+            .unwrap_or_else(|e| panic!("{path}: {e}"))
+    };
+    let shipped = load(format!("{root}/configs/tdmpc-walker2d-prior-nstep.toml"));
+    for seed in [1, 2] {
+        let mut ran = load(format!(
+            "{root}/../docs/runs/tdmpc-w2d-piwin-n3-s{seed}/config.toml"
+        ));
+        ran.run.name.clone_from(&shipped.run.name);
+        ran.run.seed = shipped.run.seed;
+        assert_eq!(ran, shipped, "seed {seed}");
     }
 }
