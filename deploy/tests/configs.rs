@@ -73,7 +73,7 @@ fn the_best_tdmpc_walker2d_config_is_the_one_its_runs_used() {
             .unwrap_or_else(|e| panic!("{path}: {e}"))
     };
     let shipped = load(format!("{root}/configs/tdmpc-walker2d-prior-nstep.toml"));
-    for seed in [1, 2] {
+    for seed in [1, 2, 3] {
         let mut ran = load(format!(
             "{root}/../docs/runs/tdmpc-w2d-piwin-n3-s{seed}/config.toml"
         ));
