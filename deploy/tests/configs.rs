@@ -3,6 +3,15 @@
 #[path = "common/files.rs"]
 mod files;
 
+use std::path::Path;
+
+use cash_proto::config::RunConfig;
+
+/// The config at `path`, resolved, or a panic that names the file.
+fn load(path: &Path) -> RunConfig {
+    RunConfig::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 #[test]
 fn every_shipped_config_loads_and_its_environment_builds() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
@@ -12,8 +21,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
         if path.extension().is_none_or(|e| e != "toml") {
             continue;
         }
-        let config = cash_proto::config::RunConfig::load(&path)
-            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let config = load(&path);
         let env = cash_sim::make(config.env.id, config.env.action_repeat)
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert!(env.spec().obs_dim > 0);
@@ -52,13 +60,12 @@ fn every_shipped_config_loads_and_its_environment_builds() {
 #[test]
 fn every_committed_run_config_still_loads() {
     let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
-    let found = files::files_under(std::path::Path::new(docs), &|p| {
+    let found = files::files_under(Path::new(docs), &|p| {
         p.file_name().is_some_and(|n| n == "config.toml")
     });
     assert!(found.len() >= 10, "{found:?}");
     for path in found {
-        cash_proto::config::RunConfig::load(&path)
-            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        load(&path);
     }
 }
 
@@ -67,16 +74,12 @@ fn every_committed_run_config_still_loads() {
 /// a default changed since, or an edit of the file, would make its command run something else.
 #[test]
 fn the_best_tdmpc_walker2d_config_is_the_one_its_runs_used() {
-    let root = env!("CARGO_MANIFEST_DIR");
-    let load = |path: String| {
-        cash_proto::config::RunConfig::load(std::path::Path::new(&path))
-            .unwrap_or_else(|e| panic!("{path}: {e}"))
-    };
-    let shipped = load(format!("{root}/configs/tdmpc-walker2d-prior-nstep.toml"));
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shipped = load(&root.join("configs/tdmpc-walker2d-prior-nstep.toml"));
     for seed in [1, 2, 3] {
-        let mut ran = load(format!(
-            "{root}/../docs/runs/tdmpc-w2d-piwin-n3-s{seed}/config.toml"
-        ));
+        let mut ran = load(&root.join(format!(
+            "../docs/runs/tdmpc-w2d-piwin-n3-s{seed}/config.toml"
+        )));
         ran.run.name.clone_from(&shipped.run.name);
         ran.run.seed = shipped.run.seed;
         assert_eq!(ran, shipped, "seed {seed}");
