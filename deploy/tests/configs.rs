@@ -69,19 +69,35 @@ fn every_committed_run_config_still_loads() {
     }
 }
 
-/// The shipped config of TD-MPC's best Walker2d-v5 setting is the one its reported runs resolved
-/// (their config.toml under docs/runs/, written by the supervisor with every default filled in):
-/// a default changed since, or an edit of the file, would make its command run something else.
+/// The shipped configs of TD-MPC's best setting on the bipeds are the ones their reported runs
+/// resolved (their config.toml under docs/runs/, written by the supervisor with every default
+/// filled in): a default changed since, or an edit of a file, would make its command run
+/// something else.
 #[test]
-fn the_best_tdmpc_walker2d_config_is_the_one_its_runs_used() {
+fn the_best_tdmpc_biped_configs_are_the_ones_their_runs_used() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let shipped = load(&root.join("configs/tdmpc-walker2d-prior-nstep.toml"));
-    for seed in [1, 2, 3] {
-        let mut ran = load(&root.join(format!(
-            "../docs/runs/tdmpc-w2d-piwin-n3-s{seed}/config.toml"
-        )));
-        ran.run.name.clone_from(&shipped.run.name);
-        ran.run.seed = shipped.run.seed;
-        assert_eq!(ran, shipped, "seed {seed}");
+    let reported: [(&str, &[&str]); 2] = [
+        (
+            "tdmpc-walker2d-prior-nstep.toml",
+            &[
+                "tdmpc-w2d-piwin-n3-s1",
+                "tdmpc-w2d-piwin-n3-s2",
+                "tdmpc-w2d-piwin-n3-s3",
+                "tdmpc-w2d-piwin-n3-s4",
+            ],
+        ),
+        (
+            "tdmpc-humanoid-prior-nstep.toml",
+            &["tdmpc-hum-prior-nstep-s1"],
+        ),
+    ];
+    for (config, runs) in reported {
+        let shipped = load(&root.join("configs").join(config));
+        for run in runs {
+            let mut ran = load(&root.join("../docs/runs").join(run).join("config.toml"));
+            ran.run.name.clone_from(&shipped.run.name);
+            ran.run.seed = shipped.run.seed;
+            assert_eq!(ran, shipped, "{run} against {config}");
+        }
     }
 }
