@@ -13,6 +13,11 @@
 //! report says how often that is the policy closest to the truth. States come from π's mean, as
 //! CASH's rollouts continue after the candidate, so Q̂ with n = `--truth-steps` and no bootstrap
 //! is the truth itself.
+//!
+//! With `--truth-jitter ε` the truth is computed a second time with every candidate moved by ε
+//! in each action coordinate: how far the truth's own order moves under a change no estimate
+//! could see. Where that distance is near chance, the candidates' true values differ by less
+//! than the chaos of the continuation, and no ranking can be informative at that σ.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -74,6 +79,10 @@ pub struct RankingArgs {
     /// Seed of the first episode's initial state (the next ones count up) and of the samples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also measure the truth's own stability: its order again with every candidate moved by ε
+    /// (action units) in each coordinate, and the mean change of Q^π (0: the truth repeated).
+    #[arg(long)]
+    pub truth_jitter: Option<f64>,
     /// Also write every (setting, state) record to this CSV file.
     #[arg(long)]
     pub csv: Option<PathBuf>,
@@ -106,6 +115,12 @@ impl RankingArgs {
         }
         for &n in &self.rollout_steps {
             positive("rollout-steps", n)?;
+        }
+        if let Some(eps) = self.truth_jitter {
+            anyhow::ensure!(
+                eps.is_finite() && (0.0..=1.0).contains(&eps),
+                "--truth-jitter: must be a number from 0 to 1 (action units), got {eps}"
+            );
         }
         Ok(())
     }
@@ -162,6 +177,17 @@ pub struct Record {
     pub truth_spread: f64,
     /// Env steps simulated for Q̂.
     pub sim_env_steps: u64,
+    /// With `--truth-jitter`: how the truth moves when the candidates move by ε.
+    pub truth_jitter: Option<TruthJitter>,
+}
+
+/// The truth against itself with every candidate moved by ε.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthJitter {
+    /// Kendall distance of the moved truth's order to the truth's, as a fraction of the pairs.
+    pub distance: f64,
+    /// Mean |Q^π(s, a_k + ε) − Q^π(s, a_k)| over the candidates.
+    pub abs_change: f64,
 }
 
 /// What the measurement found.
@@ -231,6 +257,7 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
         cached: &cached,
         tie_penalty: config.cache.tie_penalty,
         truth_steps,
+        truth_jitter: args.truth_jitter,
         scratch: MergeScratch::default(),
     };
     let mut records = Vec::new();
@@ -317,6 +344,7 @@ struct Measurer<'a> {
     cached: &'a [&'a CachedPolicy],
     tie_penalty: f64,
     truth_steps: usize,
+    truth_jitter: Option<f64>,
     scratch: MergeScratch,
 }
 
@@ -340,6 +368,10 @@ impl Measurer<'_> {
             self.estimator
                 .estimate(self.truth_steps, false, snapshot, &candidates, policy, rng)?;
         let to_truth = self.rank(obs, &candidates, &truth)?;
+        let truth_jitter = match self.truth_jitter {
+            Some(eps) => Some(self.jitter(eps, snapshot, &candidates, &truth, rng)?),
+            None => None,
+        };
         let k = truth.len();
         let mut out = Vec::with_capacity(group.len());
         for s in group {
@@ -364,9 +396,37 @@ impl Measurer<'_> {
                 abs_error: mean(estimates.iter().zip(&truth).map(|(e, t)| (e - t).abs())),
                 truth_spread: std_dev(&truth),
                 sim_env_steps,
+                truth_jitter,
             });
         }
         Ok(out)
+    }
+
+    /// The truth again with every coordinate of every candidate moved by `eps` (inward at the
+    /// bound), against `truth`. π's mean acts after the candidate, deterministically, so with
+    /// `eps` = 0 this repeats the truth exactly.
+    fn jitter(
+        &mut self,
+        eps: f64,
+        snapshot: &[f64],
+        candidates: &[f32],
+        truth: &[f64],
+        rng: &mut StdRng,
+    ) -> anyhow::Result<TruthJitter> {
+        let eps = eps as f32;
+        let moved: Vec<f32> = candidates
+            .iter()
+            .map(|&c| if c + eps <= 1.0 { c + eps } else { c - eps })
+            .collect();
+        let policy = &self.online.actor;
+        let (again, _) =
+            self.estimator
+                .estimate(self.truth_steps, false, snapshot, &moved, policy, rng)?;
+        let pairs = kendall::pairs(&again, truth, &mut self.scratch);
+        Ok(TruthJitter {
+            distance: pairs.distance(self.tie_penalty) / pairs.total as f64,
+            abs_change: mean(again.iter().zip(truth).map(|(a, t)| (a - t).abs())),
+        })
     }
 
     /// Every ranked policy's distance to `values` (fractions of the pairs, in `ranked` order)
@@ -457,6 +517,11 @@ impl Report {
         }
         header.push_str(" chose the closest to Q^π | sim. env steps / decision |");
         rule.push_str("---|---|");
+        let jittered = self.records.iter().any(|r| r.truth_jitter.is_some());
+        if jittered {
+            header.push_str(" d(Q^π at a + ε, Q^π) | abs. change of Q^π at a + ε |");
+            rule.push_str("---|---|");
+        }
         let _ = writeln!(out, "{header}\n{rule}");
         for (s, records) in self.by_setting() {
             let avg = |f: &dyn Fn(&Record) -> f64| mean(records.iter().map(|r| f(r)));
@@ -481,12 +546,24 @@ impl Report {
             for i in 0..names.len() {
                 let _ = write!(out, " {:.0} % |", share(&|r| r.chosen == i));
             }
-            let _ = writeln!(
+            let _ = write!(
                 out,
                 " {:.0} % | {:.0} |",
                 share(&|r| r.chosen == r.closest),
                 avg(&|r| r.sim_env_steps as f64)
             );
+            if jittered {
+                let of = |f: fn(&TruthJitter) -> f64| {
+                    avg(&|r| r.truth_jitter.as_ref().map_or(f64::NAN, f))
+                };
+                let _ = write!(
+                    out,
+                    " {:.3} | {:.3} |",
+                    of(|j| j.distance),
+                    of(|j| j.abs_change)
+                );
+            }
+            out.push('\n');
         }
         out
     }
@@ -494,7 +571,8 @@ impl Report {
     /// Every record as CSV, with a header.
     pub fn csv(&self) -> String {
         let mut out = "candidates,sample_std,source,rollout_steps,bootstrap,state,k,\
-                       estimate_distance,abs_error,truth_spread,chosen,closest,sim_env_steps"
+                       estimate_distance,abs_error,truth_spread,chosen,closest,sim_env_steps,\
+                       truth_jitter_distance,truth_jitter_abs_change"
             .to_owned();
         for n in &self.policies {
             let _ = write!(out, ",distance_{n}");
@@ -519,6 +597,11 @@ impl Report {
                 self.policies[r.closest],
                 r.sim_env_steps
             );
+            // Empty cells without --truth-jitter.
+            let (d, c) = r.truth_jitter.map_or((String::new(), String::new()), |j| {
+                (j.distance.to_string(), j.abs_change.to_string())
+            });
+            let _ = write!(out, ",{d},{c}");
             for d in &r.policy_distances {
                 let _ = write!(out, ",{d}");
             }
@@ -661,6 +744,57 @@ mod tests {
     }
 
     #[test]
+    fn the_truth_repeats_exactly_and_its_jitter_changes_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        run_dir(dir.path());
+        let base = ["--truth-steps", "25", "--rollout-steps", "3,10"];
+        let measured = |jitter: Option<&str>| {
+            let extra: Vec<&str> = match jitter {
+                Some(eps) => [&base[..], &["--truth-jitter", eps]].concat(),
+                None => base.to_vec(),
+            };
+            measure(&args(dir.path(), &extra)).unwrap()
+        };
+        let plain = measured(None);
+        let repeated = measured(Some("0"));
+        let moved = measured(Some("0.05"));
+        for r in &repeated.records {
+            let j = r.truth_jitter.unwrap();
+            assert_eq!(
+                (j.distance, j.abs_change),
+                (0.0, 0.0),
+                "deterministic truth: {r:?}"
+            );
+        }
+        assert!(moved
+            .records
+            .iter()
+            .any(|r| r.truth_jitter.unwrap().abs_change > 0.0));
+        for (with, without) in [&repeated, &moved]
+            .iter()
+            .flat_map(|m| m.records.iter().zip(&plain.records))
+        {
+            let with = Record {
+                truth_jitter: None,
+                ..with.clone()
+            };
+            assert_eq!(
+                &with, without,
+                "the jitter's rollouts leave the rest as it was"
+            );
+        }
+        let table = moved.markdown();
+        assert!(table.contains("| d(Q^π at a + ε, Q^π) |"), "{table}");
+        assert!(!plain.markdown().contains("a + ε"));
+        let csv = moved.csv();
+        let row = csv.lines().nth(1).unwrap();
+        assert_eq!(
+            row.split(',').count(),
+            csv.lines().next().unwrap().split(',').count()
+        );
+    }
+
+    #[test]
     fn values_no_measurement_can_take_are_refused_by_flag() {
         let dir = tempfile::tempdir().unwrap();
         let refused = |extra: &[&str]| args(dir.path(), extra).validate().unwrap_err().to_string();
@@ -668,6 +802,17 @@ mod tests {
         assert!(refused(&["--sample-std", "0"]).starts_with("--sample-std: must be a positive"));
         assert!(refused(&["--rollout-steps", "0"]).starts_with("--rollout-steps: must be ≥ 1"));
         assert!(refused(&["--truth-steps", "0"]).starts_with("--truth-steps: must be ≥ 1"));
+        for eps in [
+            "--truth-jitter=-0.1",
+            "--truth-jitter=2",
+            "--truth-jitter=NaN",
+        ] {
+            let err = refused(&[eps]);
+            assert!(
+                err.starts_with("--truth-jitter: must be a number from 0 to 1"),
+                "{err}"
+            );
+        }
         let bad = ["cash-ranking", "x", "--source", "elsewhere"];
         assert!(RankingArgs::try_parse_from(bad).is_err());
         // A run without TD-MPC's Q has nothing to rank.
