@@ -364,9 +364,7 @@ impl Measurer<'_> {
         let candidates = self
             .estimator
             .candidates(&group[0], obs, policy, self.cached, rng)?;
-        let (truth, _) =
-            self.estimator
-                .estimate(self.truth_steps, false, snapshot, &candidates, policy, rng)?;
+        let truth = self.truth(snapshot, &candidates, rng)?;
         let to_truth = self.rank(obs, &candidates, &truth)?;
         let truth_jitter = match self.truth_jitter {
             Some(eps) => Some(self.jitter(eps, snapshot, &candidates, &truth, rng)?),
@@ -384,16 +382,15 @@ impl Measurer<'_> {
                 rng,
             )?;
             let to_estimates = self.rank(obs, &candidates, &estimates)?;
-            let pairs = kendall::pairs(&estimates, &truth, &mut self.scratch);
             out.push(Record {
                 settings: *s,
                 state: index,
                 k,
-                estimate_distance: pairs.distance(self.tie_penalty) / pairs.total as f64,
+                estimate_distance: self.distance(&estimates, &truth),
                 policy_distances: to_truth.distances.clone(),
                 chosen: to_estimates.closest,
                 closest: to_truth.closest,
-                abs_error: mean(estimates.iter().zip(&truth).map(|(e, t)| (e - t).abs())),
+                abs_error: mean_abs_difference(&estimates, &truth),
                 truth_spread: std_dev(&truth),
                 sim_env_steps,
                 truth_jitter,
@@ -418,15 +415,32 @@ impl Measurer<'_> {
             .iter()
             .map(|&c| if c + eps <= 1.0 { c + eps } else { c - eps })
             .collect();
-        let policy = &self.online.actor;
-        let (again, _) =
-            self.estimator
-                .estimate(self.truth_steps, false, snapshot, &moved, policy, rng)?;
-        let pairs = kendall::pairs(&again, truth, &mut self.scratch);
+        let again = self.truth(snapshot, &moved, rng)?;
         Ok(TruthJitter {
-            distance: pairs.distance(self.tie_penalty) / pairs.total as f64,
-            abs_change: mean(again.iter().zip(truth).map(|(a, t)| (a - t).abs())),
+            distance: self.distance(&again, truth),
+            abs_change: mean_abs_difference(&again, truth),
         })
+    }
+
+    /// Q^π of each candidate from `snapshot`: the candidate, then π's mean for the truth's
+    /// horizon, without a bootstrap.
+    fn truth(
+        &mut self,
+        snapshot: &[f64],
+        candidates: &[f32],
+        rng: &mut StdRng,
+    ) -> anyhow::Result<Vec<f64>> {
+        let policy = &self.online.actor;
+        let (truth, _) =
+            self.estimator
+                .estimate(self.truth_steps, false, snapshot, candidates, policy, rng)?;
+        Ok(truth)
+    }
+
+    /// Kendall distance of `values`' order to `truth`'s, as a fraction of the pairs.
+    fn distance(&mut self, values: &[f64], truth: &[f64]) -> f64 {
+        let pairs = kendall::pairs(values, truth, &mut self.scratch);
+        pairs.distance(self.tie_penalty) / pairs.total as f64
     }
 
     /// Every ranked policy's distance to `values` (fractions of the pairs, in `ranked` order)
@@ -470,6 +484,10 @@ struct Ranked {
 fn mean(values: impl Iterator<Item = f64>) -> f64 {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     sum / n.max(1) as f64
+}
+
+fn mean_abs_difference(a: &[f64], b: &[f64]) -> f64 {
+    mean(a.iter().zip(b).map(|(x, y)| (x - y).abs()))
 }
 
 fn std_dev(values: &[f64]) -> f64 {
