@@ -14,6 +14,10 @@
 //! CASH's rollouts continue after the candidate, so Q̂ with n = `--truth-steps` and no bootstrap
 //! is the truth itself.
 //!
+//! With `--q-pessimism β` (a list) every policy's Q is its ensemble's mean less β standard
+//! deviations of its members (`cache.q_pessimism`), so that actions where the members disagree
+//! rank lower; the truth and Q̂ do not depend on β.
+//!
 //! With `--truth-jitter ε` the truth is computed a second time with every candidate moved by ε
 //! in each action coordinate: how far the truth's own order moves under a change no estimate
 //! could see. Where that distance is near chance, the candidates' true values differ by less
@@ -79,6 +83,10 @@ pub struct RankingArgs {
     /// Seed of the first episode's initial state (the next ones count up) and of the samples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// β of the ranked policies' Q (a list; `cache.q_pessimism` of the run by default): each
+    /// ensemble's mean less β standard deviations of its members.
+    #[arg(long, value_delimiter = ',')]
+    pub q_pessimism: Vec<f64>,
     /// Also measure the truth's own stability: its order again with every candidate moved by ε
     /// (action units) in each coordinate, and the mean change of Q^π (0: the truth repeated).
     #[arg(long)]
@@ -115,6 +123,12 @@ impl RankingArgs {
         }
         for &n in &self.rollout_steps {
             positive("rollout-steps", n)?;
+        }
+        for &beta in &self.q_pessimism {
+            anyhow::ensure!(
+                beta.is_finite() && (0.0..=100.0).contains(&beta),
+                "--q-pessimism: must be a number from 0 to 100, got {beta}"
+            );
         }
         if let Some(eps) = self.truth_jitter {
             anyhow::ensure!(
@@ -159,6 +173,8 @@ impl RankingArgs {
 pub struct Record {
     /// The setting.
     pub settings: Settings,
+    /// β of the ranked policies' Q.
+    pub q_pessimism: f64,
     /// Which state (in the order they were visited).
     pub state: usize,
     /// Candidates of this decision.
@@ -256,6 +272,10 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
         ranked: &ranked,
         cached: &cached,
         tie_penalty: config.cache.tie_penalty,
+        pessimisms: match args.q_pessimism.as_slice() {
+            [] => vec![config.cache.q_pessimism],
+            given => given.to_vec(),
+        },
         truth_steps,
         truth_jitter: args.truth_jitter,
         scratch: MergeScratch::default(),
@@ -343,6 +363,7 @@ struct Measurer<'a> {
     ranked: &'a [(u64, &'a str, &'a CachedPolicy)],
     cached: &'a [&'a CachedPolicy],
     tie_penalty: f64,
+    pessimisms: Vec<f64>,
     truth_steps: usize,
     truth_jitter: Option<f64>,
     scratch: MergeScratch,
@@ -350,7 +371,8 @@ struct Measurer<'a> {
 
 impl Measurer<'_> {
     /// One decision at state `index` (`snapshot`, `obs`) for each setting of `group` (which
-    /// share their candidates): its candidates, their truth, and every setting's estimates.
+    /// share their candidates) and each β: its candidates, their truth, and every setting's
+    /// estimates, each ranked at every β.
     fn decide(
         &mut self,
         group: &[Settings],
@@ -365,13 +387,12 @@ impl Measurer<'_> {
             .estimator
             .candidates(&group[0], obs, policy, self.cached, rng)?;
         let truth = self.truth(snapshot, &candidates, rng)?;
-        let to_truth = self.rank(obs, &candidates, &truth)?;
         let truth_jitter = match self.truth_jitter {
             Some(eps) => Some(self.jitter(eps, snapshot, &candidates, &truth, rng)?),
             None => None,
         };
         let k = truth.len();
-        let mut out = Vec::with_capacity(group.len());
+        let mut estimated = Vec::with_capacity(group.len());
         for s in group {
             let (estimates, sim_env_steps) = self.estimator.estimate(
                 s.rollout_steps,
@@ -381,20 +402,28 @@ impl Measurer<'_> {
                 policy,
                 rng,
             )?;
-            let to_estimates = self.rank(obs, &candidates, &estimates)?;
-            out.push(Record {
-                settings: *s,
-                state: index,
-                k,
-                estimate_distance: self.distance(&estimates, &truth),
-                policy_distances: to_truth.distances.clone(),
-                chosen: to_estimates.closest,
-                closest: to_truth.closest,
-                abs_error: mean_abs_difference(&estimates, &truth),
-                truth_spread: std_dev(&truth),
-                sim_env_steps,
-                truth_jitter,
-            });
+            estimated.push((s, estimates, sim_env_steps));
+        }
+        let mut out = Vec::with_capacity(group.len() * self.pessimisms.len());
+        for beta in self.pessimisms.clone() {
+            let to_truth = self.rank(obs, &candidates, &truth, beta)?;
+            for (s, estimates, sim_env_steps) in &estimated {
+                let to_estimates = self.rank(obs, &candidates, estimates, beta)?;
+                out.push(Record {
+                    settings: **s,
+                    q_pessimism: beta,
+                    state: index,
+                    k,
+                    estimate_distance: self.distance(estimates, &truth),
+                    policy_distances: to_truth.distances.clone(),
+                    chosen: to_estimates.closest,
+                    closest: to_truth.closest,
+                    abs_error: mean_abs_difference(estimates, &truth),
+                    truth_spread: std_dev(&truth),
+                    sim_env_steps: *sim_env_steps,
+                    truth_jitter,
+                });
+            }
         }
         Ok(out)
     }
@@ -444,8 +473,14 @@ impl Measurer<'_> {
     }
 
     /// Every ranked policy's distance to `values` (fractions of the pairs, in `ranked` order)
-    /// and the closest, as the cache ranks them.
-    fn rank(&mut self, obs: &[f32], candidates: &[f32], values: &[f64]) -> anyhow::Result<Ranked> {
+    /// and the closest, as the cache ranks them with `cache.q_pessimism` = `beta`.
+    fn rank(
+        &mut self,
+        obs: &[f32],
+        candidates: &[f32],
+        values: &[f64],
+        beta: f64,
+    ) -> anyhow::Result<Ranked> {
         let checked = Checked::new(
             &self.online.kind,
             MAX_CANDIDATES,
@@ -456,7 +491,10 @@ impl Measurer<'_> {
         let answer = query::rank(
             self.ranked.iter().copied(),
             &checked,
-            self.tie_penalty,
+            query::RankSettings {
+                tie_penalty: self.tie_penalty,
+                q_pessimism: beta,
+            },
             &mut self.scratch,
         )?;
         let k = values.len() as f64;
@@ -496,13 +534,14 @@ fn std_dev(values: &[f64]) -> f64 {
 }
 
 impl Report {
-    /// The records of each setting, in the order measured.
-    fn by_setting(&self) -> Vec<(Settings, Vec<&Record>)> {
-        let mut out: Vec<(Settings, Vec<&Record>)> = Vec::new();
+    /// The records of each setting and β, in the order measured.
+    fn by_setting(&self) -> Vec<((Settings, f64), Vec<&Record>)> {
+        let mut out: Vec<((Settings, f64), Vec<&Record>)> = Vec::new();
         for r in &self.records {
-            match out.iter_mut().find(|(s, _)| *s == r.settings) {
+            let key = (r.settings, r.q_pessimism);
+            match out.iter_mut().find(|(s, _)| *s == key) {
                 Some((_, v)) => v.push(r),
-                None => out.push((r.settings, vec![r])),
+                None => out.push((key, vec![r])),
             }
         }
         out
@@ -523,8 +562,9 @@ impl Report {
         );
         let names = &self.policies;
         let mut header =
-            "| K | σ | source | n | bootstrap | d(Q̂, Q^π) | |Q̂ − Q^π| | spread of Q^π |".to_owned();
-        let mut rule = "|---|---|---|---|---|---|---|---|".to_owned();
+            "| K | σ | source | n | bootstrap | β | d(Q̂, Q^π) | |Q̂ − Q^π| | spread of Q^π |"
+                .to_owned();
+        let mut rule = "|---|---|---|---|---|---|---|---|---|".to_owned();
         for n in names {
             let _ = write!(header, " d(Q {n}, Q^π) |");
             rule.push_str("---|");
@@ -541,7 +581,7 @@ impl Report {
             rule.push_str("---|---|");
         }
         let _ = writeln!(out, "{header}\n{rule}");
-        for (s, records) in self.by_setting() {
+        for ((s, beta), records) in self.by_setting() {
             let avg = |f: &dyn Fn(&Record) -> f64| mean(records.iter().map(|r| f(r)));
             let share = |f: &dyn Fn(&Record) -> bool| {
                 100.0 * records.iter().filter(|r| f(r)).count() as f64 / records.len() as f64
@@ -549,7 +589,7 @@ impl Report {
             let k = avg(&|r| r.k as f64);
             let _ = write!(
                 out,
-                "| {k:.0} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} |",
+                "| {k:.0} | {} | {} | {} | {} | {beta} | {:.3} | {:.3} | {:.3} |",
                 s.sample_std,
                 s.source.name(),
                 s.rollout_steps,
@@ -588,7 +628,7 @@ impl Report {
 
     /// Every record as CSV, with a header.
     pub fn csv(&self) -> String {
-        let mut out = "candidates,sample_std,source,rollout_steps,bootstrap,state,k,\
+        let mut out = "candidates,sample_std,source,rollout_steps,bootstrap,q_pessimism,state,k,\
                        estimate_distance,abs_error,truth_spread,chosen,closest,sim_env_steps,\
                        truth_jitter_distance,truth_jitter_abs_change"
             .to_owned();
@@ -600,12 +640,13 @@ impl Report {
             let s = r.settings;
             let _ = write!(
                 out,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 s.candidates,
                 s.sample_std,
                 s.source.name(),
                 s.rollout_steps,
                 s.bootstrap,
+                r.q_pessimism,
                 r.state,
                 r.k,
                 r.estimate_distance,
@@ -705,7 +746,8 @@ mod tests {
         assert_eq!(table.lines().filter(|l| l.starts_with("| 8 |")).count(), 2);
         let csv = report.csv();
         assert_eq!(csv.lines().count(), 1 + 12);
-        assert!(csv.starts_with("candidates,sample_std,source,rollout_steps,bootstrap,state"));
+        assert!(csv
+            .starts_with("candidates,sample_std,source,rollout_steps,bootstrap,q_pessimism,state"));
     }
 
     #[test]
@@ -813,6 +855,51 @@ mod tests {
     }
 
     #[test]
+    fn pessimism_moves_only_the_policies_orders_and_zero_is_the_mean() {
+        let dir = tempfile::tempdir().unwrap();
+        run_dir(dir.path());
+        let base = ["--truth-steps", "20", "--rollout-steps", "3,10"];
+        let plain = measure(&args(dir.path(), &base)).unwrap();
+        let with = [&base[..], &["--q-pessimism", "0,50"]].concat();
+        let both = measure(&args(dir.path(), &with)).unwrap();
+        let (zero, high): (Vec<&Record>, Vec<&Record>) =
+            both.records.iter().partition(|r| r.q_pessimism == 0.0);
+        assert_eq!(zero.len(), plain.records.len());
+        assert_eq!(high.len(), plain.records.len());
+        for (z, p) in zero.iter().zip(&plain.records) {
+            assert_eq!(*z, p, "β = 0 ranks by the ensemble's mean, as before");
+        }
+        let unmoved = |r: &Record| {
+            (
+                r.settings,
+                r.state,
+                r.estimate_distance,
+                r.abs_error,
+                r.truth_spread,
+                r.sim_env_steps,
+            )
+        };
+        for (h, z) in high.iter().zip(&zero) {
+            assert_eq!(unmoved(h), unmoved(z), "the truth and Q̂ do not depend on β");
+        }
+        assert!(
+            high.iter()
+                .zip(&zero)
+                .any(|(h, z)| h.policy_distances != z.policy_distances),
+            "the random members disagree, which reorders some candidates"
+        );
+        let table = both.markdown();
+        assert!(table.contains("| bootstrap | β |"), "{table}");
+        assert_eq!(
+            table
+                .lines()
+                .filter(|l| l.contains("| true | 50 |"))
+                .count(),
+            2
+        );
+    }
+
+    #[test]
     fn values_no_measurement_can_take_are_refused_by_flag() {
         let dir = tempfile::tempdir().unwrap();
         let refused = |extra: &[&str]| args(dir.path(), extra).validate().unwrap_err().to_string();
@@ -820,16 +907,34 @@ mod tests {
         assert!(refused(&["--sample-std", "0"]).starts_with("--sample-std: must be a positive"));
         assert!(refused(&["--rollout-steps", "0"]).starts_with("--rollout-steps: must be ≥ 1"));
         assert!(refused(&["--truth-steps", "0"]).starts_with("--truth-steps: must be ≥ 1"));
-        for eps in [
-            "--truth-jitter=-0.1",
-            "--truth-jitter=2",
-            "--truth-jitter=NaN",
+        for (flag, message) in [
+            (
+                "--truth-jitter=-0.1",
+                "--truth-jitter: must be a number from 0 to 1",
+            ),
+            (
+                "--truth-jitter=2",
+                "--truth-jitter: must be a number from 0 to 1",
+            ),
+            (
+                "--truth-jitter=NaN",
+                "--truth-jitter: must be a number from 0 to 1",
+            ),
+            (
+                "--q-pessimism=-1",
+                "--q-pessimism: must be a number from 0 to 100",
+            ),
+            (
+                "--q-pessimism=0,200",
+                "--q-pessimism: must be a number from 0 to 100",
+            ),
+            (
+                "--q-pessimism=NaN",
+                "--q-pessimism: must be a number from 0 to 100",
+            ),
         ] {
-            let err = refused(&[eps]);
-            assert!(
-                err.starts_with("--truth-jitter: must be a number from 0 to 1"),
-                "{err}"
-            );
+            let err = refused(&[flag]);
+            assert!(err.starts_with(message), "{flag}: {err}");
         }
         let bad = ["cash-ranking", "x", "--source", "elsewhere"];
         assert!(RankingArgs::try_parse_from(bad).is_err());

@@ -179,7 +179,7 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     let candidates: Vec<f32> = (0..K).map(|k| k as f32 / 4.0 - 1.0).collect();
     let mut estimates = Vec::new();
     cash::policy::CachedPolicy::Tdmpc(Box::new(stored))
-        .q_values(&state, &candidates, K, &mut estimates)
+        .q_values(&state, &candidates, K, 0.0, &mut estimates)
         .unwrap();
     let mut answer = None;
     let started = Instant::now();

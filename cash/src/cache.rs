@@ -74,7 +74,7 @@ impl Cache {
         query::rank(
             online.into_iter().chain(stored),
             checked,
-            self.config.tie_penalty,
+            query::RankSettings::of(&self.config),
             &mut self.scratch,
         )
     }

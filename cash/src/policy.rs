@@ -278,12 +278,15 @@ impl CachedPolicy {
     }
 
     /// Q_c(state, a_k) for each of the `k` candidates (`candidates` row-major `[k, action_dim]`),
-    /// appended to `out`. Shapes and ranges are the query's to validate.
+    /// appended to `out`: a TD-MPC ensemble's mean less `pessimism` times its members' standard
+    /// deviation ([`WorldModel::q_lower`]; 0: the mean).
+    /// A table has one Q and ignores it. Shapes and ranges are the query's to validate.
     pub fn q_values(
         &self,
         state: &[f32],
         candidates: &[f32],
         k: usize,
+        pessimism: f64,
         out: &mut Vec<f64>,
     ) -> cash_model::Result<()> {
         match self {
@@ -292,7 +295,7 @@ impl CachedPolicy {
                 let z = model.encode(&obs)?;
                 let z = z.broadcast_as((k, z.dim(1)?))?.contiguous()?;
                 let a = Tensor::from_slice(candidates, (k, candidates.len() / k), &Device::Cpu)?;
-                let mean = model.q_mean(&z, &a)?;
+                let mean = model.q_lower(&z, &a, pessimism)?;
                 out.extend(
                     mean.squeeze(D::Minus1)?
                         .to_vec1::<f32>()?

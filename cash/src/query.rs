@@ -233,11 +233,30 @@ fn index_in(field: &'static str, x: f32, n: usize) -> Result<(), QueryError> {
     Ok(())
 }
 
+/// How a query ranks: `cache.tie_penalty` and `cache.q_pessimism`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RankSettings {
+    /// Penalty of a pair tied in exactly one ranking.
+    pub tie_penalty: f64,
+    /// β: each policy's Q is its ensemble's mean less β standard deviations of its members.
+    pub q_pessimism: f64,
+}
+
+impl RankSettings {
+    /// The settings of a cache config.
+    pub fn of(config: &cash_proto::config::CacheConfig) -> Self {
+        Self {
+            tie_penalty: config.tie_penalty,
+            q_pessimism: config.q_pessimism,
+        }
+    }
+}
+
 /// Ranks `policies` (id, name, network; the online one with [`ONLINE_ID`]) for a checked query.
 pub fn rank<'p>(
     policies: impl IntoIterator<Item = (u64, &'p str, &'p CachedPolicy)>,
     query: &Checked<'_>,
-    tie_penalty: f64,
+    settings: RankSettings,
     scratch: &mut MergeScratch,
 ) -> Result<Answer, QueryError> {
     let mut ranking = Vec::new();
@@ -245,7 +264,13 @@ pub fn rank<'p>(
     for (id, name, policy) in policies {
         values.clear();
         policy
-            .q_values(query.state, &query.candidates, query.k, &mut values)
+            .q_values(
+                query.state,
+                &query.candidates,
+                query.k,
+                settings.q_pessimism,
+                &mut values,
+            )
             .map_err(|e| QueryError::Evaluation {
                 id,
                 message: e.to_string(),
@@ -260,7 +285,7 @@ pub fn rank<'p>(
         ranking.push(Ranked {
             id,
             name: name.to_owned(),
-            distance: pairs.distance(tie_penalty),
+            distance: pairs.distance(settings.tie_penalty),
             epsilon,
         });
     }

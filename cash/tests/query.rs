@@ -224,7 +224,9 @@ fn world_model_and_its_negation(
         .collect();
     let flat: Vec<f32> = candidates.concat();
     let mut estimates = Vec::new();
-    model.q_values(&state, &flat, 8, &mut estimates).unwrap();
+    model
+        .q_values(&state, &flat, 8, 0.0, &mut estimates)
+        .unwrap();
     assert!(estimates.iter().all(|q| q.is_finite()));
     assert!(
         estimates.windows(2).any(|w| w[0] != w[1]),
@@ -249,7 +251,7 @@ fn world_model_and_its_negation(
     let (_, stored) = cache.store.get(adversary).unwrap();
     let mut negated = Vec::new();
     stored
-        .q_values(&query_state(), &flat, 8, &mut negated)
+        .q_values(&query_state(), &flat, 8, 0.0, &mut negated)
         .unwrap();
     for (q, n) in estimates_again.iter().zip(&negated) {
         assert!((q + n).abs() <= 1e-4 * q.abs().max(1.0), "{q} vs {n}");

@@ -29,7 +29,7 @@ fn q_of(store: &Store, id: u64) -> Vec<f64> {
         .get(id)
         .unwrap()
         .1
-        .q_values(&[1.0], &[0.0, 1.0], 2, &mut out)
+        .q_values(&[1.0], &[0.0, 1.0], 2, 0.0, &mut out)
         .unwrap();
     out
 }

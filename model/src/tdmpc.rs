@@ -286,8 +286,16 @@ impl WorldModel {
     }
 
     /// The mean of every Q's decoded value at (z, a), `[n, 1]`: the ensemble's estimate of the
-    /// action value (what the cache ranks by and CASH bootstraps with).
+    /// action value (what CASH bootstraps with, and what the cache ranks by by default).
     pub fn q_mean(&self, z: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.q_lower(z, a, 0.0)
+    }
+
+    /// The ensemble's mean less `pessimism` times the members' standard deviation at (z, a),
+    /// `[n, 1]` (population deviation over the Qs). Where the members disagree, at actions
+    /// unlike those they were trained on, the value is lowered: what `cache.q_pessimism` ranks
+    /// by. `pessimism` = 0 is [`Self::q_mean`], exactly.
+    pub fn q_lower(&self, z: &Tensor, a: &Tensor, pessimism: f64) -> Result<Tensor> {
         let values = match &self.critic {
             Critic::Ensemble { .. } => {
                 let h = self.two_hot();
@@ -308,7 +316,16 @@ impl WorldModel {
         for v in &values[1..] {
             sum = (sum + v)?;
         }
-        Ok((sum / n)?)
+        let mean = (sum / n)?;
+        if pessimism == 0.0 {
+            return Ok(mean);
+        }
+        let mut squares = (&values[0] - &mean)?.sqr()?;
+        for v in &values[1..] {
+            squares = (squares + (v - &mean)?.sqr()?)?;
+        }
+        let std = (squares / n)?.sqrt()?;
+        Ok((mean - (std * pessimism)?)?)
     }
 
     /// The renormalised critic's training-mode pass (CrossQ's): every Q over the rows of

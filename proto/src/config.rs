@@ -396,6 +396,11 @@ pub struct CacheConfig {
     pub http_max_body: usize,
     /// Penalty of a pair tied in exactly one ranking (Kendall tau with ties).
     pub tie_penalty: f64,
+    /// β ≥ 0: a TD-MPC policy ranks the candidates by its Q ensemble's mean less β times the
+    /// members' standard deviation (0, default: the mean, the paper's Q). The members disagree at
+    /// actions unlike their training data, where a learned Q tends to overvalue them; measured
+    /// by `deploy/cash ranking --q-pessimism` (docs/cash-study.md, part 4).
+    pub q_pessimism: f64,
     /// Most candidate actions a query may hold.
     pub max_candidates: usize,
 }
@@ -409,6 +414,7 @@ impl Default for CacheConfig {
             http_allow_remote: false,
             http_max_body: 1 << 20,
             tie_penalty: 0.5,
+            q_pessimism: 0.0,
             max_candidates: 256,
         }
     }
@@ -627,6 +633,11 @@ impl RunConfig {
             (0.0..=1.0).contains(&c.tie_penalty),
             "cache.tie_penalty",
             "must lie in [0, 1]",
+        )?;
+        check(
+            c.q_pessimism.is_finite() && (0.0..=100.0).contains(&c.q_pessimism),
+            "cache.q_pessimism",
+            "must be a number from 0 to 100",
         )?;
         check(
             !c.serve || self.learner.algorithm == Algorithm::Tdmpc,
@@ -849,6 +860,11 @@ mod tests {
         let tdmpc = "[learner]\nalgorithm = \"tdmpc\"\n[cache]\nserve = true\n";
         assert!(RunConfig::parse(tdmpc, "c.toml").is_ok());
         assert!(err("[cache]\nmax_candidates = 1\n").contains("cache.max_candidates"));
+        for beta in ["-1.0", "nan", "1e3"] {
+            let e = err(&format!("[cache]\nq_pessimism = {beta}\n"));
+            assert!(e.contains("cache.q_pessimism"), "{beta}: {e}");
+        }
+        assert!(RunConfig::parse("[cache]\nq_pessimism = 1.5\n", "c.toml").is_ok());
     }
 
     #[test]

@@ -15,7 +15,7 @@ use super::gridworld::{Grid, Task, ACTIONS};
 use cash::horizons::{rollout_horizon, trust_horizon};
 use cash::kendall::MergeScratch;
 use cash::policy::{CachedPolicy, NetworkKind};
-use cash::query::{rank, Answer, Checked, ONLINE_ID};
+use cash::query::{rank, Answer, Checked, RankSettings, ONLINE_ID};
 
 /// How long each candidate is rolled out.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -205,8 +205,16 @@ impl Behaviour<'_> {
                 .enumerate()
                 .map(|(i, (n, p))| (i as u64 + 1, n.as_str(), p)),
         );
-        let answer = rank(policies, &checked, settings.tie_penalty, scratch)
-            .expect("tables always evaluate");
+        let answer = rank(
+            policies,
+            &checked,
+            RankSettings {
+                tie_penalty: settings.tie_penalty,
+                q_pessimism: 0.0,
+            },
+            scratch,
+        )
+        .expect("tables always evaluate");
         (answer, simulated)
     }
 

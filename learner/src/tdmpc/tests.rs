@@ -567,6 +567,75 @@ fn updates_fit_a_fixed_batch() {
     }
 }
 
+#[test]
+fn the_pessimistic_q_is_the_members_mean_less_beta_deviations() {
+    let mut rng = StdRng::seed_from_u64(6);
+    let s = shape(TdmpcFormulation::TdMpc2);
+    let model = WorldModel::new(&s, 4, &Device::Cpu).unwrap();
+    let config = TdmpcConfig {
+        lr: 3e-3,
+        ..s.config.clone()
+    };
+    // TD-MPC2's Q heads start at zero, where every member agrees; training parts them.
+    let mut learner = Tdmpc::new(model, &config).unwrap();
+    for _ in 0..20 {
+        let data = batch(&mut rng, 3, 32);
+        learner.update(&data, &mut rng).unwrap();
+    }
+    let m = &learner.model;
+    let data = batch(&mut rng, 3, 16);
+    let z = m.encode(&data.obs.get(0).unwrap()).unwrap();
+    let a = data.actions.get(0).unwrap();
+    let members: Vec<Vec<f32>> = m
+        .q_logits(&z, &a, false, None)
+        .unwrap()
+        .iter()
+        .map(|l| {
+            m.two_hot()
+                .decode(l)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        })
+        .collect();
+    let column = |beta: f64| -> Vec<f32> {
+        m.q_lower(&z, &a, beta)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let mean = m
+        .q_mean(&z, &a)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(column(0.0), mean, "β = 0 is the mean, exactly");
+    let lowered = column(2.5);
+    let n = members.len() as f64;
+    let mut spread = 0.0f64;
+    for (i, &got) in lowered.iter().enumerate() {
+        let values: Vec<f64> = members.iter().map(|q| f64::from(q[i])).collect();
+        let mu = values.iter().sum::<f64>() / n;
+        let sd = (values.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / n).sqrt();
+        spread = spread.max(sd);
+        let want = mu - 2.5 * sd;
+        assert!(
+            (f64::from(got) - want).abs() < 1e-4 * (1.0 + want.abs()),
+            "{got} vs {want}"
+        );
+    }
+    assert!(
+        spread > 1e-3,
+        "the members disagree after training: {spread}"
+    );
+}
+
 /// `[T, B, 1]` from rows of `B` values per step.
 fn steps(rows: &[&[f32]]) -> Tensor {
     let b = rows[0].len();
