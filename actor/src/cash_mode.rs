@@ -196,8 +196,7 @@ impl Cash {
             tracing::warn!(error = %err, "policy store not reread; keeping the one loaded");
         }
         let candidates = self.candidates(obs, policy, rng)?;
-        let (estimates, sim_env_steps) =
-            self.estimate(&env.snapshot(), &candidates, policy, rng)?;
+        let (estimates, sim_env_steps) = self.estimate(&env.snapshot(), &candidates, policy)?;
         self.totals.decisions += 1;
         self.totals.sim_env_steps += sim_env_steps;
 
@@ -308,17 +307,10 @@ impl Cash {
         snapshot: &[f64],
         candidates: &[f32],
         policy: &ActorPolicy,
-        rng: &mut StdRng,
     ) -> anyhow::Result<(Vec<f64>, u64)> {
         let s = self.settings;
-        self.estimator.estimate(
-            s.rollout_steps,
-            s.bootstrap,
-            snapshot,
-            candidates,
-            policy,
-            rng,
-        )
+        self.estimator
+            .estimate(s.rollout_steps, s.bootstrap, snapshot, candidates, policy)
     }
 }
 
@@ -425,9 +417,7 @@ mod tests {
         assert_ne!(&candidates[a..2 * a], &mean[..], "the rest are samples");
 
         let snapshot = env.snapshot();
-        let (estimates, simulated) = cash
-            .estimate(&snapshot, &candidates, &policy, &mut rng)
-            .unwrap();
+        let (estimates, simulated) = cash.estimate(&snapshot, &candidates, &policy).unwrap();
         // Each candidate again, alone, on a fresh simulator.
         let gamma = config.tdmpc.discount;
         let mut steps = 0;

@@ -12,6 +12,37 @@ use rand_distr::{Distribution, Normal};
 
 use crate::policy::ActorPolicy;
 
+/// The policy that acts after a rollout's candidate, by its mean, and whose value bootstraps it:
+/// the online policy (CASH's rollouts) or a stored one (`cash-ranking --own-truth`).
+pub(crate) trait Continuation {
+    /// π's mean at each of the `k` observations (`obs` row-major), `[k, act_dim]` in [-1, 1].
+    fn mean_actions(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f32>>;
+    /// V(s) = Q(s, π(s)) at each of the `k` observations.
+    fn values(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f64>>;
+}
+
+impl Continuation for ActorPolicy {
+    fn mean_actions(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f32>> {
+        // The mean draws no noise: this generator is never read.
+        let mut unused = <StdRng as rand::SeedableRng>::seed_from_u64(0);
+        self.act_unit(obs, k, true, &mut unused)
+    }
+
+    fn values(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f64>> {
+        ActorPolicy::values(self, obs, k)
+    }
+}
+
+impl Continuation for CachedPolicy {
+    fn mean_actions(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f32>> {
+        Ok(self.act_rows(obs, k)?)
+    }
+
+    fn values(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f64>> {
+        Ok(CachedPolicy::values(self, obs, k)?)
+    }
+}
+
 /// Where a decision's candidates come from, after π's mean (always the first).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum CandidateSource {
@@ -134,8 +165,7 @@ impl Estimator {
         bootstrap: bool,
         snapshot: &[f64],
         candidates: &[f32],
-        policy: &ActorPolicy,
-        rng: &mut StdRng,
+        policy: &dyn Continuation,
     ) -> anyhow::Result<(Vec<f64>, u64)> {
         let (o, a) = (self.spec.obs_dim, self.spec.act_dim);
         let k = candidates.len() / a;
@@ -159,7 +189,7 @@ impl Estimator {
             }
             if t > 0 {
                 // Every rollout's π action in one batch; the stopped ones' are ignored.
-                unit = policy.act_unit(&obs, k, true, rng)?;
+                unit = policy.mean_actions(&obs, k)?;
             }
             for i in 0..k {
                 if !running[i] {

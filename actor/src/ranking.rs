@@ -18,6 +18,11 @@
 //! deviations of its members (`cache.q_pessimism`), so that actions where the members disagree
 //! rank lower; the truth and Q̂ do not depend on β.
 //!
+//! With `--own-truth` each stored policy's Q is also compared with its own truth, Q^{π_c}: the
+//! candidate, then that policy's mean, which is the continuation its Q values. A stored policy
+//! may order the candidates as its own behaviour would reward them and still disagree with the
+//! online policy's truth; this tells the two apart.
+//!
 //! With `--truth-jitter ε` the truth is computed a second time with every candidate moved by ε
 //! in each action coordinate: how far the truth's own order moves under a change no estimate
 //! could see. Where that distance is near chance, the candidates' true values differ by less
@@ -37,7 +42,7 @@ use cash_sim::Env;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-use crate::estimates::{CandidateSource, Estimator, Settings};
+use crate::estimates::{CandidateSource, Continuation, Estimator, Settings};
 use crate::policy::ActorPolicy;
 
 /// Most candidates of a measured decision (and K of [`CandidateSource::Cached`], which the store
@@ -87,6 +92,10 @@ pub struct RankingArgs {
     /// ensemble's mean less β standard deviations of its members.
     #[arg(long, value_delimiter = ',')]
     pub q_pessimism: Vec<f64>,
+    /// Also measure each stored policy's Q against its own truth (the candidate, then that
+    /// policy's mean).
+    #[arg(long)]
+    pub own_truth: bool,
     /// Also measure the truth's own stability: its order again with every candidate moved by ε
     /// (action units) in each coordinate, and the mean change of Q^π (0: the truth repeated).
     #[arg(long)]
@@ -183,6 +192,9 @@ pub struct Record {
     pub estimate_distance: f64,
     /// The same for each ranked policy's Q (in [`Report::policies`] order).
     pub policy_distances: Vec<f64>,
+    /// With `--own-truth`: each ranked policy's Q against its own truth, Q^{π_c} (the online
+    /// policy's is its distance to the truth).
+    pub own_distances: Option<Vec<f64>>,
     /// Index of the policy the cache chooses against Q̂.
     pub chosen: usize,
     /// Index of the policy closest to the truth (ties broken as the query breaks them).
@@ -278,6 +290,7 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
         },
         truth_steps,
         truth_jitter: args.truth_jitter,
+        own_truth: args.own_truth,
         scratch: MergeScratch::default(),
     };
     let mut records = Vec::new();
@@ -366,6 +379,7 @@ struct Measurer<'a> {
     pessimisms: Vec<f64>,
     truth_steps: usize,
     truth_jitter: Option<f64>,
+    own_truth: bool,
     scratch: MergeScratch,
 }
 
@@ -386,11 +400,19 @@ impl Measurer<'_> {
         let candidates = self
             .estimator
             .candidates(&group[0], obs, policy, self.cached, rng)?;
-        let truth = self.truth(snapshot, &candidates, rng)?;
+        let truth = self.truth(snapshot, &candidates, policy)?;
         let truth_jitter = match self.truth_jitter {
-            Some(eps) => Some(self.jitter(eps, snapshot, &candidates, &truth, rng)?),
+            Some(eps) => Some(self.jitter(eps, snapshot, &candidates, &truth)?),
             None => None,
         };
+        // Each stored policy's own truth (the online one's is the truth).
+        let mut own_truths = Vec::new();
+        if self.own_truth {
+            let ranked = self.ranked;
+            for (_, _, stored) in &ranked[1..] {
+                own_truths.push(self.truth(snapshot, &candidates, *stored)?);
+            }
+        }
         let k = truth.len();
         let mut estimated = Vec::with_capacity(group.len());
         for s in group {
@@ -400,13 +422,21 @@ impl Measurer<'_> {
                 snapshot,
                 &candidates,
                 policy,
-                rng,
             )?;
             estimated.push((s, estimates, sim_env_steps));
         }
         let mut out = Vec::with_capacity(group.len() * self.pessimisms.len());
         for beta in self.pessimisms.clone() {
             let to_truth = self.rank(obs, &candidates, &truth, beta)?;
+            let own_distances = if self.own_truth {
+                let mut d = vec![to_truth.distances[0]];
+                for (i, own) in own_truths.iter().enumerate() {
+                    d.push(self.rank(obs, &candidates, own, beta)?.distances[i + 1]);
+                }
+                Some(d)
+            } else {
+                None
+            };
             for (s, estimates, sim_env_steps) in &estimated {
                 let to_estimates = self.rank(obs, &candidates, estimates, beta)?;
                 out.push(Record {
@@ -416,6 +446,7 @@ impl Measurer<'_> {
                     k,
                     estimate_distance: self.distance(estimates, &truth),
                     policy_distances: to_truth.distances.clone(),
+                    own_distances: own_distances.clone(),
                     chosen: to_estimates.closest,
                     closest: to_truth.closest,
                     abs_error: mean_abs_difference(estimates, &truth),
@@ -437,32 +468,31 @@ impl Measurer<'_> {
         snapshot: &[f64],
         candidates: &[f32],
         truth: &[f64],
-        rng: &mut StdRng,
     ) -> anyhow::Result<TruthJitter> {
         let eps = eps as f32;
         let moved: Vec<f32> = candidates
             .iter()
             .map(|&c| if c + eps <= 1.0 { c + eps } else { c - eps })
             .collect();
-        let again = self.truth(snapshot, &moved, rng)?;
+        let online: &Online = self.online;
+        let again = self.truth(snapshot, &moved, &online.actor)?;
         Ok(TruthJitter {
             distance: self.distance(&again, truth),
             abs_change: mean_abs_difference(&again, truth),
         })
     }
 
-    /// Q^π of each candidate from `snapshot`: the candidate, then π's mean for the truth's
-    /// horizon, without a bootstrap.
+    /// Q^π of each candidate from `snapshot`: the candidate, then `policy`'s mean (the online
+    /// one's for the truth) for the truth's horizon, without a bootstrap.
     fn truth(
         &mut self,
         snapshot: &[f64],
         candidates: &[f32],
-        rng: &mut StdRng,
+        policy: &dyn Continuation,
     ) -> anyhow::Result<Vec<f64>> {
-        let policy = &self.online.actor;
         let (truth, _) =
             self.estimator
-                .estimate(self.truth_steps, false, snapshot, candidates, policy, rng)?;
+                .estimate(self.truth_steps, false, snapshot, candidates, policy)?;
         Ok(truth)
     }
 
@@ -569,6 +599,13 @@ impl Report {
             let _ = write!(header, " d(Q {n}, Q^π) |");
             rule.push_str("---|");
         }
+        let owned = self.records.iter().any(|r| r.own_distances.is_some());
+        if owned {
+            for n in &names[1..] {
+                let _ = write!(header, " d(Q {n}, Q^π {n}) |");
+                rule.push_str("---|");
+            }
+        }
         for n in names {
             let _ = write!(header, " chose {n} |");
             rule.push_str("---|");
@@ -600,6 +637,12 @@ impl Report {
             );
             for i in 0..names.len() {
                 let _ = write!(out, " {:.3} |", avg(&|r| r.policy_distances[i]));
+            }
+            if owned {
+                for i in 1..names.len() {
+                    let own = |r: &Record| r.own_distances.as_ref().map_or(f64::NAN, |d| d[i]);
+                    let _ = write!(out, " {:.3} |", avg(&own));
+                }
             }
             for i in 0..names.len() {
                 let _ = write!(out, " {:.0} % |", share(&|r| r.chosen == i));
@@ -635,6 +678,9 @@ impl Report {
         for n in &self.policies {
             let _ = write!(out, ",distance_{n}");
         }
+        for n in &self.policies {
+            let _ = write!(out, ",own_distance_{n}");
+        }
         out.push('\n');
         for r in &self.records {
             let s = r.settings;
@@ -663,6 +709,11 @@ impl Report {
             let _ = write!(out, ",{d},{c}");
             for d in &r.policy_distances {
                 let _ = write!(out, ",{d}");
+            }
+            // Empty cells without --own-truth.
+            for i in 0..self.policies.len() {
+                let own = r.own_distances.as_ref().map(|d| d[i].to_string());
+                let _ = write!(out, ",{}", own.unwrap_or_default());
             }
             out.push('\n');
         }
@@ -801,6 +852,84 @@ mod tests {
                 assert!((d[0] + d[2] - 1.0).abs() < 1e-12, "{d:?}");
             }
         }
+    }
+
+    /// A policy of the run's shapes with random networks (seed `seed`), in the cache's form.
+    fn other_policy(dir: &std::path::Path, seed: u64) -> (CachedPolicy, ActorPolicy) {
+        let config = RunConfig::load(&dir.join("config.toml")).unwrap();
+        let spec = cash_sim::make(config.env.id, 2).unwrap().spec().clone();
+        let mut policy = ActorPolicy::new(&config, &spec).unwrap();
+        policy.randomise(seed);
+        let kind = cash::policy::online_kind_for(&config, &spec).unwrap();
+        let hash = CachedPolicy::layout_hash(&kind).unwrap();
+        let tensors = policy.named_tensors().into_iter().collect();
+        (CachedPolicy::build(&kind, hash, &tensors).unwrap(), policy)
+    }
+
+    #[test]
+    fn a_stored_policy_continues_its_own_truth_as_the_actor_would_act() {
+        let dir = tempfile::tempdir().unwrap();
+        let online = run_dir(dir.path());
+        let (other, as_actor) = other_policy(dir.path(), 9);
+        // The cache's form and the actor's of one network continue a rollout alike.
+        let obs: Vec<f32> = (0..3 * 17).map(|i| (i as f32 * 0.37).sin()).collect();
+        assert_eq!(
+            Continuation::mean_actions(&other, &obs, 3).unwrap(),
+            Continuation::mean_actions(&as_actor, &obs, 3).unwrap()
+        );
+        assert_eq!(
+            Continuation::values(&other, &obs, 3).unwrap(),
+            Continuation::values(&as_actor, &obs, 3).unwrap()
+        );
+        let store_dir = dir.path().join("store");
+        let (mut store, _) = Store::open(&store_dir).unwrap();
+        let config = RunConfig::load(&dir.path().join("config.toml")).unwrap();
+        let kind = cash::policy::online_kind(&config).unwrap();
+        let hash = online.layout().hash();
+        for (name, tensors) in [
+            ("copy", online.named_tensors().into_iter().collect()),
+            ("other", other.named_tensors().into_iter().collect()),
+        ] {
+            store
+                .insert(Entry::new(name, "t", "test", kind.clone(), hash), tensors)
+                .unwrap();
+        }
+        let extra = [
+            "--store",
+            store_dir.to_str().unwrap(),
+            "--truth-steps",
+            "20",
+            "--rollout-steps",
+            "5",
+        ];
+        let plain = measure(&args(dir.path(), &extra)).unwrap();
+        let owned = measure(&args(dir.path(), &[&extra[..], &["--own-truth"]].concat())).unwrap();
+        assert_eq!(owned.policies, ["online", "copy", "other"]);
+        let mut differs = false;
+        for (r, p) in owned.records.iter().zip(&plain.records) {
+            let own = r.own_distances.as_ref().unwrap();
+            assert_eq!(
+                own[0], r.policy_distances[0],
+                "the online policy's own truth is the truth"
+            );
+            assert_eq!(own[1], r.policy_distances[1], "so is its copy's");
+            differs |= own[2] != r.policy_distances[2];
+            let r = Record {
+                own_distances: None,
+                ..r.clone()
+            };
+            assert_eq!(&r, p, "the own truths leave the rest as it was");
+        }
+        assert!(differs, "another policy's continuation is another truth");
+        let table = owned.markdown();
+        assert!(table.contains("| d(Q other, Q^π other) |"), "{table}");
+        assert!(!plain.markdown().contains("Q^π other"));
+        let csv = owned.csv();
+        assert!(csv.lines().next().unwrap().ends_with("own_distance_other"));
+        let cells = |line: &str| line.split(',').count();
+        assert!(csv
+            .lines()
+            .all(|l| cells(l) == cells(csv.lines().next().unwrap())));
     }
 
     #[test]

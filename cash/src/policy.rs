@@ -314,24 +314,56 @@ impl CachedPolicy {
     /// The policy's action at `state` into `out` (deterministic: π's mean in [-1, 1] for TD-MPC,
     /// the greedy action index for a table).
     pub fn act(&self, state: &[f32], out: &mut [f32]) -> cash_model::Result<()> {
+        out.copy_from_slice(&self.act_rows(state, 1)?);
+        Ok(())
+    }
+
+    /// [`Self::act`] at each of `n` states (`states` row-major): `[n, action_dim]`, row-major.
+    pub fn act_rows(&self, states: &[f32], n: usize) -> cash_model::Result<Vec<f32>> {
         match self {
             Self::Tdmpc(model) => {
-                let obs = Tensor::from_slice(state, (1, state.len()), &Device::Cpu)?;
-                let mean = model
+                let obs = Tensor::from_slice(states, (n, states.len() / n), &Device::Cpu)?;
+                Ok(model
                     .pi_mean(&model.encode(&obs)?)?
                     .flatten_all()?
-                    .to_vec1::<f32>()?;
-                out.copy_from_slice(&mean);
+                    .to_vec1::<f32>()?)
             }
-            Self::Tabular { actions, q } => {
-                let row = &q[state[0] as usize * actions..][..*actions];
-                let best = (0..*actions)
-                    .max_by(|&i, &j| row[i].total_cmp(&row[j]))
-                    .unwrap_or(0);
-                out[0] = best as f32;
-            }
+            Self::Tabular { actions, q } => Ok(states
+                .iter()
+                .map(|&s| {
+                    let row = &q[s as usize * actions..][..*actions];
+                    let best = (0..*actions)
+                        .max_by(|&i, &j| row[i].total_cmp(&row[j]))
+                        .unwrap_or(0);
+                    best as f32
+                })
+                .collect()),
         }
-        Ok(())
+    }
+
+    /// V_c(s) = Q_c(s, π_c(s)) at each of `n` states (`states` row-major): the ensemble's mean
+    /// at π's mean for TD-MPC, the row's largest value for a table.
+    pub fn values(&self, states: &[f32], n: usize) -> cash_model::Result<Vec<f64>> {
+        let values = match self {
+            Self::Tdmpc(model) => {
+                let obs = Tensor::from_slice(states, (n, states.len() / n), &Device::Cpu)?;
+                let z = model.encode(&obs)?;
+                model
+                    .q_mean(&z, &model.pi_mean(&z)?)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+            }
+            Self::Tabular { actions, q } => states
+                .iter()
+                .map(|&s| {
+                    q[s as usize * actions..][..*actions]
+                        .iter()
+                        .copied()
+                        .fold(f32::NEG_INFINITY, f32::max)
+                })
+                .collect(),
+        };
+        Ok(values.into_iter().map(f64::from).collect())
     }
 }
 
