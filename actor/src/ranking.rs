@@ -426,7 +426,8 @@ impl Measurer<'_> {
             estimated.push((s, estimates, sim_env_steps));
         }
         let mut out = Vec::with_capacity(group.len() * self.pessimisms.len());
-        for beta in self.pessimisms.clone() {
+        for b in 0..self.pessimisms.len() {
+            let beta = self.pessimisms[b];
             let to_truth = self.rank(obs, &candidates, &truth, beta)?;
             let own_distances = if self.own_truth {
                 let mut d = vec![to_truth.distances[0]];

@@ -331,7 +331,7 @@ impl CachedPolicy {
             Self::Tabular { actions, q } => Ok(states
                 .iter()
                 .map(|&s| {
-                    let row = &q[s as usize * actions..][..*actions];
+                    let row = table_row(q, *actions, s);
                     let best = (0..*actions)
                         .max_by(|&i, &j| row[i].total_cmp(&row[j]))
                         .unwrap_or(0);
@@ -356,7 +356,7 @@ impl CachedPolicy {
             Self::Tabular { actions, q } => states
                 .iter()
                 .map(|&s| {
-                    q[s as usize * actions..][..*actions]
+                    table_row(q, *actions, s)
                         .iter()
                         .copied()
                         .fold(f32::NEG_INFINITY, f32::max)
@@ -365,6 +365,11 @@ impl CachedPolicy {
         };
         Ok(values.into_iter().map(f64::from).collect())
     }
+}
+
+/// State `s`'s row of a table of `actions` values per state.
+fn table_row(q: &[f32], actions: usize, s: f32) -> &[f32] {
+    &q[s as usize * actions..][..actions]
 }
 
 /// The network kind of a run's online policy.
