@@ -12,13 +12,13 @@ mod estimates;
 mod policy;
 pub mod ranking;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
 use cash_proto::config::{ActorMode, HostRole};
 use cash_proto::messages::MAX_ACTORS;
-use cash_proto::process::{share, ProcessArgs};
+use cash_proto::process::{share, ProcessArgs, LEARNING_FINISHED};
 use cash_proto::services::{
     self, CacheClient, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut,
 };
@@ -62,9 +62,9 @@ pub struct ActorSummary {
 }
 
 /// Entry point of the `cash-actor` binary.
-pub fn run_process(args: &ProcessArgs, index: usize) -> anyhow::Result<()> {
+pub fn run_process(args: &ProcessArgs, index: usize, await_learner: bool) -> anyhow::Result<()> {
     let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
-    let summary = run(&config, &scope, &args.run_dir, index)?;
+    let summary = run(&config, &scope, &args.run_dir, index, await_learner)?;
     tracing::info!(?summary, "actor finished");
     Ok(())
 }
@@ -124,6 +124,7 @@ pub fn run(
     scope: &RunScope,
     run_dir: &Path,
     index: usize,
+    await_learner: bool,
 ) -> anyhow::Result<ActorSummary> {
     anyhow::ensure!(
         index < config.actor.count.min(MAX_ACTORS),
@@ -144,7 +145,9 @@ pub fn run(
         .attach_notification(params.ready.port())
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
     let mut actor = Actor::open(config, index, run_dir, (&node, &waitset, &params))?;
-    actor.resume()?;
+    if !actor.resume(await_learner)? {
+        return Ok(actor.summary);
+    }
     actor.run_to_end()?;
     actor.finish()
 }
@@ -176,6 +179,18 @@ struct Actor<'a> {
     rng: StdRng,
     eval_rng: StdRng,
     next_eval: u64,
+    /// The run's [`LEARNING_FINISHED`] file.
+    learning_finished: PathBuf,
+}
+
+/// How an actor's wait for the learner's first publication ended.
+enum FirstPublication {
+    /// Parameters taken (or, for a fresh run's actor, none within `RESUME_WAIT`).
+    Taken,
+    /// Told to stop while waiting.
+    Stopped,
+    /// The learner had already finished the run's learning: every env step was taken.
+    LearningFinished,
 }
 
 impl<'a> Actor<'a> {
@@ -253,14 +268,24 @@ impl<'a> Actor<'a> {
             rng: StdRng::seed_from_u64(base_seed),
             eval_rng: StdRng::seed_from_u64(base_seed ^ 0x5eed_e7a1),
             next_eval: 0,
+            learning_finished: run_dir.join(LEARNING_FINISHED),
         })
     }
 
     /// Finds where this actor stands (a restarted actor resumes its count from what the learner
-    /// received from it), seeds its generator and resets its environments.
-    fn resume(&mut self) -> anyhow::Result<()> {
-        if !self.await_first_publication()? {
-            return Ok(());
+    /// received from it), seeds its generator and resets its environments. `Ok(false)` when
+    /// there is nothing left to do: told to stop, or the run's learning already over.
+    fn resume(&mut self, await_learner: bool) -> anyhow::Result<bool> {
+        match self.await_first_publication(await_learner)? {
+            FirstPublication::Taken => {}
+            FirstPublication::Stopped => return Ok(false),
+            FirstPublication::LearningFinished => {
+                tracing::info!(
+                    "the run's learning finished before this actor heard from its learner: its share was taken"
+                );
+                self.summary.env_steps = self.total;
+                return Ok(false);
+            }
         }
         if self
             .policy
@@ -289,32 +314,38 @@ impl<'a> Actor<'a> {
         self.bad_sent = self.summary.bad_steps;
         let every = self.config.actor.eval_every;
         self.next_eval = (steps / every.max(1) + 1) * every;
-        Ok(())
+        Ok(true)
     }
 
-    /// Takes the learner's first publication, waiting for it up to `RESUME_WAIT` where the
-    /// learner runs on this host (a fresh run's actors start their seed phase meanwhile), and for
-    /// as long as it takes on an actors host (`link.role = "actors"`): there the count of env
-    /// steps this actor already contributed lives only on the learner host, which may still be
-    /// connecting or restarting, and an actor that started from zero would redo its share.
-    /// `Ok(false)` when told to stop while waiting.
-    fn await_first_publication(&mut self) -> anyhow::Result<bool> {
-        let remote_learner = self.config.link.role == HostRole::Actors;
+    /// Takes the learner's first publication. A fresh run's actor waits for it up to
+    /// `RESUME_WAIT`, then starts its seed phase meanwhile. Two actors wait as long as it takes:
+    /// one on an actors host (`link.role = "actors"`), where the count of env steps it already
+    /// contributed lives only on the learner host, which may still be connecting or restarting;
+    /// and one told `await_learner` (a resumed run, or a restarted actor), whose learner may need
+    /// seconds to restore a large replay, or may be failing to start. Either, started from zero,
+    /// would redo its share and log episodes from env step 0 again. A learner that has finished
+    /// the run publishes nothing more, and says so in [`LEARNING_FINISHED`], which the wait
+    /// reads on each wake-up: at most every `BUDGET_WAIT`, only while no parameters came.
+    fn await_first_publication(&mut self, await_learner: bool) -> anyhow::Result<FirstPublication> {
+        let wait_always = await_learner || self.config.link.role == HostRole::Actors;
         let deadline = std::time::Instant::now() + RESUME_WAIT;
         let mut announced = false;
         loop {
             let left = deadline.saturating_duration_since(std::time::Instant::now());
-            let timeout = if remote_learner { BUDGET_WAIT } else { left };
+            let timeout = if wait_always { BUDGET_WAIT } else { left };
             if !services::sleep_until_woken(self.waitset, timeout)? {
-                return Ok(false);
+                return Ok(FirstPublication::Stopped);
             }
             self.params.ready.clear();
             self.policy.take_latest(self.params)?;
-            if self.policy.header.is_some() || !remote_learner && left.is_zero() {
-                return Ok(true);
+            if self.policy.header.is_some() || !wait_always && left.is_zero() {
+                return Ok(FirstPublication::Taken);
             }
-            if remote_learner && !announced && left.is_zero() {
-                tracing::info!("waiting for the learner host's parameters");
+            if self.learning_finished.is_file() {
+                return Ok(FirstPublication::LearningFinished);
+            }
+            if wait_always && !announced && left.is_zero() {
+                tracing::info!("waiting for the learner's parameters");
                 announced = true;
             }
         }

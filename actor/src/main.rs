@@ -11,11 +11,16 @@ struct Cli {
     /// Index of this actor (0-based; actor 0 also evaluates).
     #[arg(long)]
     index: usize,
+    /// The run already has env steps (the supervisor resumed it, or restarted this actor): wait
+    /// for the learner's first publication however long it takes to restore the run, rather
+    /// than start a fresh seed phase after a moment.
+    #[arg(long)]
+    await_learner: bool,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     cash_proto::process::process_main("cash-actor", &cli.process, || {
-        cash_actor::run_process(&cli.process, cli.index)
+        cash_actor::run_process(&cli.process, cli.index, cli.await_learner)
     })
 }

@@ -12,6 +12,9 @@ pub struct RunDir {
     pub id: String,
     /// `runs/<run-id>/`.
     pub root: PathBuf,
+    /// Whether the directory held a run already: the learner resumes it, and its actors wait
+    /// for the learner to say where they stand.
+    pub resumed: bool,
 }
 
 impl RunDir {
@@ -22,7 +25,8 @@ impl RunDir {
     pub fn create(runs_dir: &Path, id: &str, config: &RunConfig) -> anyhow::Result<Self> {
         let root = runs_dir.join(id);
         let existing = root.join("config.toml");
-        if existing.is_file() {
+        let resumed = existing.is_file();
+        if resumed {
             let before = RunConfig::load(&existing)?;
             if let Some((field, was, now)) = before.first_difference(config) {
                 anyhow::bail!(
@@ -40,6 +44,7 @@ impl RunDir {
         let dir = Self {
             id: id.to_owned(),
             root,
+            resumed,
         };
         let path = dir.config();
         std::fs::write(&path, config.to_toml())

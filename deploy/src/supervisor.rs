@@ -121,9 +121,13 @@ impl Role {
         }
     }
 
-    /// Arguments besides those every process gets.
-    fn extra_args(self) -> Vec<String> {
+    /// Arguments besides those every process gets; `resumed`: the run already has env steps (a
+    /// resumed run, or a process started again), so an actor waits for the learner.
+    fn extra_args(self, resumed: bool) -> Vec<String> {
         match self {
+            Role::Actor(i) if resumed => {
+                vec!["--index".into(), i.to_string(), "--await-learner".into()]
+            }
             Role::Actor(i) => vec!["--index".into(), i.to_string()],
             Role::Learner | Role::Planner | Role::CacheServer | Role::Link => Vec::new(),
         }
@@ -453,7 +457,7 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .arg(&dir.root)
         .arg("--log")
         .arg(dir.log(&p.name))
-        .args(p.role.extra_args())
+        .args(p.role.extra_args(dir.resumed || p.generation > 0))
         // candle and OpenBLAS (cash-model's products) use this many threads; OpenBLAS also
         // starts no idle worker threads beyond it.
         .env("RAYON_NUM_THREADS", p.threads.to_string())

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
+use cash_proto::process::LEARNING_FINISHED;
 use cash_proto::RunScope;
 
 #[path = "common/procs.rs"]
@@ -13,8 +14,8 @@ mod procs;
 #[path = "common/tensorboard.rs"]
 mod tensorboard;
 use procs::{
-    all_pids, gone, kill, learner_summary, log_of, pid_of, supervisor_command, wait_for,
-    wait_until_gone,
+    all_pids, gone, kill, learner_summary, log_of, pid_of, process_binary, supervisor_command,
+    wait_for, wait_until_gone,
 };
 use tensorboard::assert_tensorboard_matches_metrics;
 
@@ -125,7 +126,7 @@ fn kill_and_await_restart(dir: &Path, process: &str, what: &str) {
 #[test]
 fn killed_actor_is_restarted_and_learning_goes_on() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = small_config(tmp.path(), 6000);
+    let config = small_config(tmp.path(), 12_000);
     let id = unique_id("actor");
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
@@ -150,7 +151,7 @@ fn killed_actor_is_restarted_and_learning_goes_on() {
 #[test]
 fn killed_learner_resumes_from_its_latest_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = small_config(tmp.path(), 6000);
+    let config = small_config(tmp.path(), 12_000);
     let id = unique_id("learner");
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
@@ -281,7 +282,8 @@ fn due_updates(env_steps: u64) -> u64 {
 #[test]
 fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_restored() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = small_config(tmp.path(), 5000);
+    const TOTAL: u64 = 20_000;
+    let config = small_config(tmp.path(), TOTAL);
     let whole = unique_id("whole");
     let (ok, out) = finish(supervisor(&config, &whole));
     assert!(ok, "{out}");
@@ -297,7 +299,10 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     let stopped = learner_summary(&dir);
     assert_nothing_left(&id);
     let (ok, out) = finish(supervisor(&config, &id));
-    assert!(ok && out.contains("finished: 5000 env steps"), "{out}");
+    assert!(
+        ok && out.contains(&format!("finished: {TOTAL} env steps")),
+        "{out}"
+    );
     let resumed = learner_summary(&dir);
 
     let restored = log_of(&dir, "learner")
@@ -311,8 +316,8 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     );
     assert_eq!(restored["env_steps"], stopped["env_steps"]);
     for s in [&uninterrupted, &resumed] {
-        assert_eq!(s["env_steps"], 5000, "{s}");
-        assert_eq!(s["replay"], 5000, "every transition once: {s}");
+        assert_eq!(s["env_steps"], TOTAL, "{s}");
+        assert_eq!(s["replay"], TOTAL, "every transition once: {s}");
         assert_eq!(
             (s["lost"].as_u64(), s["taken_twice"].as_u64()),
             (Some(0), Some(0)),
@@ -320,8 +325,8 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
         );
     }
     // Both made exactly the updates the ratio asks for: the learner ends the run, not SIGTERM.
-    assert_eq!(uninterrupted["updates"], due_updates(5000));
-    assert_eq!(resumed["updates"], due_updates(5000));
+    assert_eq!(uninterrupted["updates"], due_updates(TOTAL));
+    assert_eq!(resumed["updates"], due_updates(TOTAL));
     // TensorBoard reads both starts' event files as the one metrics.csv.
     let event_files = std::fs::read_dir(dir.join("tb")).unwrap().count();
     assert_eq!(event_files, 2, "one event file per start");
@@ -336,10 +341,156 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     assert!(walls.windows(2).all(|w| w[0] <= w[1]), "{metrics}");
 }
 
+/// The env steps of metrics.csv's `episode` rows, in the file's order.
+fn episode_steps(dir: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default();
+    text.lines()
+        .filter(|l| l.split(',').nth(1) == Some("episode"))
+        .filter_map(|l| l.split(',').nth(3)?.parse().ok())
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_s_actor_waits_for_its_learner_rather_than_starting_over() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Long enough that no start finishes it: each is stopped by SIGTERM.
+    let config = small_config(tmp.path(), 200_000);
+    let id = unique_id("await");
+    let dir = run_dir(tmp.path(), &id);
+    let child = supervisor(&config, &id);
+    wait_for(60, "learner updates", || reported_updates(&dir) >= 600);
+    kill(child.id(), libc::SIGTERM);
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("stopped"), "{out}");
+    let stopped = learner_summary(&dir);
+    let before = episode_steps(&dir);
+    assert!(!before.is_empty());
+
+    // A learner that cannot start (its log file is a directory) for several seconds, longer
+    // than a fresh actor waits before its seed phase: 1 + 2 + 4 s of backoff, then given up.
+    let log = dir.join("logs").join("learner.jsonl");
+    let kept = dir.join("logs").join("learner.jsonl.kept");
+    std::fs::rename(&log, &kept).unwrap();
+    std::fs::create_dir(&log).unwrap();
+    let text = std::fs::read_to_string(&config).unwrap().replace(
+        "[supervisor]\nrestart_backoff_ms = 100",
+        "[supervisor]\nrestart_backoff_ms = 1000\nmax_restarts = 2",
+    );
+    std::fs::write(&config, text).unwrap();
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(!ok && out.contains("learner"), "{out}");
+    assert_eq!(
+        episode_steps(&dir),
+        before,
+        "no episode while the learner was down"
+    );
+    assert!(
+        log_of(&dir, "actor-0").contains("waiting for the learner's parameters"),
+        "the actor said it waits"
+    );
+
+    // The learner back, the run goes on from where it stopped, every transition taken once.
+    std::fs::remove_dir(&log).unwrap();
+    std::fs::rename(&kept, &log).unwrap();
+    let child = supervisor(&config, &id);
+    let at_stop = stopped["updates"].as_u64().unwrap();
+    wait_for(60, "updates past the stop", || {
+        reported_updates(&dir) >= at_stop + 600
+    });
+    kill(child.id(), libc::SIGTERM);
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("stopped"), "{out}");
+    let resumed = learner_summary(&dir);
+    assert!(
+        resumed["env_steps"].as_u64() > stopped["env_steps"].as_u64(),
+        "{resumed} after {stopped}"
+    );
+    assert_eq!(resumed["replay"], resumed["env_steps"], "{resumed}");
+    assert_eq!(
+        (resumed["lost"].as_u64(), resumed["taken_twice"].as_u64()),
+        (Some(0), Some(0)),
+        "{resumed}"
+    );
+    let steps = episode_steps(&dir);
+    assert!(
+        steps.windows(2).all(|w| w[0] <= w[1]),
+        "episodes never start over from env step 0: {steps:?}"
+    );
+    assert_nothing_left(&id);
+}
+
+/// `child`'s exit status and output; SIGTERM and a failed test if it runs past `secs` seconds.
+fn finish_within(secs: u64, mut child: Child, what: &str) -> (bool, String) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() >= deadline {
+            kill(child.id(), libc::SIGTERM);
+            let (_, out) = finish(child);
+            panic!("{what} did not end within {secs} s: {out}");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    finish(child)
+}
+
+/// Actor `index` of the run in `dir` started by hand, with the arguments the supervisor gives a
+/// resumed run's actor (`--await-learner`), its output piped, ready to spawn.
+fn resumed_actor_command(dir: &Path, run_id: &str, index: usize) -> std::process::Command {
+    let mut command = std::process::Command::new(process_binary("cash-actor"));
+    command
+        .arg("--config")
+        .arg(dir.join("config.toml"))
+        .args(["--run-id", run_id, "--run-dir"])
+        .arg(dir)
+        .arg("--log")
+        .arg(dir.join("logs").join(format!("actor-{index}.jsonl")))
+        .args(["--index", &index.to_string(), "--await-learner"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    command
+}
+
+#[test]
+fn a_resumed_run_whose_learning_is_over_ends_without_its_actor_waiting_forever() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = small_config(tmp.path(), 1000);
+    let id = unique_id("over");
+    let dir = run_dir(tmp.path(), &id);
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(ok && out.contains("finished: 1000 env steps"), "{out}");
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join(LEARNING_FINISHED)).unwrap()).unwrap();
+    assert_eq!(record["env_steps"], 1000, "{record}");
+
+    // An actor started again with no learner left to publish (whether a resumed run's learner
+    // finishes before its actor subscribes is a race; here there is none at all) ends at once.
+    let actor = resumed_actor_command(&dir, &id, 0).spawn().unwrap();
+    let (ok, out) = finish_within(30, actor, "an actor of a run whose learning is over");
+    assert!(ok, "{out}");
+    assert!(
+        log_of(&dir, "actor-0").contains("the run's learning finished before this actor heard"),
+        "the actor said why it ended"
+    );
+
+    // As if the supervisor had died after its learner finished, before its actor did: the run
+    // started again ends, however that race goes.
+    std::fs::remove_file(dir.join("finished.json")).unwrap();
+    let (ok, out) = finish_within(60, supervisor(&config, &id), "the resumed run");
+    assert!(ok && out.contains("finished"), "{out}");
+    let resumed = learner_summary(&dir);
+    assert_eq!(
+        (resumed["replay"].as_u64(), resumed["taken_twice"].as_u64()),
+        (Some(1000), Some(0)),
+        "{resumed}"
+    );
+    assert_nothing_left(&id);
+}
+
 #[test]
 fn a_learner_killed_again_and_again_makes_every_update_its_ratio_asks_for() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = small_config(tmp.path(), 8000);
+    const TOTAL: u64 = 24_000;
+    let config = small_config(tmp.path(), TOTAL);
     let id = unique_id("chaos");
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
@@ -362,14 +513,14 @@ fn a_learner_killed_again_and_again_makes_every_update_its_ratio_asks_for() {
         .count();
     assert_eq!(restarts, 4, "metrics.csv has a row for every restart");
     let s = learner_summary(&dir);
-    assert_eq!(s["env_steps"], 8000, "{s}");
-    assert_eq!(s["replay"], 8000, "no transition lost or taken twice: {s}");
+    assert_eq!(s["env_steps"], TOTAL, "{s}");
+    assert_eq!(s["replay"], TOTAL, "no transition lost or taken twice: {s}");
     assert_eq!(
         (s["lost"].as_u64(), s["taken_twice"].as_u64()),
         (Some(0), Some(0)),
         "{s}"
     );
-    assert_eq!(s["updates"], due_updates(8000), "{s}");
+    assert_eq!(s["updates"], due_updates(TOTAL), "{s}");
     assert_nothing_left(&id);
 }
 
@@ -400,7 +551,8 @@ fn a_finished_run_says_so_and_another_config_is_refused_by_its_field() {
 #[test]
 fn the_children_die_with_a_killed_supervisor_and_the_run_resumes() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = small_config(tmp.path(), 4000);
+    const TOTAL: u64 = 16_000;
+    let config = small_config(tmp.path(), TOTAL);
     let id = unique_id("orphan");
     let dir = run_dir(tmp.path(), &id);
     let child = supervisor(&config, &id);
@@ -415,11 +567,14 @@ fn the_children_die_with_a_killed_supervisor_and_the_run_resumes() {
         "a clean stop"
     );
     let (ok, out) = finish(supervisor(&config, &id));
-    assert!(ok && out.contains("finished: 4000 env steps"), "{out}");
+    assert!(
+        ok && out.contains(&format!("finished: {TOTAL} env steps")),
+        "{out}"
+    );
     let s = learner_summary(&dir);
     assert_eq!(
         (s["replay"].as_u64(), s["lost"].as_u64()),
-        (Some(4000), Some(0)),
+        (Some(TOTAL), Some(0)),
         "{s}"
     );
     assert_nothing_left(&id);

@@ -20,8 +20,9 @@ pub mod terminations;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use cash_model::checkpoint;
-use cash_proto::process::ProcessArgs;
+use cash_proto::process::{write_atomically, ProcessArgs, LEARNING_FINISHED};
 use cash_proto::services::{self, Ipc, MetricsOut, ParamsOut, Sizing, TransitionsIn};
 use cash_proto::{
     check_finite, MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionLayout,
@@ -111,6 +112,20 @@ pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
         "learner finished"
     );
     Ok(())
+}
+
+/// Writes [`LEARNING_FINISHED`] into the run's directory: an actor that starts after this learner
+/// has finished (a resumed run whose learning was already complete) would otherwise wait for a
+/// publication that never comes.
+fn record_learning_finished(run_dir: &Path, learner: &Learner) -> anyhow::Result<()> {
+    let path = run_dir.join(LEARNING_FINISHED);
+    let record = serde_json::json!({
+        "env_steps": learner.received(),
+        "updates": learner.counters.updates,
+        "actor_env_steps": learner.counters.actor_env_steps,
+    });
+    write_atomically(&path, format!("{record}\n").as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))
 }
 
 struct Learner<'a> {
@@ -241,6 +256,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, run_dir: &Path) -> anyhow::Resu
             // learning is over. The last publication confirms the actors' final samples.
             learner.publish(&params)?;
             tracing::info!("all env steps taken and their updates made");
+            record_learning_finished(run_dir, &learner)?;
             break;
         } else {
             // Republish when idle for a while too: a reader whose connection to this publisher

@@ -74,6 +74,12 @@ pub fn append_csv(path: &Path, header: &str) -> Result<std::io::BufWriter<std::f
     Ok(w)
 }
 
+/// The file in a run's directory that says its learning is over: the learner writes it (atomically,
+/// with its final counts) once every env step of the run is taken and every update it is due is
+/// made. An actor started again that waits for the learner's first publication reads it, since a
+/// learner that has finished publishes nothing more (see the actor's `await_first_publication`).
+pub const LEARNING_FINISHED: &str = "learning-finished.json";
+
 /// Replaces `path` by `bytes` so that a crash at any point leaves either the old file or the new
 /// one, never a mix: a temporary file beside it, fsync, rename, fsync of the directory.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

@@ -8,15 +8,10 @@ use std::time::{Duration, Instant};
 /// `cash-supervisor run --config CONFIG --run-id RUN_ID`, its output piped, ready to spawn; the
 /// process binaries it starts must be built beside it.
 pub(crate) fn supervisor_command(config: &Path, run_id: &str) -> Command {
-    let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor"));
     for sibling in ["cash-actor", "cash-learner"] {
-        assert!(
-            bin.with_file_name(sibling).is_file(),
-            "{sibling} not built next to {}: run `cargo build --release --workspace --bins` first (deploy/cash test does)",
-            bin.display()
-        );
+        process_binary(sibling);
     }
-    let mut command = Command::new(bin);
+    let mut command = Command::new(env!("CARGO_BIN_EXE_cash-supervisor"));
     command
         .args(["run", "--config"])
         .arg(config)
@@ -24,6 +19,17 @@ pub(crate) fn supervisor_command(config: &Path, run_id: &str) -> Command {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
     command
+}
+
+/// The process binary `name`, built next to the supervisor.
+pub(crate) fn process_binary(name: &str) -> PathBuf {
+    let bin = PathBuf::from(env!("CARGO_BIN_EXE_cash-supervisor")).with_file_name(name);
+    assert!(
+        bin.is_file(),
+        "{} not built: run `cargo build --release --workspace --bins` first (deploy/cash test does)",
+        bin.display()
+    );
+    bin
 }
 
 /// Waits until `f` holds, failing the test after `secs` seconds with `what`.
