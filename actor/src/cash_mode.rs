@@ -23,13 +23,13 @@ use cash::horizons::{run_rollout_horizon, trust_horizon};
 use cash::policy::NetworkKind;
 use cash::query::ONLINE_ID;
 use cash::store::Store;
-use cash_proto::config::CashConfig;
+use cash_proto::config::{CashConfig, Selection};
 use cash_proto::services::CacheAnswer;
 use cash_proto::RunConfig;
 use cash_sim::{Env, EnvSpec};
 use rand::rngs::StdRng;
 
-use crate::estimates::{CandidateSource, Estimator, Settings};
+use crate::estimates::{CandidateSource, Continuation, Estimator, Settings};
 use crate::policy::ActorPolicy;
 
 /// Asks the cache which policy ranks the candidates as their estimates do: `(state,
@@ -195,8 +195,18 @@ impl Cash {
         if let Err(err) = self.store.reopen_if_changed() {
             tracing::warn!(error = %err, "policy store not reread; keeping the one loaded");
         }
-        let candidates = self.candidates(obs, policy, rng)?;
-        let (estimates, sim_env_steps) = self.estimate(&env.snapshot(), &candidates, policy)?;
+        let snapshot = env.snapshot();
+        let (candidates, estimates, sim_env_steps, choice) = match self.config.selection {
+            Selection::Kendall => {
+                let candidates = self.candidates(obs, policy, rng)?;
+                let (estimates, sim) = self.estimate(&snapshot, &candidates, policy)?;
+                (candidates, estimates, sim, Choice::Ask)
+            }
+            Selection::Return => {
+                let (leads, returns, sim, chosen) = self.follow(&snapshot, obs, policy)?;
+                (leads, returns, sim, Choice::Chosen(chosen))
+            }
+        };
         self.totals.decisions += 1;
         self.totals.sim_env_steps += sim_env_steps;
 
@@ -209,22 +219,15 @@ impl Cash {
                 self.value_change = self.value_change.max((v[1] - v[0]).abs() / steps as f64);
             }
         }
-        let answer = match query(obs, &candidates, &estimates) {
-            Ok(a) if a.chosen == ONLINE_ID || self.store.get(a.chosen).is_ok() => Some(a),
-            Ok(a) => {
-                tracing::warn!(
-                    chosen = a.chosen,
-                    "the cache chose a policy this actor's store does not hold; online acts"
-                );
-                None
-            }
-            Err(err) => {
-                tracing::warn!(error = %err, "no answer from the cache; online acts");
-                None
+        let (answer, chosen) = match choice {
+            Choice::Chosen(id) => (None, id),
+            Choice::Ask => {
+                let answer = self.ask(query, obs, &candidates, &estimates);
+                self.totals.unanswered += u64::from(answer.is_none());
+                let chosen = answer.as_ref().map_or(ONLINE_ID, |a| a.chosen);
+                (answer, chosen)
             }
         };
-        self.totals.unanswered += u64::from(answer.is_none());
-        let chosen = answer.as_ref().map_or(ONLINE_ID, |a| a.chosen);
         let trust_steps = match (&answer, self.config.trust_steps) {
             (Some(a), 0) => {
                 let eps = |i: usize| a.ranking.get(i).map(|r| r.epsilon);
@@ -286,6 +289,68 @@ impl Cash {
             .collect()
     }
 
+    /// The cache's answer to a decision, or `None` (the online policy acts) when the query
+    /// failed or named a policy this actor's store does not hold.
+    fn ask(
+        &self,
+        query: &mut Query<'_>,
+        obs: &[f32],
+        candidates: &[f32],
+        estimates: &[f64],
+    ) -> Option<CacheAnswer> {
+        match query(obs, candidates, estimates) {
+            Ok(a) if a.chosen == ONLINE_ID || self.store.get(a.chosen).is_ok() => Some(a),
+            Ok(a) => {
+                tracing::warn!(
+                    chosen = a.chosen,
+                    "the cache chose a policy this actor's store does not hold; online acts"
+                );
+                None
+            }
+            Err(err) => {
+                tracing::warn!(error = %err, "no answer from the cache; online acts");
+                None
+            }
+        }
+    }
+
+    /// `cash.selection = "return"`: every policy, the online one first, followed by its mean
+    /// for m steps from `snapshot`, then π's mean to n, bootstrapped with V₀. Returns each
+    /// policy's first action at `obs` (`[P, act_dim]`, the log's candidates), the returns, the
+    /// env steps simulated and the id of the highest return (the first of equal ones).
+    fn follow(
+        &mut self,
+        snapshot: &[f64],
+        obs: &[f32],
+        policy: &ActorPolicy,
+    ) -> anyhow::Result<(Vec<f32>, Vec<f64>, u64, u64)> {
+        // The store's fields borrowed apart from the estimator's, which the rollouts change.
+        let (store, kind) = (&self.store, &self.online_kind);
+        let mut ids = vec![ONLINE_ID];
+        let mut leaders: Vec<&dyn Continuation> = vec![policy];
+        for (entry, p) in store.policies() {
+            if kind.comparable(&entry.kind) {
+                ids.push(entry.id);
+                leaders.push(p);
+            }
+        }
+        let mut leads = Vec::with_capacity(leaders.len() * self.act_dim);
+        for p in &leaders {
+            leads.extend(p.mean_actions(obs, 1)?);
+        }
+        let s = self.settings;
+        let (returns, sim) = self.estimator.follow(
+            s.rollout_steps,
+            s.bootstrap,
+            snapshot,
+            &leaders,
+            self.config.trust_steps,
+            policy,
+        )?;
+        let best = first_max(&returns);
+        Ok((leads, returns, sim, ids[best]))
+    }
+
     /// The K candidates at `obs`, `[K, act_dim]` in the networks' units: π's mean, each
     /// comparable cached policy's action (as many as fit after it), then samples around π's
     /// mean clipped to [-1, 1].
@@ -312,6 +377,23 @@ impl Cash {
         self.estimator
             .estimate(s.rollout_steps, s.bootstrap, snapshot, candidates, policy)
     }
+}
+
+/// Who chooses at a decision: the cache-server, asked, or the rollouts themselves.
+enum Choice {
+    Ask,
+    Chosen(u64),
+}
+
+/// Index of the first of the largest values (NaN never wins).
+pub(crate) fn first_max(values: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, &v) in values.iter().enumerate() {
+        if v > values[best] || values[best].is_nan() && !v.is_nan() {
+            best = i;
+        }
+    }
+    best
 }
 
 /// `cash-decisions-<actor>.csv` in the run directory: one row per decision.
@@ -399,6 +481,48 @@ mod tests {
         (cash, policy, env, dir)
     }
 
+    /// One rollout from `snapshot` on a fresh simulator, by hand: `lead`'s action while it has
+    /// one, then `policy`'s mean, for `n` agent steps, plus γⁿ·V₀ unless it terminated. Returns
+    /// the return and the env steps simulated.
+    fn by_hand(
+        config: &RunConfig,
+        snapshot: &[f64],
+        n: usize,
+        lead: impl Fn(usize, &[f32]) -> Option<Vec<f32>>,
+        policy: &ActorPolicy,
+    ) -> (f64, u64) {
+        let mut sim = cash_sim::make(config.env.id, 2).unwrap();
+        let (o, a) = (sim.spec().obs_dim, sim.spec().act_dim);
+        let mut x = vec![0.0; o];
+        sim.restore(snapshot, &mut x).unwrap();
+        let gamma = config.tdmpc.discount;
+        let (mut expected, mut weight, mut steps) = (0.0, 1.0, 0);
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut action = vec![0.0; a];
+        let mut bootstrap = true;
+        for t in 0..n {
+            let unit =
+                lead(t, &x).unwrap_or_else(|| policy.act_unit(&x, 1, true, &mut rng).unwrap());
+            sim.spec().to_bounds(&unit, &mut action);
+            let mut next = vec![0.0; o];
+            let out = sim.step(&action, &mut next).unwrap();
+            x = next;
+            steps += 2;
+            expected += weight * out.reward;
+            weight *= gamma;
+            if out.terminated || out.truncated {
+                bootstrap = !out.terminated;
+                break;
+            }
+        }
+        if bootstrap {
+            let v = policy.values(&x, 1).unwrap()[0];
+            assert!(v != 0.0, "a bootstrap that adds something");
+            expected += weight * v;
+        }
+        (expected, steps)
+    }
+
     #[test]
     fn each_estimate_is_its_rollout_then_pi_then_the_online_value() {
         let config = walker_config(6);
@@ -419,37 +543,12 @@ mod tests {
         let snapshot = env.snapshot();
         let (estimates, simulated) = cash.estimate(&snapshot, &candidates, &policy).unwrap();
         // Each candidate again, alone, on a fresh simulator.
-        let gamma = config.tdmpc.discount;
         let mut steps = 0;
         for (k, &estimate) in estimates.iter().enumerate() {
-            let mut sim = cash_sim::make(config.env.id, 2).unwrap();
-            let mut x = vec![0.0; o];
-            sim.restore(&snapshot, &mut x).unwrap();
-            let (mut expected, mut weight) = (0.0, 1.0);
-            let mut unit = candidates[k * a..(k + 1) * a].to_vec();
-            let mut action = vec![0.0; a];
-            let mut bootstrap = true;
-            for t in 0..6 {
-                if t > 0 {
-                    unit = policy.act_unit(&x, 1, true, &mut rng).unwrap();
-                }
-                sim.spec().to_bounds(&unit, &mut action);
-                let mut next = vec![0.0; o];
-                let out = sim.step(&action, &mut next).unwrap();
-                x = next;
-                steps += 2;
-                expected += weight * out.reward;
-                weight *= gamma;
-                if out.terminated || out.truncated {
-                    bootstrap = !out.terminated;
-                    break;
-                }
-            }
-            if bootstrap {
-                let v = policy.values(&x, 1).unwrap()[0];
-                assert!(v != 0.0, "a bootstrap that adds something");
-                expected += weight * v;
-            }
+            let candidate = &candidates[k * a..(k + 1) * a];
+            let lead = |t: usize, _: &[f32]| (t == 0).then(|| candidate.to_vec());
+            let (expected, simulated) = by_hand(&config, &snapshot, 6, lead, &policy);
+            steps += simulated;
             assert!(
                 (estimate - expected).abs() <= 1e-4 * expected.abs().max(1.0),
                 "candidate {k}: {estimate} vs {expected}"
@@ -551,6 +650,82 @@ mod tests {
         cash.store.reopen_if_changed().unwrap();
         assert_eq!(cash.cached_action(0, &obs).unwrap(), None);
         assert_eq!(cash.following(0), ONLINE_ID);
+    }
+
+    #[test]
+    fn return_selection_follows_each_policy_for_m_steps_and_the_highest_return_acts() {
+        use cash::policy::CachedPolicy;
+        use cash::store::Entry;
+        let mut config = walker_config(6);
+        config.cash.selection = Selection::Return;
+        let (mut cash, mut policy, mut env, dir) = setup(&config);
+        policy.randomise(7);
+        let spec = env.spec().clone();
+        let mut other = ActorPolicy::new(&config, &spec).unwrap();
+        other.randomise(8);
+        let kind = cash.online_kind.clone();
+        let hash = CachedPolicy::layout_hash(&kind).unwrap();
+        let (mut store, _) = Store::open(&cash::store::store_dir(&config, dir.path())).unwrap();
+        let mut ids = Vec::new();
+        for (name, p) in [("copy", &policy), ("other", &other)] {
+            let entry = Entry::new(name, "t", "test", kind.clone(), hash);
+            let tensors = p.named_tensors().into_iter().collect();
+            ids.push(store.insert(entry, tensors).unwrap());
+        }
+        cash.store.reopen_if_changed().unwrap();
+        let mut obs = vec![0.0; spec.obs_dim];
+        env.reset(3, &mut obs);
+        let snapshot = env.snapshot();
+        let mut rng = StdRng::seed_from_u64(1);
+        let mut not_asked = |_: &[f32], _: &[f32], _: &[f64]| -> anyhow::Result<CacheAnswer> {
+            panic!("the cache-server is not asked")
+        };
+        let d = cash
+            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut not_asked)
+            .unwrap()
+            .unwrap();
+        assert_eq!(d.estimates.len(), 3, "online, copy, other");
+        assert_eq!(
+            d.estimates[0], d.estimates[1],
+            "a copy is followed as the online policy is"
+        );
+        // The other policy's return by hand: its mean for m = 3 steps, then π's to n = 6.
+        let lead = |t: usize, x: &[f32]| {
+            let mut unused = StdRng::seed_from_u64(0);
+            (t < 3).then(|| other.act_unit(x, 1, true, &mut unused).unwrap())
+        };
+        let (expected, steps) = by_hand(&config, &snapshot, 6, lead, &policy);
+        assert!(
+            (d.estimates[2] - expected).abs() <= 1e-4 * expected.abs().max(1.0),
+            "{} vs {expected}",
+            d.estimates[2]
+        );
+        assert_ne!(
+            d.estimates[2], d.estimates[0],
+            "another policy, another return"
+        );
+        let best = if d.estimates[2] > d.estimates[0] {
+            ids[1]
+        } else {
+            ONLINE_ID
+        };
+        assert_eq!((d.chosen, cash.following(0)), (best, best));
+        assert_eq!(
+            (d.answer, d.trust_steps, cash.totals.unanswered),
+            (None, 3, 0)
+        );
+        assert!(
+            d.sim_env_steps >= steps && d.sim_env_steps <= 3 * 12,
+            "{}",
+            d.sim_env_steps
+        );
+        assert_eq!(env.snapshot(), snapshot, "the real environment untouched");
+        assert_eq!(
+            first_max(&[1.0, f64::NAN, 3.0, 3.0]),
+            2,
+            "the first of the largest"
+        );
+        assert_eq!(first_max(&[f64::NAN, 0.5]), 1, "NaN never wins");
     }
 
     #[test]

@@ -167,8 +167,37 @@ impl Estimator {
         candidates: &[f32],
         policy: &dyn Continuation,
     ) -> anyhow::Result<(Vec<f64>, u64)> {
+        let lead = Lead::Actions(candidates);
+        self.rollouts(rollout_steps, bootstrap, snapshot, &lead, policy)
+    }
+
+    /// The return of following each of `leaders` for its first `follow_steps` agent steps from
+    /// `snapshot`, then `policy`'s mean, as [`Self::estimate`] rolls out and bootstraps: what
+    /// choosing that policy for m = `follow_steps` steps is worth (`cash.selection = "return"`).
+    pub(crate) fn follow(
+        &mut self,
+        rollout_steps: usize,
+        bootstrap: bool,
+        snapshot: &[f64],
+        leaders: &[&dyn Continuation],
+        follow_steps: usize,
+        policy: &dyn Continuation,
+    ) -> anyhow::Result<(Vec<f64>, u64)> {
+        let lead = Lead::Policies(leaders, follow_steps);
+        self.rollouts(rollout_steps, bootstrap, snapshot, &lead, policy)
+    }
+
+    /// One rollout per row of `lead`, then `policy`'s mean (see [`Self::estimate`]).
+    fn rollouts(
+        &mut self,
+        rollout_steps: usize,
+        bootstrap: bool,
+        snapshot: &[f64],
+        lead: &Lead<'_>,
+        policy: &dyn Continuation,
+    ) -> anyhow::Result<(Vec<f64>, u64)> {
         let (o, a) = (self.spec.obs_dim, self.spec.act_dim);
-        let k = candidates.len() / a;
+        let k = lead.rows(a);
         self.ensure_scratch(k)?;
         let mut obs = vec![0.0f32; k * o];
         for (i, env) in self.scratch[..k].iter_mut().enumerate() {
@@ -180,17 +209,16 @@ impl Estimator {
         let mut running = vec![true; k];
         let mut bootstraps = vec![bootstrap; k];
         let mut simulated = 0u64;
-        let mut unit = candidates.to_vec();
         let mut action = vec![0.0f32; a];
         let mut next = vec![0.0f32; o];
         for t in 0..rollout_steps {
             if !running.contains(&true) {
                 break;
             }
-            if t > 0 {
+            let unit = lead.actions(t, &obs, k).unwrap_or_else(|| {
                 // Every rollout's π action in one batch; the stopped ones' are ignored.
-                unit = policy.mean_actions(&obs, k)?;
-            }
+                policy.mean_actions(&obs, k)
+            })?;
             for i in 0..k {
                 if !running[i] {
                     continue;
@@ -222,5 +250,39 @@ impl Estimator {
             }
         }
         Ok((returns, simulated))
+    }
+}
+
+/// What acts first in each rollout, before the continuation's mean takes over.
+enum Lead<'a> {
+    /// One action per rollout, `[K, act_dim]`, for its first step.
+    Actions(&'a [f32]),
+    /// One policy per rollout, by its mean, for its first `usize` steps.
+    Policies(&'a [&'a dyn Continuation], usize),
+}
+
+impl Lead<'_> {
+    fn rows(&self, act_dim: usize) -> usize {
+        match self {
+            Lead::Actions(candidates) => candidates.len() / act_dim,
+            Lead::Policies(leaders, _) => leaders.len(),
+        }
+    }
+
+    /// The leading actions at step `t` (`obs`: the `k` rollouts' observations), or `None` once
+    /// the continuation acts.
+    fn actions(&self, t: usize, obs: &[f32], k: usize) -> Option<anyhow::Result<Vec<f32>>> {
+        match *self {
+            Lead::Actions(candidates) if t == 0 => Some(Ok(candidates.to_vec())),
+            Lead::Policies(leaders, steps) if t < steps => {
+                let o = obs.len() / k;
+                let rows = leaders
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| p.mean_actions(&obs[i * o..(i + 1) * o], 1));
+                Some(rows.collect::<anyhow::Result<Vec<_>>>().map(|r| r.concat()))
+            }
+            _ => None,
+        }
     }
 }

@@ -43,7 +43,10 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::estimates::{CandidateSource, Continuation, Estimator, Settings};
+
+mod follow;
 use crate::policy::ActorPolicy;
+pub use follow::FollowRecord;
 
 /// Most candidates of a measured decision (and K of [`CandidateSource::Cached`], which the store
 /// bounds).
@@ -100,9 +103,17 @@ pub struct RankingArgs {
     /// (action units) in each coordinate, and the mean change of Q^π (0: the truth repeated).
     #[arg(long)]
     pub truth_jitter: Option<f64>,
+    /// Also measure `cash.selection = "return"`: every ranked policy followed by its mean for m
+    /// agent steps, then π's mean, at each n and bootstrap, against the same followed truly; and
+    /// the return each Kendall choice loses against the best policy to follow.
+    #[arg(long)]
+    pub follow_steps: Option<usize>,
     /// Also write every (setting, state) record to this CSV file.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+    /// With `--follow-steps`: write the return rule's records to this CSV file.
+    #[arg(long)]
+    pub follow_csv: Option<PathBuf>,
 }
 
 impl RankingArgs {
@@ -117,6 +128,13 @@ impl RankingArgs {
         if let Some(t) = self.truth_steps {
             positive("truth-steps", t)?;
         }
+        if let Some(m) = self.follow_steps {
+            positive("follow-steps", m)?;
+        }
+        anyhow::ensure!(
+            self.follow_csv.is_none() || self.follow_steps.is_some(),
+            "--follow-csv: needs --follow-steps"
+        );
         for &k in &self.candidates {
             anyhow::ensure!(
                 (2..=MAX_CANDIDATES).contains(&k),
@@ -207,6 +225,9 @@ pub struct Record {
     pub sim_env_steps: u64,
     /// With `--truth-jitter`: how the truth moves when the candidates move by ε.
     pub truth_jitter: Option<TruthJitter>,
+    /// With `--follow-steps`: the true return lost by following the chosen policy for m steps
+    /// rather than the best one.
+    pub follow_regret: Option<f64>,
 }
 
 /// The truth against itself with every candidate moved by ε.
@@ -233,6 +254,8 @@ pub struct Report {
     pub lemma_1_n: usize,
     /// Every record, setting by setting.
     pub records: Vec<Record>,
+    /// With `--follow-steps`: m, and the return rule's records, state by state.
+    pub follow: Option<(usize, Vec<FollowRecord>)>,
 }
 
 /// The online policy, in the actor's form (to act and bootstrap) and the cache's (to rank).
@@ -300,6 +323,39 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
             records.extend(measurer.decide(&group, i, snapshot, obs, &mut rng)?);
         }
     }
+    let follow = match args.follow_steps {
+        Some(m) => {
+            let mut leaders: Vec<&dyn Continuation> = vec![&online.actor];
+            leaders.extend(cached.iter().map(|p| *p as &dyn Continuation));
+            let mut follower = follow::Follower {
+                estimator: &mut estimator,
+                leaders,
+                online: &online.actor,
+                follow_steps: m,
+                truth_steps,
+            };
+            let settings: Vec<(usize, bool)> = args
+                .rollout_steps
+                .iter()
+                .flat_map(|&n| args.bootstrap.iter().map(move |&b| (n, b)))
+                .collect();
+            let mut out = Vec::new();
+            for (i, (snapshot, _)) in states.iter().enumerate() {
+                out.extend(follower.decide(&settings, i, snapshot)?);
+            }
+            // What each Kendall choice loses, by the same measure.
+            for r in &mut records {
+                let truth = &out
+                    .iter()
+                    .find(|f| f.state == r.state)
+                    .expect("each state")
+                    .truth;
+                r.follow_regret = Some(follow::regret(truth, r.chosen));
+            }
+            Some((m, out))
+        }
+        None => None,
+    };
     let lemma_1_n = cash::horizons::run_rollout_horizon(&config);
     Ok(Report {
         checkpoint: path,
@@ -308,6 +364,7 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
         truth_steps,
         lemma_1_n,
         records,
+        follow,
     })
 }
 
@@ -454,6 +511,7 @@ impl Measurer<'_> {
                     truth_spread: std_dev(&truth),
                     sim_env_steps: *sim_env_steps,
                     truth_jitter,
+                    follow_regret: None,
                 });
             }
         }
@@ -618,6 +676,10 @@ impl Report {
             header.push_str(" d(Q^π at a + ε, Q^π) | abs. change of Q^π at a + ε |");
             rule.push_str("---|---|");
         }
+        if let Some((m, _)) = &self.follow {
+            let _ = write!(header, " regret of the choice (m = {m}) |");
+            rule.push_str("---|");
+        }
         let _ = writeln!(out, "{header}\n{rule}");
         for ((s, beta), records) in self.by_setting() {
             let avg = |f: &dyn Fn(&Record) -> f64| mean(records.iter().map(|r| f(r)));
@@ -665,9 +727,25 @@ impl Report {
                     of(|j| j.abs_change)
                 );
             }
+            if self.follow.is_some() {
+                let _ = write!(
+                    out,
+                    " {:.2} |",
+                    avg(&|r| r.follow_regret.unwrap_or(f64::NAN))
+                );
+            }
             out.push('\n');
         }
+        if let Some((m, records)) = &self.follow {
+            out.push_str(&follow::markdown(records, &self.policies, *m));
+        }
         out
+    }
+
+    /// With `--follow-steps`: the return rule's records as CSV.
+    pub fn follow_csv(&self) -> Option<String> {
+        let (_, records) = self.follow.as_ref()?;
+        Some(follow::csv(records, &self.policies))
     }
 
     /// Every record as CSV, with a header.
@@ -682,7 +760,7 @@ impl Report {
         for n in &self.policies {
             let _ = write!(out, ",own_distance_{n}");
         }
-        out.push('\n');
+        out.push_str(",follow_regret\n");
         for r in &self.records {
             let s = r.settings;
             let _ = write!(
@@ -716,7 +794,9 @@ impl Report {
                 let own = r.own_distances.as_ref().map(|d| d[i].to_string());
                 let _ = write!(out, ",{}", own.unwrap_or_default());
             }
-            out.push('\n');
+            // An empty cell without --follow-steps.
+            let regret = r.follow_regret.map(|v| v.to_string());
+            let _ = writeln!(out, ",{}", regret.unwrap_or_default());
         }
         out
     }
@@ -726,8 +806,10 @@ impl Report {
 mod tests {
     use super::*;
     use cash::store::Entry;
+    use cash_model::Tensor;
     use cash_proto::config::{Algorithm, EnvId};
     use clap::Parser;
+    use std::collections::HashMap;
 
     /// A TD-MPC run on Walker2d-v5 of small random networks (not TD-MPC2's zero Q heads, whose
     /// values tie everywhere), saved as its learner's checkpoint; its online policy.
@@ -806,19 +888,13 @@ mod tests {
     fn a_stored_copy_ranks_as_the_online_policy_and_its_adversary_in_reverse() {
         let dir = tempfile::tempdir().unwrap();
         let online = run_dir(dir.path());
-        let store_dir = dir.path().join("store");
-        let (mut store, _) = Store::open(&store_dir).unwrap();
-        let config = RunConfig::load(&dir.path().join("config.toml")).unwrap();
-        let kind = cash::policy::online_kind(&config).unwrap();
-        let hash = online.layout().hash();
         let copy = online.named_tensors().into_iter().collect();
-        store
-            .insert(Entry::new("copy", "t", "test", kind.clone(), hash), copy)
-            .unwrap();
         let negated = online.q_negated_tensors().unwrap();
-        store
-            .insert(Entry::new("adversary", "t", "test", kind, hash), negated)
-            .unwrap();
+        let store_dir = store_of(
+            dir.path(),
+            &online,
+            vec![("copy", copy), ("adversary", negated)],
+        );
         let store_arg = store_dir.to_str().unwrap();
         let extra = [
             "--store",
@@ -855,6 +931,38 @@ mod tests {
         }
     }
 
+    /// A store under `dir/store` holding each named tensor set as a policy of the run's kind.
+    fn store_of(
+        dir: &std::path::Path,
+        online: &CachedPolicy,
+        policies: Vec<(&str, HashMap<String, Tensor>)>,
+    ) -> std::path::PathBuf {
+        let store_dir = dir.join("store");
+        let (mut store, _) = Store::open(&store_dir).unwrap();
+        let config = RunConfig::load(&dir.join("config.toml")).unwrap();
+        let kind = cash::policy::online_kind(&config).unwrap();
+        let hash = online.layout().hash();
+        for (name, tensors) in policies {
+            store
+                .insert(Entry::new(name, "t", "test", kind.clone(), hash), tensors)
+                .unwrap();
+        }
+        store_dir
+    }
+
+    /// A store holding a copy of the online policy ("copy") and `other` ("other").
+    fn store_of_copy_and(
+        dir: &std::path::Path,
+        online: &CachedPolicy,
+        other: &CachedPolicy,
+    ) -> std::path::PathBuf {
+        let policies = vec![
+            ("copy", online.named_tensors().into_iter().collect()),
+            ("other", other.named_tensors().into_iter().collect()),
+        ];
+        store_of(dir, online, policies)
+    }
+
     /// A policy of the run's shapes with random networks (seed `seed`), in the cache's form.
     fn other_policy(dir: &std::path::Path, seed: u64) -> (CachedPolicy, ActorPolicy) {
         let config = RunConfig::load(&dir.join("config.toml")).unwrap();
@@ -882,19 +990,7 @@ mod tests {
             Continuation::values(&other, &obs, 3).unwrap(),
             Continuation::values(&as_actor, &obs, 3).unwrap()
         );
-        let store_dir = dir.path().join("store");
-        let (mut store, _) = Store::open(&store_dir).unwrap();
-        let config = RunConfig::load(&dir.path().join("config.toml")).unwrap();
-        let kind = cash::policy::online_kind(&config).unwrap();
-        let hash = online.layout().hash();
-        for (name, tensors) in [
-            ("copy", online.named_tensors().into_iter().collect()),
-            ("other", other.named_tensors().into_iter().collect()),
-        ] {
-            store
-                .insert(Entry::new(name, "t", "test", kind.clone(), hash), tensors)
-                .unwrap();
-        }
+        let store_dir = store_of_copy_and(dir.path(), &online, &other);
         let extra = [
             "--store",
             store_dir.to_str().unwrap(),
@@ -926,7 +1022,11 @@ mod tests {
         assert!(table.contains("| d(Q other, Q^π other) |"), "{table}");
         assert!(!plain.markdown().contains("Q^π other"));
         let csv = owned.csv();
-        assert!(csv.lines().next().unwrap().ends_with("own_distance_other"));
+        assert!(csv
+            .lines()
+            .next()
+            .unwrap()
+            .ends_with("own_distance_other,follow_regret"));
         let cells = |line: &str| line.split(',').count();
         assert!(csv
             .lines()
@@ -985,6 +1085,75 @@ mod tests {
     }
 
     #[test]
+    fn following_a_copy_is_following_online_and_every_regret_is_against_the_best() {
+        let dir = tempfile::tempdir().unwrap();
+        let online = run_dir(dir.path());
+        let (other, _) = other_policy(dir.path(), 9);
+        let store_dir = store_of_copy_and(dir.path(), &online, &other);
+        let extra = [
+            "--store",
+            store_dir.to_str().unwrap(),
+            "--truth-steps",
+            "20",
+            "--rollout-steps",
+            "4,20",
+            "--bootstrap",
+            "true,false",
+        ];
+        let plain = measure(&args(dir.path(), &extra)).unwrap();
+        let followed = measure(&args(
+            dir.path(),
+            &[&extra[..], &["--follow-steps", "3"]].concat(),
+        ))
+        .unwrap();
+        let (m, records) = followed.follow.as_ref().unwrap();
+        assert_eq!(
+            (*m, records.len()),
+            (3, 6 * 4),
+            "6 states × 2 n × 2 bootstraps"
+        );
+        let mut differs = false;
+        for f in records {
+            assert_eq!(f.truth[0], f.truth[1], "a copy is followed as online is");
+            assert_eq!(f.estimates[0], f.estimates[1]);
+            differs |= f.truth[2] != f.truth[0];
+            assert_eq!(f.chosen, crate::cash_mode::first_max(&f.estimates));
+            assert!(f.regret() >= 0.0 && f.truth[f.best] >= f.truth[f.chosen]);
+            if (f.rollout_steps, f.bootstrap) == (20, false) {
+                assert_eq!(
+                    f.estimates, f.truth,
+                    "n at the truth's horizon, no bootstrap"
+                );
+                assert_eq!(f.regret(), 0.0);
+            }
+        }
+        assert!(differs, "another policy followed is another return");
+        for (r, p) in followed.records.iter().zip(&plain.records) {
+            let truth = &records.iter().find(|f| f.state == r.state).unwrap().truth;
+            let best = truth.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            assert_eq!(r.follow_regret, Some(best - truth[r.chosen]));
+            let r = Record {
+                follow_regret: None,
+                ..r.clone()
+            };
+            assert_eq!(&r, p, "following leaves the Kendall measurement as it was");
+        }
+        assert!(plain.follow.is_none() && plain.follow_csv().is_none());
+        let table = followed.markdown();
+        assert!(
+            table.contains("Selection by return") && table.contains("regret of the choice (m = 3)"),
+            "{table}"
+        );
+        let csv = followed.follow_csv().unwrap();
+        assert_eq!(csv.lines().count(), 1 + records.len());
+        let header = csv.lines().next().unwrap();
+        assert!(
+            header.ends_with("truth_online,truth_copy,truth_other"),
+            "{header}"
+        );
+    }
+
+    #[test]
     fn pessimism_moves_only_the_policies_orders_and_zero_is_the_mean() {
         let dir = tempfile::tempdir().unwrap();
         run_dir(dir.path());
@@ -1037,6 +1206,8 @@ mod tests {
         assert!(refused(&["--sample-std", "0"]).starts_with("--sample-std: must be a positive"));
         assert!(refused(&["--rollout-steps", "0"]).starts_with("--rollout-steps: must be ≥ 1"));
         assert!(refused(&["--truth-steps", "0"]).starts_with("--truth-steps: must be ≥ 1"));
+        assert!(refused(&["--follow-steps", "0"]).starts_with("--follow-steps: must be ≥ 1"));
+        assert!(refused(&["--follow-csv", "f.csv"]).starts_with("--follow-csv: needs"));
         for (flag, message) in [
             (
                 "--truth-jitter=-0.1",

@@ -354,6 +354,14 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
         out.contains("\"anti\"") && out.contains("Q negated"),
         "{out}"
     );
+    let idstr = id.to_string();
+    let acting = ["adversary", "--dir", store_arg, &idstr, "--name", "against"];
+    let (ok, out, err) = cli(&[&acting[..], &["--negate", "actions"]].concat());
+    assert!(ok, "{err}");
+    let (_, out, _) = cli(&["show", "--dir", store_arg, out.trim()]);
+    assert!(out.contains("actions negated"), "{out}");
+    let (ok, _, err) = cli(&[&acting[..], &["--negate", "rewards"]].concat());
+    assert!(!ok && err.contains("--negate"), "{err}");
     let (ok, _, err) = cli(&["adversary", "--dir", store_arg, "99", "--name", "x"]);
     assert!(!ok && err.contains("no stored policy has id 99"), "{err}");
 

@@ -277,6 +277,38 @@ impl CachedPolicy {
         Ok(tensors)
     }
 
+    /// The network's tensors with π's mean negated and everything else as it is: an adversary
+    /// that acts against this policy (−π(s), since tanh is odd) while its Q ranks as this one's
+    /// does. Where the choice is by what following a policy returns (`cash.selection =
+    /// "return"`), the Q-negated copy acts as the original and is no adversary; this one is.
+    /// The output block of TD-MPC's π holds the pre-tanh mean in its first `act_dim` rows.
+    /// Refused for a table, which acts by its Q.
+    pub fn acts_negated_tensors(&self) -> Result<HashMap<String, Tensor>, String> {
+        let Self::Tdmpc(model) = self else {
+            return Err("a table acts by its Q: negate its Q instead".into());
+        };
+        let mut tensors: HashMap<String, Tensor> = self.named_tensors().into_iter().collect();
+        fn failed(e: impl std::fmt::Display) -> String {
+            e.to_string()
+        }
+        let last: usize = tensors
+            .keys()
+            .filter_map(|n| n.strip_prefix("policy.")?.split('.').next()?.parse().ok())
+            .max()
+            .ok_or("no tensors of π")?;
+        let a = model.shape.act_dim;
+        for part in ["weight", "bias"] {
+            let name = format!("policy.{last}.{part}");
+            let t = &tensors[&name];
+            let rows = t.dim(0).map_err(failed)?;
+            let mean = t.narrow(0, 0, a).map_err(failed)?.neg().map_err(failed)?;
+            let rest = t.narrow(0, a, rows - a).map_err(failed)?;
+            let flipped = Tensor::cat(&[&mean, &rest], 0).map_err(failed)?;
+            tensors.insert(name, flipped);
+        }
+        Ok(tensors)
+    }
+
     /// Q_c(state, a_k) for each of the `k` candidates (`candidates` row-major `[k, action_dim]`),
     /// appended to `out`: a TD-MPC ensemble's mean less `pessimism` times its members' standard
     /// deviation ([`WorldModel::q_lower`]; 0: the mean).

@@ -233,7 +233,7 @@ fn world_model_and_its_negation(
         "distinct values: {estimates:?}"
     );
     let estimates_again = estimates.clone();
-    let mut cache = Cache::new(store, kind, CacheConfig::default()).unwrap();
+    let mut cache = Cache::new(store, kind.clone(), CacheConfig::default()).unwrap();
     let answer = cache
         .query(&Query {
             state,
@@ -256,6 +256,21 @@ fn world_model_and_its_negation(
     for (q, n) in estimates_again.iter().zip(&negated) {
         assert!((q + n).abs() <= 1e-4 * q.abs().max(1.0), "{q} vs {n}");
     }
+    // The acting adversary: π's mean negated exactly, its Q the original's.
+    let tensors = model.acts_negated_tensors().unwrap();
+    let acting = CachedPolicy::build(&kind, header.layout_hash, &tensors).unwrap();
+    let states = [query_state(), vec![-0.4, 0.2, 0.0, 0.7]].concat();
+    let (ours, theirs) = (
+        model.act_rows(&states, 2).unwrap(),
+        acting.act_rows(&states, 2).unwrap(),
+    );
+    assert!(ours.iter().any(|a| *a != 0.0), "{ours:?}");
+    assert_eq!(theirs, ours.iter().map(|a| -a).collect::<Vec<_>>());
+    let mut same = Vec::new();
+    acting
+        .q_values(&query_state(), &flat, 8, 0.0, &mut same)
+        .unwrap();
+    assert_eq!(same, estimates_again, "its Q is the original's");
 }
 
 fn query_state() -> Vec<f32> {

@@ -12,8 +12,11 @@ use std::path::Path;
 pub struct Choices {
     /// Decisions that chose it.
     pub decisions: u64,
-    /// Sum of its distances when chosen.
+    /// Sum of its distances when chosen by the cache's ranking.
     pub distance_sum: f64,
+    /// Decisions among them that have a distance (a ranking answered them; the return rule's
+    /// and the unanswered ones have none).
+    pub ranked: u64,
     /// Sum of the agent steps it was trusted for (m; an episode's end can cut them short).
     pub trust_steps: u64,
 }
@@ -67,11 +70,11 @@ impl CashSummary {
     fn add(&mut self, row: &[&str]) -> Result<(), String> {
         let c = self.by_policy.entry(column(row, 2)?).or_default();
         c.decisions += 1;
-        // An unanswered decision has no distance.
-        c.distance_sum += row
-            .get(3)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(0.0);
+        // An unanswered decision, or one of the return rule, has no distance.
+        if let Some(d) = row.get(3).and_then(|v| v.parse::<f64>().ok()) {
+            c.distance_sum += d;
+            c.ranked += 1;
+        }
         c.trust_steps += column(row, 8)?;
         self.sim_env_steps += column(row, 9)?;
         Ok(())
@@ -90,10 +93,10 @@ impl CashSummary {
         for (&id, c) in &self.by_policy {
             let _ = write!(
                 out,
-                "; {} {:.1} % (mean distance {:.2}, mean m {:.1})",
+                "; {} {:.1} % (mean distance {}, mean m {:.1})",
                 policy_name(id, names),
                 100.0 * c.decisions as f64 / total.max(1) as f64,
-                c.distance_sum / c.decisions as f64,
+                mean_distance(c.distance_sum, c.ranked),
                 c.trust_steps as f64 / c.decisions as f64,
             );
         }
@@ -104,6 +107,15 @@ impl CashSummary {
             self.sim_env_steps as f64 / real_env_steps.max(1) as f64
         );
         out
+    }
+}
+
+/// A mean distance to two places, or "—" where no decision was ranked.
+fn mean_distance(sum: f64, ranked: u64) -> String {
+    if ranked == 0 {
+        "—".to_owned()
+    } else {
+        format!("{:.2}", sum / ranked as f64)
     }
 }
 
@@ -157,7 +169,8 @@ pub fn phase_table(phases: &[CashSummary], ends: &[u64], names: &BTreeMap<u64, S
             let _ = write!(out, " {:.1} % |", 100.0 * chosen as f64 / total as f64);
         }
         let distance: f64 = phase.by_policy.values().map(|c| c.distance_sum).sum();
-        let _ = writeln!(out, " {:.2} |", distance / total as f64);
+        let ranked: u64 = phase.by_policy.values().map(|c| c.ranked).sum();
+        let _ = writeln!(out, " {} |", mean_distance(distance, ranked));
     }
     out
 }
@@ -243,30 +256,33 @@ mod tests {
         let rows = "200,0,1,0,14,3.2,108,14,20,200,0,-108,-108\n\
                     220,0,0,4,6,1.0,2.0,2,2,200,0.1,-1,-2\n\
                     240,0,1,2,14,1.0,2.0,12,4,200,0.1,-1,-2\n\
-                    260,0,0,,,,,,50,200,0.1,-1,-2\n";
+                    260,0,0,,,,,,50,200,0.1,-1,-2\n\
+                    280,0,2,,,,,,20,240,0,5,1\n";
         std::fs::write(
             dir.path().join("cash-decisions-0.csv"),
             format!("{header}\n{rows}"),
         )
         .unwrap();
         let s = CashSummary::read(dir.path()).unwrap().unwrap();
-        assert_eq!(s.sim_env_steps, 800);
+        assert_eq!(s.sim_env_steps, 1040);
         assert_eq!(
             s.by_policy[&1],
             Choices {
                 decisions: 2,
                 distance_sum: 2.0,
+                ranked: 2,
                 trust_steps: 24
             }
         );
         assert_eq!(s.by_policy[&0].decisions, 2);
-        let names = BTreeMap::from([(1, "swing-up".to_owned())]);
+        let names = BTreeMap::from([(1, "swing-up".to_owned()), (2, "walk".to_owned())]);
         let line = s.line(&names, 400);
         assert!(
-            line.starts_with("CASH: 4 decisions; online 50.0 %")
-                && line.contains("swing-up 50.0 % (mean distance 1.00, mean m 12.0)")
-                && line.ends_with("800 env steps, 2.0 per real one"),
-            "{line}"
+            line.starts_with("CASH: 5 decisions; online 40.0 % (mean distance 4.00, mean m 26.0)")
+                && line.contains("swing-up 40.0 % (mean distance 1.00, mean m 12.0)")
+                && line.contains("walk 20.0 % (mean distance —, mean m 20.0)")
+                && line.ends_with("1040 env steps, 2.6 per real one"),
+            "an unanswered or unranked decision has no distance: {line}"
         );
         std::fs::write(
             dir.path().join("cash-decisions-1.csv"),

@@ -53,7 +53,7 @@ mod planner;
 mod preset;
 mod sac;
 mod tdmpc;
-pub use cash::{CashConfig, OnlineActs};
+pub use cash::{CashConfig, OnlineActs, Selection};
 pub use link::{HostRole, LinkConfig, LINKABLE};
 pub use loop_sac::LoopConfig;
 pub use planner::PlannerConfig;
@@ -890,6 +890,16 @@ mod tests {
             e.starts_with("c.toml:9:") && e.contains("cash.sample_std"),
             "{e}"
         );
+        let e = err(&format!("{serving}[cash]\nselection = \"return\"\n"));
+        assert!(
+            e.contains("cash.trust_steps") && e.contains("return"),
+            "{e}"
+        );
+        let e = err(&format!("{serving}[cash]\nselection = \"best\"\n"));
+        assert!(e.contains("selection") && e.contains("kendall"), "{e}");
+        let following = format!("{serving}[cash]\nselection = \"return\"\ntrust_steps = 10\n");
+        let config = RunConfig::parse(&following, "c.toml").unwrap();
+        assert_eq!(config.cash.selection, Selection::Return);
     }
 
     #[test]

@@ -10,6 +10,9 @@ fn main() -> std::process::ExitCode {
             std::fs::write(path, report.csv())
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
+        if let (Some(path), Some(text)) = (&args.follow_csv, report.follow_csv()) {
+            std::fs::write(path, text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        }
         Ok(report)
     });
     match report {

@@ -16,6 +16,15 @@ struct Cli {
     command: Command,
 }
 
+/// What an adversarial copy negates.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Negate {
+    /// Every Q: it ranks in reverse and acts as the original.
+    Q,
+    /// π's mean: it acts against the original and ranks as it does.
+    Actions,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Every stored policy, one line each.
@@ -51,8 +60,10 @@ enum Command {
         #[arg(long)]
         task: Option<String>,
     },
-    /// Stores a copy of policy ID with every Q negated (it acts as ID does and ranks every
-    /// state's actions in reverse: the study's adversarial cache). Prints the new id.
+    /// Stores an adversarial copy of policy ID: by default with every Q negated (it acts as ID
+    /// does and ranks every state's actions in reverse: the study's adversarial cache for the
+    /// Kendall ranking); with `--negate actions`, π's mean negated (it acts against ID, its Q
+    /// ranks as ID's: an adversary for `cash.selection = "return"`). Prints the new id.
     Adversary {
         /// The store directory.
         #[arg(long)]
@@ -62,6 +73,9 @@ enum Command {
         /// Name of the copy.
         #[arg(long)]
         name: String,
+        /// What to negate: `q` or `actions`.
+        #[arg(long, value_enum, default_value = "q")]
+        negate: Negate,
     },
     /// Removes a stored policy.
     Remove {
@@ -139,14 +153,23 @@ fn run(command: Command) -> anyhow::Result<()> {
             }
             println!("{id}");
         }
-        Command::Adversary { dir, id, name } => {
+        Command::Adversary {
+            dir,
+            id,
+            name,
+            negate,
+        } => {
             let mut store = open(&dir)?;
             let (entry, policy) = store.get(id)?;
-            let tensors = policy.q_negated_tensors().map_err(anyhow::Error::msg)?;
+            let (tensors, what) = match negate {
+                Negate::Q => (policy.q_negated_tensors(), "Q negated"),
+                Negate::Actions => (policy.acts_negated_tensors(), "actions negated"),
+            };
+            let tensors = tensors.map_err(anyhow::Error::msg)?;
             let entry = cash::store::Entry {
                 name,
-                task: format!("{} (Q negated)", entry.task),
-                source: format!("policy {id} of {}, Q negated", dir.display()),
+                task: format!("{} ({what})", entry.task),
+                source: format!("policy {id} of {}, {what}", dir.display()),
                 ..entry.clone()
             };
             println!("{}", store.insert(entry, tensors)?);

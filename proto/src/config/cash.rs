@@ -16,6 +16,22 @@ pub enum OnlineActs {
     Policy,
 }
 
+/// How a decision chooses the policy that acts next.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    /// The paper's: the cache-server ranks every policy's Q over the K candidates against their
+    /// rollout estimates Q̂ by Kendall tau distance, and the closest acts.
+    #[default]
+    Kendall,
+    /// Ours, where learned Qs do not order nearby actions (docs/cash-study.md part 4): each
+    /// policy (the online one and every comparable cached one) is followed by its mean for m =
+    /// `trust_steps` agent steps on a scratch copy, then π's mean to n, bootstrapped with V₀;
+    /// the highest return acts (online first on equal returns). No Q of a cached policy is read
+    /// and the cache-server is not asked.
+    Return,
+}
+
 /// The CASH control loop of actor mode `cash`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -47,6 +63,9 @@ pub struct CashConfig {
     pub online: OnlineActs,
     /// Longest wait for the cache-server's answer; without one the online policy acts.
     pub query_timeout_ms: u64,
+    /// `"kendall"` (default, the paper's) or `"return"`: how a decision chooses (see
+    /// [`Selection`]).
+    pub selection: Selection,
 }
 
 impl Default for CashConfig {
@@ -62,6 +81,7 @@ impl Default for CashConfig {
             trust_max: 50,
             online: OnlineActs::Planner,
             query_timeout_ms: 5000,
+            selection: Selection::Kendall,
         }
     }
 }
@@ -96,6 +116,14 @@ impl CashConfig {
         }
         if self.query_timeout_ms == 0 {
             return fail("query_timeout_ms", "must be ≥ 1".into());
+        }
+        if self.selection == Selection::Return && self.trust_steps == 0 {
+            return fail(
+                "trust_steps",
+                "must be ≥ 1 with cash.selection = \"return\": each policy is followed for m = \
+                 trust_steps steps in its rollout (Lemma 3's m needs the Kendall ranking's ε)"
+                    .into(),
+            );
         }
         Ok(())
     }
