@@ -32,6 +32,8 @@ fn every_shipped_config_loads_and_its_environment_builds() {
         names,
         [
             "cash-dmc-walker-run",
+            "cash-dmc-walker-run-known",
+            "cash-dmc-walker-run-known-bc",
             "cash-pendulum",
             "crossq-humanoid",
             "crossq-walker2d",
@@ -88,7 +90,7 @@ fn the_best_tdmpc_biped_configs_are_the_ones_their_runs_used() {
         ),
         (
             "tdmpc-humanoid-prior-nstep.toml",
-            &["tdmpc-hum-prior-nstep-s1"],
+            &["tdmpc-hum-prior-nstep-s1", "tdmpc-hum-prior-nstep-s2"],
         ),
     ];
     for (config, runs) in reported {
