@@ -199,9 +199,22 @@ fn summary(v: &[f64]) -> String {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let mean = s.iter().sum::<f64>() / s.len() as f64;
-    let above = s.iter().filter(|&&p| p > 0.5).count() as f64 / s.len() as f64;
-    format!("{mean:.4} | {:.4} | {:.0} %", s[s.len() / 2], 100.0 * above)
+    format!(
+        "{mean:.4} | {:.4} | {:.0} %",
+        s[s.len() / 2],
+        100.0 * called(&s, 0.5)
+    )
 }
+
+/// The fraction of `v` above `threshold`: the transitions a planner that stops at a predicted
+/// termination above it would call falls (NaN for none).
+pub fn called(v: &[f64], threshold: f64) -> f64 {
+    v.iter().filter(|&&p| p > threshold).count() as f64 / v.len() as f64
+}
+
+/// Thresholds of the table of calls: TD-MPC2's 0.5, and lower ones, since a head whose order
+/// generalises (its AUC) but whose probabilities on new falls stay low would call them there.
+const THRESHOLDS: [f64; 4] = [0.5, 0.1, 0.01, 0.001];
 
 impl Report {
     /// The table (markdown).
@@ -249,6 +262,24 @@ impl Report {
             auc(&self.terminal_before.predicted, &self.other_before.predicted),
             auc(&self.terminal_after.predicted, &self.other_after.predicted),
         );
+        let _ = writeln!(
+            out,
+            "\nCalls on the one-step prediction σ(T(d(h(s), a))), which MPPI reads, at each \
+             threshold:\n\n| threshold | falls trained on | later falls | others trained on | \
+             later others |\n|---|---|---|---|---|"
+        );
+        for t in THRESHOLDS {
+            let _ = write!(out, "| {t} |");
+            for s in [
+                &self.terminal_before,
+                &self.terminal_after,
+                &self.other_before,
+                &self.other_after,
+            ] {
+                let _ = write!(out, " {:.1} % |", 100.0 * called(&s.predicted, t));
+            }
+            out.push('\n');
+        }
         out
     }
 }
@@ -338,9 +369,19 @@ mod tests {
                 .chain(&s.predicted)
                 .all(|p| (0.0..=1.0).contains(p)));
         }
-        assert!(report
-            .markdown()
-            .contains("| terminal, after the checkpoint | 2 |"));
+        let table = report.markdown();
+        assert!(table.contains("| terminal, after the checkpoint | 2 |"));
+        // One row of calls per threshold; a row's fractions are those of its scores.
+        let row = |t: f64| {
+            format!(
+                "| {t} | {:.1} % | {:.1} % |",
+                100.0 * called(&report.terminal_before.predicted, t),
+                100.0 * called(&report.terminal_after.predicted, t)
+            )
+        };
+        for t in THRESHOLDS {
+            assert!(table.contains(&row(t)), "{t}: {table}");
+        }
         assert_eq!(report.damage, None);
     }
 
@@ -350,5 +391,8 @@ mod tests {
         assert_eq!(auc(&[0.1], &[0.5, 0.9]), 0.0);
         assert_eq!(auc(&[0.5], &[0.5, 0.1]), 0.75);
         assert!(auc(&[], &[0.1]).is_nan());
+        assert_eq!(called(&[0.6, 0.2, 0.02, 0.5], 0.5), 0.25, "strictly above");
+        assert_eq!(called(&[0.6, 0.2, 0.02, 0.5], 0.01), 1.0);
+        assert!(called(&[], 0.5).is_nan());
     }
 }
