@@ -43,9 +43,9 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::estimates::{CandidateSource, Continuation, Estimator, Settings};
+use crate::policy::ActorPolicy;
 
 mod follow;
-use crate::policy::ActorPolicy;
 pub use follow::FollowRecord;
 
 /// Most candidates of a measured decision (and K of [`CandidateSource::Cached`], which the store
@@ -343,13 +343,10 @@ pub fn measure(args: &RankingArgs) -> anyhow::Result<Report> {
             for (i, (snapshot, _)) in states.iter().enumerate() {
                 out.extend(follower.decide(&settings, i, snapshot)?);
             }
-            // What each Kendall choice loses, by the same measure.
+            // What each Kendall choice loses, by the same measure: state i's records are
+            // `settings` long from i · settings, each with the state's one truth.
             for r in &mut records {
-                let truth = &out
-                    .iter()
-                    .find(|f| f.state == r.state)
-                    .expect("each state")
-                    .truth;
+                let truth = &out[r.state * settings.len()].truth;
                 r.follow_regret = Some(follow::regret(truth, r.chosen));
             }
             Some((m, out))

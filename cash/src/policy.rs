@@ -79,6 +79,23 @@ pub enum CachedPolicy {
     },
 }
 
+/// The highest-numbered block `<prefix><layer><k>.…` among `tensors`' names: a network's output
+/// block, the one an adversary negates.
+fn last_block(tensors: &HashMap<String, Tensor>, prefix: &str, layer: &str) -> Option<usize> {
+    tensors
+        .keys()
+        .filter_map(|n| {
+            let block = n.strip_prefix(prefix)?.split('.').next()?;
+            block.strip_prefix(layer)?.parse().ok()
+        })
+        .max()
+}
+
+/// A tensor operation's error as the adversaries' message.
+fn failed(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
 impl CachedPolicy {
     /// An untrained network of `kind` (the online policy before its first parameters).
     pub fn untrained(kind: &NetworkKind) -> Result<Self, String> {
@@ -223,9 +240,6 @@ impl CachedPolicy {
     /// Refused for two-hot bins that are not symmetric (`vmin ≠ −vmax`).
     pub fn q_negated_tensors(&self) -> Result<HashMap<String, Tensor>, String> {
         let mut tensors: HashMap<String, Tensor> = self.named_tensors().into_iter().collect();
-        fn failed(e: impl std::fmt::Display) -> String {
-            e.to_string()
-        }
         match self {
             Self::Tdmpc(model) => {
                 let c = &model.shape.config;
@@ -244,14 +258,7 @@ impl CachedPolicy {
                 }
                 for i in 0..c.num_q {
                     // The output block of each Q: the highest-numbered one.
-                    let prefix = format!("q{i}.");
-                    let last: usize = tensors
-                        .keys()
-                        .filter_map(|n| {
-                            let block = n.strip_prefix(&prefix)?.split('.').next()?;
-                            block.strip_prefix(layer)?.parse().ok()
-                        })
-                        .max()
+                    let last = last_block(&tensors, &format!("q{i}."), layer)
                         .ok_or_else(|| format!("no tensors of Q {i}"))?;
                     for part in ["weight", "bias"] {
                         let name = format!("q{i}.{layer}{last}.{part}");
@@ -288,14 +295,7 @@ impl CachedPolicy {
             return Err("a table acts by its Q: negate its Q instead".into());
         };
         let mut tensors: HashMap<String, Tensor> = self.named_tensors().into_iter().collect();
-        fn failed(e: impl std::fmt::Display) -> String {
-            e.to_string()
-        }
-        let last: usize = tensors
-            .keys()
-            .filter_map(|n| n.strip_prefix("policy.")?.split('.').next()?.parse().ok())
-            .max()
-            .ok_or("no tensors of π")?;
+        let last = last_block(&tensors, "policy.", "").ok_or("no tensors of π")?;
         let a = model.shape.act_dim;
         for part in ["weight", "bias"] {
             let name = format!("policy.{last}.{part}");
