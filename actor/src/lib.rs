@@ -164,6 +164,9 @@ struct Actor<'a> {
     planner: Option<PlanClient>,
     /// Mode `cash`: the decisions and the cache's client.
     cash: Option<(Cash, CacheClient)>,
+    /// Mode `cash` with `cash.evaluate_agent`: the controller of the CASH agent's evaluation
+    /// episodes, apart from training's (its own scratch copies; nothing logged).
+    eval_cash: Option<Cash>,
     policy: ActorPolicy,
     spec: cash_sim::EnvSpec,
     batch: Batch,
@@ -246,6 +249,16 @@ impl<'a> Actor<'a> {
             }
             ActorMode::Policy | ActorMode::Planner => None,
         };
+        let eval_cash = match config.actor.mode {
+            ActorMode::Cash if config.cash.evaluate_agent && index == 0 => Some(Cash::new(
+                config,
+                &spec,
+                config.actor.eval_episodes,
+                run_dir,
+                None,
+            )?),
+            _ => None,
+        };
         let base_seed = config.run.seed.wrapping_add(1000 * index as u64);
         Ok(Self {
             config,
@@ -256,6 +269,7 @@ impl<'a> Actor<'a> {
             metrics,
             planner,
             cash,
+            eval_cash,
             policy,
             recorder: Recorder::new(layout, index, config.actor.publish_batch + n_envs),
             spec,
@@ -479,31 +493,55 @@ impl<'a> Actor<'a> {
         }
         self.next_eval += every;
         let env_steps = self.summary.env_steps;
-        let (mean, length) = evaluate(
-            self.config,
-            &self.policy,
-            self.planner.as_ref(),
-            env_steps,
-            &mut self.eval_rng,
-        )
-        .context("evaluation")?;
-        self.metrics.send(MetricsSample {
-            layout_version: LAYOUT_VERSION,
-            kind: MetricKind::Eval as u32,
-            source: self.index as u32,
-            episode_length: length,
-            env_steps,
-            updates: self.policy.header.map_or(0, |h| h.updates),
-            episode_return: mean as f32,
-            ..Default::default()
-        });
+        let online = (&self.policy, self.planner.as_ref(), env_steps);
+        let (mean, length) =
+            evaluate(self.config, online, None, &mut self.eval_rng).context("evaluation")?;
+        self.send_evaluation(MetricKind::Eval, mean, length);
         tracing::info!(
             env_steps,
             eval_return = mean,
             cash = ?self.cash.as_ref().map(|(c, _)| &c.totals),
             "evaluation"
         );
+        let Some((agent, (_, client))) = self.eval_cash.as_mut().zip(self.cash.as_mut()) else {
+            return Ok(());
+        };
+        let timeout = Duration::from_millis(self.config.cash.query_timeout_ms);
+        let mut query = |state: &[f32], candidates: &[f32], estimates: &[f64]| {
+            Ok(client.query(state, candidates, estimates, timeout)?)
+        };
+        let before = agent.totals.clone();
+        let (mean, length) = evaluate(
+            self.config,
+            online,
+            Some((&mut *agent, &mut query)),
+            &mut self.eval_rng,
+        )
+        .context("evaluation of the CASH agent")?;
+        tracing::info!(
+            env_steps,
+            eval_return = mean,
+            decisions = agent.totals.decisions - before.decisions,
+            cached_env_steps = agent.totals.cached_env_steps - before.cached_env_steps,
+            sim_env_steps = agent.totals.sim_env_steps - before.sim_env_steps,
+            "evaluation of the CASH agent"
+        );
+        self.send_evaluation(MetricKind::CashEval, mean, length);
         Ok(())
+    }
+
+    /// Reports an evaluation (`kind` `Eval` or `CashEval`) begun at this actor's env steps.
+    fn send_evaluation(&self, kind: MetricKind, mean: f64, length: u32) {
+        self.metrics.send(MetricsSample {
+            layout_version: LAYOUT_VERSION,
+            kind: kind as u32,
+            source: self.index as u32,
+            episode_length: length,
+            env_steps: self.summary.env_steps,
+            updates: self.policy.header.map_or(0, |h| h.updates),
+            episode_return: mean as f32,
+            ..Default::default()
+        });
     }
 
     /// Sends what is left and waits for the learner to confirm it; the actor's summary.
@@ -789,12 +827,14 @@ impl Batch {
 /// environments of its own (their steps are not counted as training steps). The episodes run side
 /// by side, so that in planner mode each step is one plan request for all of them (evaluation
 /// costs as many plans as the episodes have steps, and batching them keeps it one call per step);
-/// `env_steps` (the actor's training steps so far) sets the planner's schedules.
+/// `online` is the policy, the planner and the actor's training env steps (which set the
+/// planner's schedules). With `agent` (mode `cash`) the episodes are the CASH agent's: each
+/// decides which policy it follows as training does, the online one acting through the plan and
+/// each cached one by its mean.
 fn evaluate(
     config: &RunConfig,
-    policy: &ActorPolicy,
-    planner: Option<&PlanClient>,
-    env_steps: u64,
+    (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
+    mut agent: Option<(&mut Cash, &mut cash_mode::Query<'_>)>,
     rng: &mut StdRng,
 ) -> anyhow::Result<(f64, u32)> {
     let n = config.actor.eval_episodes;
@@ -808,6 +848,9 @@ fn evaluate(
     for (e, env) in envs.iter_mut().enumerate() {
         env.reset(rng.random(), &mut obs[e * o..(e + 1) * o]);
     }
+    if let Some((cash, _)) = &mut agent {
+        (0..n).for_each(|e| cash.episode_started(e));
+    }
     let mut actions = vec![0.0; n * a];
     let mut unit = vec![0.0f32; n * a];
     let (mut returns, mut lengths) = (vec![0.0f64; n], vec![0u64; n]);
@@ -815,6 +858,17 @@ fn evaluate(
     // Every environment has just been reset (n ≤ 32, checked by the config).
     let mut mask = u32::MAX >> (32 - n);
     while running.iter().any(|&r| r) {
+        if let Some((cash, query)) = &mut agent {
+            // Decisions first: an environment handed back to the online policy plans afresh.
+            for e in (0..n).filter(|&e| running[e]) {
+                let before = cash.following(e);
+                let state = &obs[e * o..(e + 1) * o];
+                cash.decide_if_due(e, envs[e].as_ref(), state, env_steps, policy, rng, *query)?;
+                if before != cash.following(e) {
+                    mask |= 1 << e;
+                }
+            }
+        }
         // In planner mode the evaluation acts on the plan without exploration noise; a finished
         // episode's environment stays in the request (frozen) so that every environment keeps its
         // warm start, and its plan is ignored.
@@ -829,6 +883,17 @@ fn evaluate(
             None => policy.act(&obs, n, true, rng, &mut actions)?,
         }
         mask = 0;
+        if let Some((cash, _)) = &mut agent {
+            for e in (0..n).filter(|&e| running[e]) {
+                let before = cash.following(e);
+                if let Some(u) = cash.cached_action(e, &obs[e * o..(e + 1) * o])? {
+                    spec.to_bounds(&u, &mut actions[e * a..(e + 1) * a]);
+                }
+                if before != cash.following(e) {
+                    mask |= 1 << e;
+                }
+            }
+        }
         for (e, env) in envs.iter_mut().enumerate() {
             if !running[e] {
                 continue;
@@ -845,6 +910,9 @@ fn evaluate(
                     running[e] = false;
                 }
                 Err(err) => return Err(err.into()),
+            }
+            if let Some((cash, _)) = &mut agent {
+                cash.stepped(e);
             }
         }
     }
@@ -982,5 +1050,87 @@ mod tests {
         assert_eq!(&record[layout.action()..layout.reward()], &[0.5; 17][..]);
         let next = &record[layout.next_obs()..layout.next_obs() + o];
         assert_eq!(next, &expected[..], "stepped with 0.2");
+    }
+
+    #[test]
+    fn the_cash_agent_s_evaluation_acts_with_the_policy_its_decisions_choose() {
+        use cash::policy::CachedPolicy;
+        use cash::query::ONLINE_ID;
+        use cash::store::{Entry, Store};
+        use cash_proto::config::{Algorithm, OnlineActs};
+        use cash_proto::services::CacheAnswer;
+        let mut config = RunConfig::default();
+        config.env.id = EnvId::Walker2dV5;
+        config.env.action_repeat = 2;
+        config.learner.algorithm = Algorithm::Tdmpc;
+        config.actor.mode = ActorMode::Cash;
+        config.actor.eval_episodes = 2;
+        config.cache.serve = true;
+        config.cash.online = OnlineActs::Policy;
+        config.cash.candidates = 5;
+        config.cash.rollout_steps = 2;
+        config.cash.trust_steps = 3;
+        let spec = cash_sim::make(EnvId::Walker2dV5, 2).unwrap().spec().clone();
+        let dir = tempfile::tempdir().unwrap();
+        let kind = cash::policy::online_kind_for(&config, &spec).unwrap();
+        let stored = CachedPolicy::untrained(&kind).unwrap();
+        let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
+        let (mut store, _) = Store::open(&cash::store::store_dir(&config, dir.path())).unwrap();
+        let id = store
+            .insert(entry, stored.named_tensors().into_iter().collect())
+            .unwrap();
+        let mut cash = Cash::new(&config, &spec, 2, dir.path(), None).unwrap();
+        let mut policy = ActorPolicy::new(&config, &spec).unwrap();
+        policy.randomise(7);
+        let answer = |chosen| {
+            move |_: &[f32], _: &[f32], _: &[f64]| {
+                Ok(CacheAnswer {
+                    chosen,
+                    gap: 1.0,
+                    params_version: 1,
+                    ranking: Vec::new(),
+                })
+            }
+        };
+        let online = (&policy, None, 0);
+        let evaluation = |agent: Option<(&mut Cash, &mut cash_mode::Query<'_>)>| {
+            evaluate(&config, online, agent, &mut StdRng::seed_from_u64(5)).unwrap()
+        };
+
+        // Every decision chooses the stored policy: the episodes are its mean's, by hand.
+        let by_stored = evaluation(Some((&mut cash, &mut answer(id))));
+        let mut rng = StdRng::seed_from_u64(5);
+        let mut envs: Vec<_> = (0..2)
+            .map(|_| cash_sim::make(EnvId::Walker2dV5, 2).unwrap())
+            .collect();
+        let (o, a) = (spec.obs_dim, spec.act_dim);
+        let mut obs = vec![vec![0.0; o]; 2];
+        for (env, x) in envs.iter_mut().zip(&mut obs) {
+            env.reset(rng.random(), x);
+        }
+        let (mut returns, mut steps) = (vec![0.0f64; 2], 0);
+        for ((env, x), ret) in envs.iter_mut().zip(&mut obs).zip(&mut returns) {
+            let (mut unit, mut action) = (vec![0.0; a], vec![0.0; a]);
+            loop {
+                stored.act(x, &mut unit).unwrap();
+                spec.to_bounds(&unit, &mut action);
+                let out = env.step(&action, x).unwrap();
+                *ret += out.reward;
+                steps += 1;
+                if out.terminated || out.truncated {
+                    break;
+                }
+            }
+        }
+        assert_eq!(
+            by_stored,
+            (returns.iter().sum::<f64>() / 2.0, (steps / 2) as u32)
+        );
+
+        // Every decision chooses online: the online policy's own evaluation, to the bit.
+        let by_online = evaluation(Some((&mut cash, &mut answer(ONLINE_ID))));
+        assert_eq!(by_online, evaluation(None));
+        assert_ne!(by_online.0, by_stored.0, "two policies that act apart");
+        assert!(cash.totals.decisions > 0 && cash.totals.cached_env_steps > 0);
     }
 }

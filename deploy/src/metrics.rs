@@ -73,8 +73,10 @@ pub struct RunStats {
     pub actor_steps: Vec<u64>,
     /// `(env_steps, return)` of every training episode.
     pub episodes: Vec<(u64, f64)>,
-    /// `(env_steps, mean return)` of every evaluation.
+    /// `(env_steps, mean return)` of every evaluation (the online policy's).
     pub evals: Vec<(u64, f64)>,
+    /// Actor mode `cash`: `(env_steps, mean return)` of every evaluation of the CASH agent.
+    pub cash_evals: Vec<(u64, f64)>,
     /// `(updates, first, second)` train values of every learner report: the Q or value loss
     /// and the policy loss.
     pub losses: Vec<(u64, f64, f64)>,
@@ -118,7 +120,7 @@ impl RunStats {
     /// evaluates, and the learner's count may be ahead of actor 0's when its report arrives).
     pub fn filed_at(&self, kind: MetricKind, r: &MetricsSample) -> u64 {
         match kind {
-            MetricKind::Eval => r.env_steps * self.actor_steps.len() as u64,
+            MetricKind::Eval | MetricKind::CashEval => r.env_steps * self.actor_steps.len() as u64,
             MetricKind::Episode | MetricKind::Train => self.env_steps(),
         }
     }
@@ -139,7 +141,7 @@ impl RunStats {
             }
         };
         match kind {
-            MetricKind::Episode | MetricKind::Eval => {
+            MetricKind::Episode | MetricKind::Eval | MetricKind::CashEval => {
                 let Some(slot) = self.actor_steps.get_mut(r.source as usize) else {
                     tracing::warn!(
                         source = r.source,
@@ -150,10 +152,10 @@ impl RunStats {
                 *slot = (*slot).max(r.env_steps);
                 let at = self.filed_at(kind, r);
                 let v = f64::from(r.episode_return);
-                if kind == MetricKind::Episode {
-                    self.episodes.push((at, v));
-                } else {
-                    self.evals.push((at, v));
+                match kind {
+                    MetricKind::Episode => self.episodes.push((at, v)),
+                    MetricKind::CashEval => self.cash_evals.push((at, v)),
+                    _ => self.evals.push((at, v)),
                 }
             }
             MetricKind::Train => {
@@ -196,6 +198,7 @@ impl RunStats {
             match f.get(1).copied() {
                 Some("episode") => stats.episodes.push((num(3)? as u64, num(5)?)),
                 Some("eval") => stats.evals.push((num(3)? as u64, num(5)?)),
+                Some("eval_cash") => stats.cash_evals.push((num(3)? as u64, num(5)?)),
                 Some("restart") => {}
                 Some("train") => {
                     stats.updates = num(4)? as u64;
@@ -316,7 +319,7 @@ impl MetricsWriter {
             r.updates.to_string(),
         ];
         match kind {
-            MetricKind::Episode | MetricKind::Eval => {
+            MetricKind::Episode | MetricKind::Eval | MetricKind::CashEval => {
                 fields.push(field(r.episode_return));
                 fields.push(r.episode_length.to_string());
                 fields.resize(self.columns.len(), String::new());
@@ -512,6 +515,38 @@ mod tests {
         assert_eq!(s.filed_at(MetricKind::Eval, &eval), 2000);
         assert_eq!(s.evals.last(), Some(&(2000, -5.0)));
         assert_eq!(s.env_steps(), 2300, "the run's count stays where it is");
+    }
+
+    #[test]
+    fn the_cash_agent_s_evaluation_is_kept_apart_from_the_online_one_and_read_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.csv");
+        let mut csv = MetricsWriter::open(&path, None, Algorithm::Tdmpc).unwrap();
+        let mut stats = RunStats::new(1, Algorithm::Tdmpc);
+        ingest(
+            &mut stats,
+            &mut csv,
+            &record(MetricKind::Eval, 0, 1000, 50.0),
+        )
+        .unwrap();
+        ingest(
+            &mut stats,
+            &mut csv,
+            &record(MetricKind::CashEval, 0, 1000, 600.0),
+        )
+        .unwrap();
+        csv.flush().unwrap();
+        assert_eq!(
+            (stats.evals.clone(), stats.cash_evals.clone()),
+            (vec![(1000, 50.0)], vec![(1000, 600.0)])
+        );
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains(",eval_cash,0,1000,"), "{text}");
+        let again = RunStats::from_csv(&path).unwrap();
+        assert_eq!(
+            (again.evals, again.cash_evals),
+            (vec![(1000, 50.0)], vec![(1000, 600.0)])
+        );
     }
 
     #[test]

@@ -115,4 +115,20 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     }
     let planner_log = std::fs::read_to_string(cash_run.join("logs/planner.jsonl")).unwrap();
     assert!(planner_log.contains("answered: "), "{planner_log}");
+    // Each evaluation measures the online policy and then the CASH agent (cash.evaluate_agent).
+    let csv = std::fs::read_to_string(cash_run.join("metrics.csv")).unwrap();
+    let returns = |kind: &str| -> Vec<f64> {
+        csv.lines()
+            .map(|l| l.split(',').collect::<Vec<_>>())
+            .filter(|f| f[1] == kind)
+            .map(|f| f[5].parse().unwrap())
+            .collect()
+    };
+    let (online, agent) = (returns("eval"), returns("eval_cash"));
+    assert!(
+        !agent.is_empty(),
+        "no evaluation of the CASH agent in {csv}"
+    );
+    assert_eq!(online.len(), agent.len(), "{csv}");
+    assert!(agent.iter().all(|r| r.is_finite()), "{csv}");
 }

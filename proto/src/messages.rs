@@ -285,6 +285,10 @@ pub enum MetricKind {
     Eval = 2,
     /// Learner statistics over the last reporting interval.
     Train = 3,
+    /// Actor mode `cash`: the mean return of deterministic evaluation episodes of the CASH agent
+    /// itself, each episode deciding between the online and the cached policies as training
+    /// does (an [`MetricKind::Eval`] of the same actor measures the online policy alone).
+    CashEval = 4,
 }
 
 impl MetricKind {
@@ -294,6 +298,7 @@ impl MetricKind {
             1 => Some(Self::Episode),
             2 => Some(Self::Eval),
             3 => Some(Self::Train),
+            4 => Some(Self::CashEval),
             _ => None,
         }
     }
@@ -303,6 +308,7 @@ impl MetricKind {
             Self::Episode => "episode",
             Self::Eval => "eval",
             Self::Train => "train",
+            Self::CashEval => "eval_cash",
         }
     }
 }
@@ -349,7 +355,7 @@ impl MetricsSample {
         )?;
         MetricKind::from_code(self.kind).ok_or(ProtocolError::Mismatch {
             service: "metrics",
-            field: "kind (1..=3)",
+            field: "kind (1..=4)",
             expected: 1,
             got: self.kind.into(),
         })

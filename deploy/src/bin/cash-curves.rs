@@ -30,6 +30,10 @@ struct Cli {
     /// written before env steps became the unit counted agent steps: 2 at action repeat 2).
     #[arg(required = true)]
     runs: Vec<String>,
+    /// Also each CASH run's evaluations of the CASH agent itself (metrics.csv rows `eval_cash`),
+    /// as a run labelled `LABEL, CASH agent` beside its online policy's.
+    #[arg(long)]
+    cash_agent: bool,
 }
 
 /// One run's evaluation returns `(env steps, return)`.
@@ -179,8 +183,9 @@ fn table_row(
     let _ = writeln!(out, " {best:.0} |");
 }
 
-/// One `DIR[=LABEL[=SCALE]]` argument read into its run.
-fn run(arg: &str) -> anyhow::Result<Run> {
+/// One `DIR[=LABEL[=SCALE]]` argument read into its run, and with `cash_agent` its CASH agent's
+/// evaluations as a second run when it has any.
+fn run(arg: &str, cash_agent: bool) -> anyhow::Result<Vec<Run>> {
     let mut parts = arg.split('=');
     let dir = PathBuf::from(parts.next().unwrap_or_default());
     let name = dir
@@ -197,17 +202,28 @@ fn run(arg: &str) -> anyhow::Result<Run> {
     };
     let mut stats = RunStats::from_csv(&dir.join("metrics.csv"))
         .with_context(|| format!("reading the run {}", dir.display()))?;
-    stats.evals.iter_mut().for_each(|p| p.0 *= scale);
+    for p in stats.evals.iter_mut().chain(&mut stats.cash_evals) {
+        p.0 *= scale;
+    }
     anyhow::ensure!(
         !stats.evals.is_empty(),
         "{}: the run has no evaluation yet",
         dir.display()
     );
-    Ok(Run {
+    let agent = format!("{label}, CASH agent");
+    let mut runs = vec![Run {
         label,
-        name,
+        name: name.clone(),
         evals: stats.evals,
-    })
+    }];
+    if cash_agent && !stats.cash_evals.is_empty() {
+        runs.push(Run {
+            label: agent,
+            name,
+            evals: stats.cash_evals,
+        });
+    }
+    Ok(runs)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -215,8 +231,11 @@ fn main() -> anyhow::Result<()> {
     let runs = cli
         .runs
         .iter()
-        .map(|a| run(a))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .map(|a| run(a, cli.cash_agent))
+        .collect::<anyhow::Result<Vec<_>>>()?
+        .into_iter()
+        .flatten()
+        .collect::<Vec<_>>();
     println!("{}", table(&runs));
     let curves: Vec<Curve> = groups(&runs).iter().map(Group::curve).collect();
     cash_deploy::plot::curves(&cli.out, &cli.title, &curves)?;
@@ -234,6 +253,37 @@ mod tests {
             name: name.to_owned(),
             evals: evals.to_vec(),
         }
+    }
+
+    #[test]
+    fn a_cash_run_s_agent_evaluations_become_a_run_of_their_own_when_asked() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("cash-s1");
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(
+            dir.join("metrics.csv"),
+            "wall_s,kind,source,env_steps,updates,episode_return,episode_length,updates_per_s,replay_len,cause\n\
+             1.0,eval,0,10000,1200,46.5,500,,,\n\
+             2.0,eval_cash,0,10000,1200,612.0,500,,,\n",
+        )
+        .unwrap();
+        let arg = format!("{}=CASH=2", dir.display());
+        let online = run(&arg, false).unwrap();
+        assert_eq!(online.len(), 1);
+        assert_eq!(
+            (online[0].label.as_str(), &online[0].evals[..]),
+            ("CASH", &[(20_000, 46.5)][..])
+        );
+        let both = run(&arg, true).unwrap();
+        assert_eq!(both.len(), 2);
+        assert_eq!(
+            (
+                both[1].label.as_str(),
+                both[1].name.as_str(),
+                &both[1].evals[..]
+            ),
+            ("CASH, CASH agent", "cash-s1", &[(20_000, 612.0)][..])
+        );
     }
 
     #[test]

@@ -66,6 +66,12 @@ pub struct CashConfig {
     /// `"kendall"` (default, the paper's) or `"return"`: how a decision chooses (see
     /// [`Selection`]).
     pub selection: Selection,
+    /// Every evaluation also measures the CASH agent itself (metrics.csv rows `eval_cash`):
+    /// deterministic episodes that decide between the online and the cached policies as
+    /// training does, beside the online policy's own evaluation (rows `eval`). The first says
+    /// what acting with the cache is worth, the second what the learner took from it. Costs
+    /// each evaluation its decisions' rollouts.
+    pub evaluate_agent: bool,
 }
 
 impl Default for CashConfig {
@@ -82,6 +88,7 @@ impl Default for CashConfig {
             online: OnlineActs::Planner,
             query_timeout_ms: 5000,
             selection: Selection::Kendall,
+            evaluate_agent: true,
         }
     }
 }
