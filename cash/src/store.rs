@@ -259,7 +259,9 @@ impl Store {
 
     /// Stores a policy: `entry` (its `id` is assigned here) with `tensors` (by name, the
     /// network's own names). Refused, with the store unchanged, when the tensors do not build
-    /// the entry's network or are not finite. Returns the id.
+    /// the entry's network or are not finite. Only the network's own tensors are written: what
+    /// else `tensors` holds (a learner checkpoint's optimiser moments, more than half of a
+    /// TD-MPC checkpoint) is not a policy's. Returns the id.
     pub fn insert(
         &mut self,
         mut entry: Entry,
@@ -273,7 +275,7 @@ impl Store {
             CachedPolicy::build(&entry.kind, entry.layout_hash, &tensors).map_err(invalid)?;
         entry.id = self.next_id();
         let path = file_of(&self.dir, entry.id);
-        let mut named: Vec<(String, Tensor)> = tensors.into_iter().collect();
+        let mut named = policy.named_tensors();
         named.sort_by(|a, b| a.0.cmp(&b.0));
         checkpoint::save(&path, &named, &serde_json::json!({ "id": entry.id })).map_err(|e| {
             StoreError::Io {

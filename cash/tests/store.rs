@@ -71,6 +71,28 @@ fn policies_survive_reopening_and_removal_is_durable() {
 }
 
 #[test]
+fn only_the_network_s_own_tensors_are_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, _) = open(dir.path());
+    let mut tensors = table([0., 1., 2., 3., 4., 5.]);
+    let moments = Tensor::from_slice(&[7.0f32; 4], 4, &Device::Cpu).unwrap();
+    tensors.insert("adam.m.q".to_owned(), moments);
+    let id = store.insert(entry("a"), tensors).unwrap();
+    drop(store);
+    let file = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .unwrap();
+    let stored = cash_model::checkpoint::load(&file).unwrap();
+    let names: Vec<_> = stored.tensors.keys().cloned().collect();
+    assert_eq!(names, ["q"], "the optimiser's moments left out");
+    let (store, skipped) = open(dir.path());
+    assert!(skipped.is_empty(), "{skipped:?}");
+    assert_eq!(q_of(&store, id), [2.0, 3.0]);
+}
+
+#[test]
 fn a_damaged_entry_is_reported_and_skipped_the_others_served() {
     let dir = tempfile::tempdir().unwrap();
     let (mut store, _) = open(dir.path());
