@@ -256,6 +256,53 @@ impl Cash {
         Ok(Some(decision))
     }
 
+    /// Decides for each environment `e` of `envs` (observing `obs`, `[E, obs_dim]`) that
+    /// `active(e)` names and whose steps are up ([`Cash::decide_if_due`], `ctx` the online
+    /// policy and the actor's env steps); `switched(e)` for each whose policy changed, whose
+    /// planner warm start is from before the other policy acted. Training and the CASH agent's
+    /// evaluation decide through it.
+    pub(crate) fn decide_each(
+        &mut self,
+        (envs, obs): (&[Box<dyn Env>], &[f32]),
+        active: impl Fn(usize) -> bool,
+        (policy, env_steps): (&ActorPolicy, u64),
+        (rng, query): (&mut StdRng, &mut Query<'_>),
+        mut switched: impl FnMut(usize),
+    ) -> anyhow::Result<()> {
+        let o = obs.len() / envs.len();
+        for e in (0..envs.len()).filter(|&e| active(e)) {
+            let before = self.following(e);
+            let state = &obs[e * o..(e + 1) * o];
+            self.decide_if_due(e, envs[e].as_ref(), state, env_steps, policy, rng, query)?;
+            if before != self.following(e) {
+                switched(e);
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Cash::cached_action`] of each environment (observing `obs`, `[E, obs_dim]`) that
+    /// `active(e)` names, `None` for the others; `switched(e)` for each whose policy left the
+    /// store, so that the online one takes over.
+    pub(crate) fn cached_actions(
+        &mut self,
+        obs: &[f32],
+        active: impl Fn(usize) -> bool,
+        mut switched: impl FnMut(usize),
+    ) -> anyhow::Result<Vec<Option<Vec<f32>>>> {
+        let n = self.following.len();
+        let o = obs.len() / n;
+        let mut out = vec![None; n];
+        for (e, slot) in out.iter_mut().enumerate().filter(|(e, _)| active(*e)) {
+            let before = self.following(e);
+            *slot = self.cached_action(e, &obs[e * o..(e + 1) * o])?;
+            if before != self.following(e) {
+                switched(e);
+            }
+        }
+        Ok(out)
+    }
+
     /// The action of the cached policy environment `e` follows at `obs`, in the networks'
     /// units; `None` when it follows the online policy. A policy removed from the store since
     /// it was chosen (another environment's decision reread the store) hands over to the online
@@ -453,13 +500,14 @@ impl Drop for DecisionLog {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use cash::horizons::rollout_horizon;
     use cash_proto::config::{ActorMode, Algorithm, EnvId};
     use rand::SeedableRng;
 
-    fn walker_config(rollout_steps: usize) -> RunConfig {
+    /// Walker2d-v5 at action repeat 2, TD-MPC in mode `cash`: K = 5, n = `rollout_steps`, m = 3.
+    pub(crate) fn walker_config(rollout_steps: usize) -> RunConfig {
         let mut config = RunConfig::default();
         config.env.id = EnvId::Walker2dV5;
         config.env.action_repeat = 2;
@@ -470,6 +518,23 @@ mod tests {
         config.cash.rollout_steps = rollout_steps;
         config.cash.trust_steps = 3;
         config
+    }
+
+    /// An untrained policy of `kind` stored in the store of the run directory `run_dir`: the
+    /// store, the policy's id and the policy.
+    pub(crate) fn store_untrained(
+        config: &RunConfig,
+        run_dir: &Path,
+        kind: NetworkKind,
+    ) -> (Store, u64, cash::policy::CachedPolicy) {
+        use cash::store::Entry;
+        let stored = cash::policy::CachedPolicy::untrained(&kind).unwrap();
+        let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
+        let (mut store, _) = Store::open(&cash::store::store_dir(config, run_dir)).unwrap();
+        let id = store
+            .insert(entry, stored.named_tensors().into_iter().collect())
+            .unwrap();
+        (store, id, stored)
     }
 
     fn setup(config: &RunConfig) -> (Cash, ActorPolicy, Box<dyn Env>, tempfile::TempDir) {
@@ -617,18 +682,10 @@ mod tests {
 
     #[test]
     fn a_cached_policy_acts_until_it_leaves_the_store() {
-        use cash::policy::CachedPolicy;
-        use cash::store::Entry;
         let config = walker_config(2);
         let (mut cash, _, mut env, dir) = setup(&config);
-        let kind = cash.online_kind.clone();
-        let stored = CachedPolicy::untrained(&kind).unwrap();
-        let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
-        let store_dir = cash::store::store_dir(&config, dir.path());
-        let (mut store, _) = Store::open(&store_dir).unwrap();
-        let id = store
-            .insert(entry, stored.named_tensors().into_iter().collect())
-            .unwrap();
+        let (mut store, id, stored) =
+            store_untrained(&config, dir.path(), cash.online_kind.clone());
         cash.store.reopen_if_changed().unwrap();
         let mut obs = vec![0.0; env.spec().obs_dim];
         env.reset(0, &mut obs);

@@ -510,7 +510,8 @@ impl<'a> Actor<'a> {
         let mut query = |state: &[f32], candidates: &[f32], estimates: &[f64]| {
             Ok(client.query(state, candidates, estimates, timeout)?)
         };
-        let before = agent.totals.clone();
+        // The evaluation's controller counts one evaluation at a time.
+        agent.totals = CashTotals::default();
         let (mean, length) = evaluate(
             self.config,
             online,
@@ -521,9 +522,7 @@ impl<'a> Actor<'a> {
         tracing::info!(
             env_steps,
             eval_return = mean,
-            decisions = agent.totals.decisions - before.decisions,
-            cached_env_steps = agent.totals.cached_env_steps - before.cached_env_steps,
-            sim_env_steps = agent.totals.sim_env_steps - before.sim_env_steps,
+            cash = ?agent.totals,
             "evaluation of the CASH agent"
         );
         self.send_evaluation(MetricKind::CashEval, mean, length);
@@ -657,33 +656,18 @@ fn cash_actions(
     query: &mut cash_mode::Query<'_>,
     rng: &mut StdRng,
 ) -> anyhow::Result<()> {
-    let (o, a) = (spec.obs_dim, spec.act_dim);
-    let n_envs = batch.envs.len();
-    for e in 0..n_envs {
-        let before = cash.following(e);
-        let obs = &batch.obs[e * o..(e + 1) * o];
-        cash.decide_if_due(
-            e,
-            batch.envs[e].as_ref(),
-            obs,
-            env_steps,
-            policy,
-            rng,
-            query,
-        )?;
-        if before != cash.following(e) {
-            // The planner's warm start of this environment is from before the cached policy
-            // acted.
-            batch.just_reset[e] = true;
-        }
-    }
+    let a = spec.act_dim;
+    let all = |_: usize| true;
+    let just_reset = &mut batch.just_reset;
+    cash.decide_each(
+        (&batch.envs, &batch.obs),
+        all,
+        (policy, env_steps),
+        (rng, query),
+        |e| just_reset[e] = true,
+    )?;
     // Cached actions first: a policy that left the store hands its environment to the online one.
-    let mut cached = vec![None; n_envs];
-    for (e, slot) in cached.iter_mut().enumerate() {
-        let before = cash.following(e);
-        *slot = cash.cached_action(e, &batch.obs[e * o..(e + 1) * o])?;
-        batch.just_reset[e] |= before != cash.following(e);
-    }
+    let cached = cash.cached_actions(&batch.obs, all, |e| just_reset[e] = true)?;
     if cached.iter().any(Option::is_none) {
         online_actions(batch, policy, planner, env_steps, rng)?;
     }
@@ -860,14 +844,11 @@ fn evaluate(
     while running.iter().any(|&r| r) {
         if let Some((cash, query)) = &mut agent {
             // Decisions first: an environment handed back to the online policy plans afresh.
-            for e in (0..n).filter(|&e| running[e]) {
-                let before = cash.following(e);
-                let state = &obs[e * o..(e + 1) * o];
-                cash.decide_if_due(e, envs[e].as_ref(), state, env_steps, policy, rng, *query)?;
-                if before != cash.following(e) {
-                    mask |= 1 << e;
-                }
-            }
+            let active = |e: usize| running[e];
+            let ctx = (policy, env_steps);
+            cash.decide_each((&envs, &obs), active, ctx, (rng, *query), |e| {
+                mask |= 1 << e
+            })?;
         }
         // In planner mode the evaluation acts on the plan without exploration noise; a finished
         // episode's environment stays in the request (frozen) so that every environment keeps its
@@ -884,13 +865,10 @@ fn evaluate(
         }
         mask = 0;
         if let Some((cash, _)) = &mut agent {
-            for e in (0..n).filter(|&e| running[e]) {
-                let before = cash.following(e);
-                if let Some(u) = cash.cached_action(e, &obs[e * o..(e + 1) * o])? {
-                    spec.to_bounds(&u, &mut actions[e * a..(e + 1) * a]);
-                }
-                if before != cash.following(e) {
-                    mask |= 1 << e;
+            let cached = cash.cached_actions(&obs, |e| running[e], |e| mask |= 1 << e)?;
+            for (e, u) in cached.iter().enumerate() {
+                if let Some(u) = u {
+                    spec.to_bounds(u, &mut actions[e * a..(e + 1) * a]);
                 }
             }
         }
@@ -1054,31 +1032,16 @@ mod tests {
 
     #[test]
     fn the_cash_agent_s_evaluation_acts_with_the_policy_its_decisions_choose() {
-        use cash::policy::CachedPolicy;
         use cash::query::ONLINE_ID;
-        use cash::store::{Entry, Store};
-        use cash_proto::config::{Algorithm, OnlineActs};
+        use cash_proto::config::OnlineActs;
         use cash_proto::services::CacheAnswer;
-        let mut config = RunConfig::default();
-        config.env.id = EnvId::Walker2dV5;
-        config.env.action_repeat = 2;
-        config.learner.algorithm = Algorithm::Tdmpc;
-        config.actor.mode = ActorMode::Cash;
+        let mut config = cash_mode::tests::walker_config(2);
         config.actor.eval_episodes = 2;
-        config.cache.serve = true;
         config.cash.online = OnlineActs::Policy;
-        config.cash.candidates = 5;
-        config.cash.rollout_steps = 2;
-        config.cash.trust_steps = 3;
         let spec = cash_sim::make(EnvId::Walker2dV5, 2).unwrap().spec().clone();
         let dir = tempfile::tempdir().unwrap();
         let kind = cash::policy::online_kind_for(&config, &spec).unwrap();
-        let stored = CachedPolicy::untrained(&kind).unwrap();
-        let entry = Entry::new("walker", "t", "test", kind, stored.layout().hash());
-        let (mut store, _) = Store::open(&cash::store::store_dir(&config, dir.path())).unwrap();
-        let id = store
-            .insert(entry, stored.named_tensors().into_iter().collect())
-            .unwrap();
+        let (_store, id, stored) = cash_mode::tests::store_untrained(&config, dir.path(), kind);
         let mut cash = Cash::new(&config, &spec, 2, dir.path(), None).unwrap();
         let mut policy = ActorPolicy::new(&config, &spec).unwrap();
         policy.randomise(7);

@@ -210,20 +210,17 @@ fn run(arg: &str, cash_agent: bool) -> anyhow::Result<Vec<Run>> {
         "{}: the run has no evaluation yet",
         dir.display()
     );
-    let agent = format!("{label}, CASH agent");
-    let mut runs = vec![Run {
-        label,
+    let agent = (cash_agent && !stats.cash_evals.is_empty()).then(|| Run {
+        label: format!("{label}, CASH agent"),
         name: name.clone(),
+        evals: stats.cash_evals,
+    });
+    let online = Run {
+        label,
+        name,
         evals: stats.evals,
-    }];
-    if cash_agent && !stats.cash_evals.is_empty() {
-        runs.push(Run {
-            label: agent,
-            name,
-            evals: stats.cash_evals,
-        });
-    }
-    Ok(runs)
+    };
+    Ok(std::iter::once(online).chain(agent).collect())
 }
 
 fn main() -> anyhow::Result<()> {
