@@ -504,6 +504,7 @@ pub(crate) mod tests {
     use super::*;
     use cash::horizons::rollout_horizon;
     use cash_proto::config::{ActorMode, Algorithm, EnvId};
+    use cash_proto::TransitionLayout;
     use rand::SeedableRng;
 
     /// Walker2d-v5 at action repeat 2, TD-MPC in mode `cash`: K = 5, n = `rollout_steps`, m = 3.
@@ -707,6 +708,50 @@ pub(crate) mod tests {
         cash.store.reopen_if_changed().unwrap();
         assert_eq!(cash.cached_action(0, &obs).unwrap(), None);
         assert_eq!(cash.following(0), ONLINE_ID);
+    }
+
+    #[test]
+    fn a_transition_is_marked_cached_when_a_stored_policy_chose_its_action() {
+        let config = walker_config(2);
+        let (mut cash, policy, _, dir) = setup(&config);
+        let (mut store, id, stored) =
+            store_untrained(&config, dir.path(), cash.online_kind.clone());
+        cash.store.reopen_if_changed().unwrap();
+        let mut batch = crate::Batch::new(&config).unwrap();
+        let spec = batch.envs[0].spec().clone();
+        let layout = TransitionLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        };
+        batch.envs[0].reset(0, &mut batch.obs);
+        cash.following[0] = Following {
+            policy: id,
+            steps_left: 3,
+            last_decision: None,
+        };
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut not_asked = |_: &[f32], _: &[f32], _: &[f64]| -> anyhow::Result<CacheAnswer> {
+            panic!("no decision is due")
+        };
+        let mut act_and_step = |cash: &mut Cash, batch: &mut crate::Batch| {
+            let ctx = (&policy, None, 0);
+            crate::cash_actions(cash, batch, &spec, ctx, &mut not_asked, &mut rng).unwrap();
+            let mut out = crate::Recorder::new(layout, 0, 1);
+            let before = batch.obs.clone();
+            batch.step(&mut out, &mut Default::default(), &mut rng);
+            (before, out.records)
+        };
+        let (obs, record) = act_and_step(&mut cash, &mut batch);
+        let mut expected = vec![0.0; spec.act_dim];
+        stored.act(&obs, &mut expected).unwrap();
+        assert_eq!(&record[layout.action()..layout.reward()], &expected[..]);
+        assert!(layout.tags(&record).cached, "the stored policy acted");
+        // It leaves the store: the online policy acts, and its transition is not marked.
+        store.remove(id).unwrap();
+        cash.store.reopen_if_changed().unwrap();
+        let (_, record) = act_and_step(&mut cash, &mut batch);
+        assert_eq!(cash.following(0), ONLINE_ID);
+        assert!(!layout.tags(&record).cached, "the online policy acted");
     }
 
     #[test]

@@ -23,7 +23,8 @@ use cash_proto::services::{
     self, CacheClient, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut,
 };
 use cash_proto::{
-    MetricKind, MetricsSample, ParamsHeader, RunConfig, RunScope, TransitionLayout, LAYOUT_VERSION,
+    MetricKind, MetricsSample, ParamsHeader, RecordTags, RunConfig, RunScope, TransitionLayout,
+    LAYOUT_VERSION,
 };
 use cash_sim::Env;
 use iceoryx2::prelude::*;
@@ -81,6 +82,9 @@ struct Batch {
     lengths: Vec<u32>,
     /// Environments reset since the last plan (their planner warm starts are dropped).
     just_reset: Vec<bool>,
+    /// Environments whose next action a cached policy chose (mode `cash`): what the
+    /// transitions' `cached` flag records.
+    cached: Vec<bool>,
     /// Env steps per agent step (`env.action_repeat`): what one step of the batch adds to the
     /// step count of each environment.
     repeat: u64,
@@ -104,6 +108,7 @@ impl Batch {
             returns: vec![0.0; n],
             lengths: vec![0; n],
             just_reset: vec![true; n],
+            cached: vec![false; n],
             repeat: u64::from(config.env.action_repeat),
         })
     }
@@ -444,6 +449,7 @@ impl<'a> Actor<'a> {
             for u in &mut self.batch.unit {
                 *u = self.rng.random_range(-1.0..=1.0);
             }
+            self.batch.cached.fill(false);
             return Ok(());
         }
         let planner = self.planner.as_ref();
@@ -675,6 +681,7 @@ fn cash_actions(
         if let Some(u) = u {
             batch.unit[e * a..(e + 1) * a].copy_from_slice(u);
         }
+        batch.cached[e] = u.is_some();
     }
     Ok(())
 }
@@ -776,9 +783,12 @@ impl Batch {
                 &self.unit[e * a..(e + 1) * a],
                 outcome.reward as f32,
                 next,
-                outcome.terminated,
-                outcome.truncated,
-                e,
+                RecordTags {
+                    terminated: outcome.terminated,
+                    truncated: outcome.truncated,
+                    env: e,
+                    cached: self.cached[e],
+                },
             );
             self.returns[e] += outcome.reward;
             self.lengths[e] += 1;
@@ -947,6 +957,7 @@ mod tests {
             returns: vec![0.0; 2],
             lengths: vec![0; 2],
             just_reset: vec![true; 2],
+            cached: vec![false, true],
             repeat: 2,
         };
         for (e, env) in batch.envs.iter_mut().enumerate() {
@@ -999,6 +1010,7 @@ mod tests {
             returns: vec![0.0],
             lengths: vec![0],
             just_reset: vec![true],
+            cached: vec![false],
             repeat: 1,
         };
         let spec = batch.envs[0].spec().clone();

@@ -95,6 +95,7 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     let (stdout, _) = common::run_to_end(&config, &cash_id);
     assert!(stdout.contains("0 restarts"), "{stdout}");
     let cash_run = tmp.path().join("runs").join(&cash_id);
+    let mut stored_decisions = 0;
     for actor in 0..2 {
         let log =
             std::fs::read_to_string(cash_run.join(format!("cash-decisions-{actor}.csv"))).unwrap();
@@ -111,8 +112,23 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
             assert_eq!(r[8], "5", "m as configured: {r:?}");
             assert_eq!(r[9], "12", "4 candidates × 3 steps simulated: {r:?}");
             assert!(!r[3].is_empty(), "answered by the cache-server: {r:?}");
+            stored_decisions += u64::from(chosen == stored);
         }
     }
+    // The transitions that reached the learner say which the stored policy acted: at least the
+    // step after each decision for it (the run may end after an actor's last decision), at
+    // most the m = 5 steps it is followed for.
+    let learner_log = std::fs::read_to_string(cash_run.join("logs/learner.jsonl")).unwrap();
+    let finished = learner_log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|l| l["fields"]["message"] == "learner finished")
+        .unwrap_or_else(|| panic!("no summary in {learner_log}"));
+    let cached = finished["fields"]["cached"].as_u64().unwrap();
+    assert!(
+        cached + 2 >= stored_decisions && cached <= 5 * stored_decisions,
+        "{cached} transitions marked cached for {stored_decisions} decisions for the stored policy"
+    );
     let planner_log = std::fs::read_to_string(cash_run.join("logs/planner.jsonl")).unwrap();
     assert!(planner_log.contains("answered: "), "{planner_log}");
     // Each evaluation measures the online policy and then the CASH agent (cash.evaluate_agent).

@@ -44,6 +44,7 @@ fn batch(rng: &mut StdRng, horizon: usize) -> SubTrajectories {
         actions: Tensor::from_vec(draw(horizon * BATCH * ACT), (horizon, BATCH, ACT), d).unwrap(),
         rewards: Tensor::from_vec(draw(horizon * BATCH), (horizon, BATCH, 1), d).unwrap(),
         terminated: Tensor::zeros((horizon, BATCH, 1), DType::F32, d).unwrap(),
+        cached: Tensor::zeros((horizon, BATCH, 1), DType::F32, d).unwrap(),
         valid: None,
     }
 }

@@ -91,6 +91,9 @@ pub struct LearnerSummary {
     pub taken_twice: u64,
     /// Samples dropped because they had been taken already (an actor's resends).
     pub resends_dropped: u64,
+    /// Transitions taken (restored from the replay log included) whose action a cached policy
+    /// chose (actor mode `cash`).
+    pub cached: u64,
     /// Transitions in the replay at the end.
     pub replay_len: usize,
     /// The checkpoint this learner resumed from, if any.
@@ -109,6 +112,7 @@ pub fn run_process(args: &ProcessArgs) -> anyhow::Result<()> {
         lost = summary.lost,
         taken_twice = summary.taken_twice,
         resends_dropped = summary.resends_dropped,
+        cached = summary.cached,
         "learner finished"
     );
     Ok(())
@@ -145,6 +149,8 @@ struct Learner<'a> {
     lost: u64,
     taken_twice: u64,
     resends_dropped: u64,
+    /// Transitions taken whose action a cached policy chose.
+    cached: u64,
     flat: Vec<f32>,
     /// Budget granted by the last publication.
     granted: u64,
@@ -285,6 +291,7 @@ pub fn run(config: &RunConfig, scope: &RunScope, run_dir: &Path) -> anyhow::Resu
         lost: learner.lost,
         taken_twice: learner.taken_twice,
         resends_dropped: learner.resends_dropped,
+        cached: learner.cached,
         replay_len: learner.algorithm.replay_len(),
         resumed_from,
     })
@@ -319,6 +326,7 @@ impl<'a> Learner<'a> {
             lost: 0,
             taken_twice: 0,
             resends_dropped: 0,
+            cached: 0,
             flat: Vec::new(),
             granted: 0,
             confirmed: 0,
@@ -442,15 +450,18 @@ impl Learner<'_> {
             for (x, &u) in action.iter_mut().zip(&record[layout.action()..]) {
                 *x = u.clamp(-1.0, 1.0);
             }
+            let tags = layout.tags(record);
+            self.cached += u64::from(tags.cached);
             self.algorithm.push(
-                (head.actor, record[layout.env()] as u32),
+                (head.actor, tags.env as u32),
                 Step {
                     obs: &record[..o],
                     action: &action,
                     reward: record[layout.reward()],
                     next_obs: &record[layout.next_obs()..layout.next_obs() + o],
-                    terminated: record[layout.terminated()] != 0.0,
-                    truncated: record[layout.truncated()] != 0.0,
+                    terminated: tags.terminated,
+                    truncated: tags.truncated,
+                    cached: tags.cached,
                 },
             );
         }

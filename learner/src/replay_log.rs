@@ -15,10 +15,13 @@
 //! segment is cut there (the damage reported with file and offset, never loaded as data) and any
 //! later segments are set aside as `*.after-damage`, since a gap would join unrelated transitions.
 //!
-//! Two formats, told apart by the magic: `CASHRPL2` segments hold the actions as the actor
-//! decided them, in [-1, 1]; `CASHRPL1` segments (written before, by actors that recorded the
-//! environment's bounds) are read with [`Entry::env_bounds`] set, for the learner to map back as
-//! it did then. A log whose last segment is of the first format continues in a new segment.
+//! Three formats, told apart by the magic. `CASHRPL3` segments (written now) hold records of the
+//! current [`TransitionLayout`], actions in [-1, 1] as the actor decided them and the `cached`
+//! flag. The two before it lack the flag, one float per record fewer, and are read with it 0 (no
+//! cached policy acted before it was recorded): `CASHRPL2` segments, actions in [-1, 1], and
+//! `CASHRPL1` segments, written by actors that recorded the environment's bounds, read with
+//! [`Entry::env_bounds`] set, for the learner to map back as it did then. A log whose last
+//! segment is of an earlier format continues in a new segment.
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
@@ -27,10 +30,36 @@ use std::path::{Path, PathBuf};
 use cash_proto::TransitionLayout;
 use serde::{Deserialize, Serialize};
 
-/// The magic of the segments written now: actions in [-1, 1].
-const MAGIC: &[u8; 8] = b"CASHRPL2";
-/// The magic of the first format's segments: actions in the environment's bounds.
-const MAGIC_ENV_BOUNDS: &[u8; 8] = b"CASHRPL1";
+/// A segment's format, named by its magic (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    /// `CASHRPL1`: actions in the environment's bounds, no `cached` flag.
+    EnvBounds,
+    /// `CASHRPL2`: actions in [-1, 1], no `cached` flag.
+    Untagged,
+    /// `CASHRPL3`, written now: the current layout.
+    Tagged,
+}
+
+impl Format {
+    const ALL: [Format; 3] = [Format::EnvBounds, Format::Untagged, Format::Tagged];
+
+    fn magic(self) -> &'static [u8; 8] {
+        match self {
+            Format::EnvBounds => b"CASHRPL1",
+            Format::Untagged => b"CASHRPL2",
+            Format::Tagged => b"CASHRPL3",
+        }
+    }
+
+    /// Floats per record of `layout` in a segment of this format.
+    fn stride(self, layout: TransitionLayout) -> usize {
+        match self {
+            Format::Tagged => layout.stride(),
+            Format::EnvBounds | Format::Untagged => layout.stride() - 1,
+        }
+    }
+}
 const HEADER_BYTES: u64 = 24;
 const ENTRY_HEAD: usize = 8;
 const PAYLOAD_HEAD: usize = 16;
@@ -100,10 +129,10 @@ fn io_err(path: &Path, what: &str, e: std::io::Error) -> anyhow::Error {
     anyhow::anyhow!("{}: {what}: {e}", path.display())
 }
 
-fn header_bytes(layout: TransitionLayout) -> [u8; HEADER_BYTES as usize] {
+fn header_bytes(layout: TransitionLayout, format: Format) -> [u8; HEADER_BYTES as usize] {
     let mut h = [0u8; HEADER_BYTES as usize];
-    h[..8].copy_from_slice(MAGIC);
-    h[8..12].copy_from_slice(&(layout.stride() as u32).to_le_bytes());
+    h[..8].copy_from_slice(format.magic());
+    h[8..12].copy_from_slice(&(format.stride(layout) as u32).to_le_bytes());
     h[12..16].copy_from_slice(&(layout.obs_dim as u32).to_le_bytes());
     h[16..20].copy_from_slice(&(layout.act_dim as u32).to_le_bytes());
     h
@@ -133,11 +162,11 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
 }
 
 /// What reading one segment found: the length of its valid prefix, the damage past it, and
-/// whether it is of the first format (actions in the environment's bounds).
+/// its format.
 struct SegmentRead {
     valid: u64,
     damage: Option<String>,
-    env_bounds: bool,
+    format: Format,
 }
 
 /// Reads one segment's entries into `each`.
@@ -158,43 +187,56 @@ fn read_segment(
         return Ok(SegmentRead {
             valid: 0,
             damage: damage(0, "torn segment header"),
-            env_bounds: false,
+            format: Format::Tagged,
         });
     }
-    let header = header_bytes(layout);
-    let env_bounds = &bytes[..8] == MAGIC_ENV_BOUNDS;
-    anyhow::ensure!(
-        (&bytes[..8] == MAGIC || env_bounds) && bytes[8..HEADER_BYTES as usize] == header[8..],
-        "{}: not a replay segment of this run's transition layout (observation {}, action {}); \
-         left as it is",
-        path.display(),
-        layout.obs_dim,
-        layout.act_dim
-    );
-    let mut each = |head, records| {
+    let format = Format::ALL
+        .into_iter()
+        .find(|&f| bytes[..HEADER_BYTES as usize] == header_bytes(layout, f));
+    let Some(format) = format else {
+        anyhow::bail!(
+            "{}: not a replay segment of this run's transition layout (observation {}, action \
+             {}); left as it is",
+            path.display(),
+            layout.obs_dim,
+            layout.act_dim
+        );
+    };
+    let stride = format.stride(layout);
+    let mut each = |head, records: Vec<f32>| {
+        let records = if stride == layout.stride() {
+            records
+        } else {
+            // The flag that the earlier formats lack: no cached policy acted.
+            records
+                .chunks_exact(stride)
+                .flat_map(|r| r.iter().copied().chain([0.0]))
+                .collect()
+        };
         each(Entry {
             head,
             records,
-            env_bounds,
+            env_bounds: format == Format::EnvBounds,
         })
     };
-    let (valid, what) = read_entries(&bytes, layout, &mut each, recovery);
+    let (valid, what) = read_entries(&bytes, stride, &mut each, recovery);
     Ok(SegmentRead {
         valid,
         damage: what.and_then(|(at, what)| damage(at, &what)),
-        env_bounds,
+        format,
     })
 }
 
-/// Reads the entries of a segment's `bytes` (header checked) into `each`; returns the length of
-/// the valid prefix and, where reading stopped early, the offset and what was wrong there.
+/// Reads the entries of a segment's `bytes` (header checked; records of `stride` floats) into
+/// `each`; returns the length of the valid prefix and, where reading stopped early, the offset
+/// and what was wrong there.
 fn read_entries(
     bytes: &[u8],
-    layout: TransitionLayout,
+    stride: usize,
     each: &mut dyn FnMut(SampleHead, Vec<f32>),
     recovery: &mut Recovery,
 ) -> (u64, Option<(usize, String)>) {
-    let stride_bytes = layout.stride() * 4;
+    let stride_bytes = stride * 4;
     let mut at = HEADER_BYTES as usize;
     while at < bytes.len() {
         if bytes.len() - at < ENTRY_HEAD {
@@ -219,7 +261,7 @@ fn read_entries(
             .map(|c| f32::from_le_bytes(c.try_into().expect("four bytes")))
             .collect::<Vec<_>>();
         recovery.entries += 1;
-        recovery.records += (records.len() / layout.stride()) as u64;
+        recovery.records += (records.len() / stride) as u64;
         let head = SampleHead {
             actor: u32_at(payload, 0),
             skipped: u32_at(payload, 4),
@@ -278,8 +320,8 @@ impl ReplayLog {
                 recovery.damage = Some(what);
             }
             last = (index, valid);
-            if read.env_bounds && valid >= HEADER_BYTES {
-                // Entries of the current format never go into a segment of the first.
+            if read.format != Format::Tagged && valid >= HEADER_BYTES {
+                // Entries of the current format never go into a segment of an earlier one.
                 last = (index + 1, 0);
             }
             if recovery.damage.is_some() {
@@ -294,7 +336,7 @@ impl ReplayLog {
             .open(&path)
             .map_err(|e| io_err(&path, "cannot open replay segment", e))?;
         if offset == 0 {
-            file.write_all(&header_bytes(layout))
+            file.write_all(&header_bytes(layout, Format::Tagged))
                 .map_err(|e| io_err(&path, "cannot write replay segment header", e))?;
             sync_dir(dir)?;
         }
@@ -368,7 +410,7 @@ impl ReplayLog {
             .open(&path)
             .map_err(|e| io_err(&path, "cannot create replay segment", e))?;
         self.file
-            .write_all(&header_bytes(self.layout))
+            .write_all(&header_bytes(self.layout, Format::Tagged))
             .map_err(|e| io_err(&path, "cannot write replay segment header", e))?;
         self.position.offset = HEADER_BYTES;
         sync_dir(&self.dir)
@@ -399,6 +441,38 @@ fn sync_dir(dir: &Path) -> anyhow::Result<()> {
     File::open(dir)
         .and_then(|d| d.sync_all())
         .map_err(|e| io_err(dir, "cannot fsync replay directory", e))
+}
+
+/// The bytes of a segment of an earlier format (`env_bounds`: the first, else the second) that
+/// holds `entries` of the current `layout`, each record written without its `cached` flag, the
+/// float those formats lack: what a learner of that format left.
+#[cfg(test)]
+pub(crate) fn earlier_segment(
+    layout: TransitionLayout,
+    env_bounds: bool,
+    entries: &[(SampleHead, &[f32])],
+) -> Vec<u8> {
+    let format = if env_bounds {
+        Format::EnvBounds
+    } else {
+        Format::Untagged
+    };
+    let mut bytes = header_bytes(layout, format).to_vec();
+    for (head, records) in entries {
+        let mut payload = Vec::new();
+        payload.extend(head.actor.to_le_bytes());
+        payload.extend(head.skipped.to_le_bytes());
+        payload.extend(head.actor_env_steps.to_le_bytes());
+        for record in records.chunks_exact(layout.stride()) {
+            for x in &record[..layout.cached()] {
+                payload.extend(x.to_le_bytes());
+            }
+        }
+        bytes.extend((payload.len() as u32).to_le_bytes());
+        bytes.extend(crc32fast::hash(&payload).to_le_bytes());
+        bytes.extend(payload);
+    }
+    bytes
 }
 
 #[cfg(test)]
@@ -549,36 +623,43 @@ mod tests {
     }
 
     #[test]
-    fn a_segment_of_the_first_format_is_read_as_such_and_continued_in_a_new_one() {
-        let tmp = tempfile::tempdir().unwrap();
-        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
-        append(&mut log, &entry(0, 2));
-        drop(log);
-        // What a learner of the first format left: the same bytes under the first magic.
-        let first = segment_path(tmp.path(), 0);
-        let mut bytes = std::fs::read(&first).unwrap();
-        bytes[..8].copy_from_slice(MAGIC_ENV_BOUNDS);
-        std::fs::write(&first, &bytes).unwrap();
+    fn segments_of_earlier_formats_are_read_as_such_and_continued_in_a_new_one() {
+        for format in [Format::EnvBounds, Format::Untagged] {
+            let tmp = tempfile::tempdir().unwrap();
+            let first = segment_path(tmp.path(), 0);
+            let old = entry(0, 2);
+            let bytes = earlier_segment(
+                LAYOUT,
+                format == Format::EnvBounds,
+                &[(old.head, &old.records)],
+            );
+            std::fs::write(&first, &bytes).unwrap();
 
-        let (mut log, _) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
-        assert_eq!(
-            log.position().segment,
-            1,
-            "a new segment for the new format"
-        );
-        append(&mut log, &entry(1, 1));
-        drop(log);
-        assert_eq!(
-            std::fs::read(&first).unwrap(),
-            bytes,
-            "the old segment untouched"
-        );
-        let (got, recovery, _) = read_all(tmp.path());
-        let old = Entry {
-            env_bounds: true,
-            ..entry(0, 2)
-        };
-        assert_eq!(got, [old, entry(1, 1)]);
-        assert_eq!(recovery.damage, None);
+            let (mut log, recovery) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();
+            assert_eq!(recovery.records, 2, "{format:?}");
+            assert_eq!(
+                log.position().segment,
+                1,
+                "{format:?}: a new segment for the new format"
+            );
+            append(&mut log, &entry(1, 1));
+            drop(log);
+            assert_eq!(
+                std::fs::read(&first).unwrap(),
+                bytes,
+                "the old segment untouched"
+            );
+            let (got, recovery, _) = read_all(tmp.path());
+            // Read back in the current layout, the flag 0: no cached policy acted then.
+            let mut old = Entry {
+                env_bounds: format == Format::EnvBounds,
+                ..entry(0, 2)
+            };
+            for record in old.records.chunks_exact_mut(LAYOUT.stride()) {
+                record[LAYOUT.cached()] = 0.0;
+            }
+            assert_eq!(got, [old, entry(1, 1)], "{format:?}");
+            assert_eq!(recovery.damage, None);
+        }
     }
 }

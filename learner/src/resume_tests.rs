@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use cash_proto::config::Algorithm as AlgorithmId;
-use cash_proto::RunConfig;
+use cash_proto::{RecordTags, RunConfig};
 
 use super::*;
 
@@ -46,9 +46,12 @@ fn records(layout: TransitionLayout, t0: u64, n: u64, envs: u64, nan_at: Option<
             &[0.25],
             reward,
             &next,
-            (t + 1) % 5 == 0,
-            false,
-            env as usize,
+            RecordTags {
+                terminated: (t + 1) % 5 == 0,
+                truncated: false,
+                env: env as usize,
+                cached: false,
+            },
         );
     }
     out
@@ -170,20 +173,15 @@ fn a_log_of_the_first_format_is_restored_with_its_actions_in_units() {
     let config = config(AlgorithmId::Sac);
     let layout = Learner::new(&config).unwrap().layout;
     // Pendulum's torque bounds are [-2, 2]: 1.0 there is 0.5 in [-1, 1].
-    let log = |dir: &Path, action: f32| {
-        let (mut log, _) = ReplayLog::open(dir, layout, |_| {}).unwrap();
-        let r = with_action(layout, records(layout, 0, 16, 2, None), action);
-        log.append(head(0, 16), &r).unwrap();
-        log.sync().unwrap();
-    };
     let (units, bounds) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    log(units.path(), 0.5);
-    log(bounds.path(), 1.0);
-    // What an actor of the first format and its learner left: the first format's magic.
-    let segment = bounds.path().join("segment-000000.log");
-    let mut bytes = std::fs::read(&segment).unwrap();
-    bytes[..8].copy_from_slice(b"CASHRPL1");
-    std::fs::write(&segment, bytes).unwrap();
+    let (mut log, _) = ReplayLog::open(units.path(), layout, |_| {}).unwrap();
+    let r = with_action(layout, records(layout, 0, 16, 2, None), 0.5);
+    log.append(head(0, 16), &r).unwrap();
+    log.sync().unwrap();
+    // What an actor of the first format and its learner left.
+    let r = with_action(layout, records(layout, 0, 16, 2, None), 1.0);
+    let bytes = crate::replay_log::earlier_segment(layout, true, &[(head(0, 16), &r)]);
+    std::fs::write(bounds.path().join("segment-000000.log"), bytes).unwrap();
 
     let mut from_units = Learner::new(&config).unwrap();
     from_units.restore_replay(units.path()).unwrap();

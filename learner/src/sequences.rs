@@ -36,6 +36,8 @@ pub struct Step<'a> {
     pub terminated: bool,
     /// The episode was cut by the time limit at s_{t+1}.
     pub truncated: bool,
+    /// A cached policy chose a_t (actor mode `cash`).
+    pub cached: bool,
 }
 
 /// One stream's ring of transitions, column by column.
@@ -45,6 +47,7 @@ struct Stream {
     reward: Vec<f32>,
     next_obs: Vec<f32>,
     terminated: Vec<bool>,
+    cached: Vec<bool>,
     /// Transition k continues into k+1 (same episode, no gap); false for the newest.
     continues: Vec<bool>,
     /// Ring position of the oldest transition, and how many are held.
@@ -104,6 +107,7 @@ impl SequenceReplay {
                 reward: vec![0.0; cap],
                 next_obs: vec![0.0; cap * o],
                 terminated: vec![false; cap],
+                cached: vec![false; cap],
                 continues: vec![false; cap],
                 start: 0,
                 len: 0,
@@ -120,6 +124,7 @@ impl SequenceReplay {
         s.reward[i] = step.reward;
         s.next_obs[i * o..(i + 1) * o].copy_from_slice(step.next_obs);
         s.terminated[i] = step.terminated;
+        s.cached[i] = step.cached;
         // Provisional: becomes false when the next transition does not follow on.
         s.continues[i] = !(step.terminated || step.truncated);
         if s.len < cap {
@@ -193,6 +198,7 @@ impl SequenceReplay {
         let mut reward = vec![0.0f32; horizon * batch];
         let mut terminated = vec![0.0f32; horizon * batch];
         let mut valid = vec![1.0f32; horizon * batch];
+        let mut cached = vec![0.0f32; horizon * batch];
         for (b, &(which, first, len)) in picks.iter().enumerate() {
             let s = &self.streams[&self.order[which]];
             for t in 0..horizon {
@@ -209,6 +215,7 @@ impl SequenceReplay {
                 reward[at] = if t < len { s.reward[i] } else { 0.0 };
                 terminated[at] = if s.terminated[i] { 1.0 } else { 0.0 };
                 valid[at] = if t < len { 1.0 } else { 0.0 };
+                cached[at] = if s.cached[i] { 1.0 } else { 0.0 };
                 if t == horizon - 1 {
                     let last = horizon * batch + b;
                     obs[last * o..(last + 1) * o].copy_from_slice(&s.next_obs[i * o..(i + 1) * o]);
@@ -221,6 +228,7 @@ impl SequenceReplay {
             actions: Tensor::from_vec(action, (horizon, batch, a), d)?,
             rewards: Tensor::from_vec(reward, (horizon, batch, 1), d)?,
             terminated: Tensor::from_vec(terminated, (horizon, batch, 1), d)?,
+            cached: Tensor::from_vec(cached, (horizon, batch, 1), d)?,
             valid: self
                 .end_at_terminations
                 .then(|| Tensor::from_vec(valid, (horizon, batch, 1), d))
@@ -256,6 +264,7 @@ mod tests {
                     next_obs: &[obs_id, (t + 1) as f32],
                     terminated: last && end == Some(true),
                     truncated: last && end == Some(false),
+                    cached: t % 2 == 1,
                 },
             );
         }
@@ -294,6 +303,7 @@ mod tests {
         let obs: Vec<f32> = batch.obs.flatten_all().unwrap().to_vec1().unwrap();
         let rewards: Vec<f32> = batch.rewards.flatten_all().unwrap().to_vec1().unwrap();
         let terminated: Vec<f32> = batch.terminated.flatten_all().unwrap().to_vec1().unwrap();
+        let cached: Vec<f32> = batch.cached.flatten_all().unwrap().to_vec1().unwrap();
         let mut seen = std::collections::HashSet::new();
         for b in 0..256 {
             let id = obs[b * 2];
@@ -317,6 +327,13 @@ mod tests {
                 if t + 1 < h {
                     assert_eq!(terminated[t * 256 + b], 0.0);
                 }
+                // The steps at odd t were marked as a cached policy's; the mark travels with them.
+                let step_t = obs[(t * 256 + b) * 2 + 1] as usize;
+                assert_eq!(
+                    cached[t * 256 + b],
+                    (step_t % 2) as f32,
+                    "window {b}, t={t}"
+                );
             }
         }
         // Episode 3 (2 steps) cannot hold a window of 3; the others all appear.

@@ -24,7 +24,7 @@
 use cash_model::adam::{clip_grad_norm, Adam};
 use cash_model::tdmpc::WorldModel;
 use cash_model::{scalar, standard_normal, Device, Tensor, Var, D};
-use cash_proto::config::TdmpcConfig;
+use cash_proto::config::{BehaviourOn, TdmpcConfig};
 use cash_proto::TRAIN_VALUES;
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
@@ -42,6 +42,8 @@ pub struct SubTrajectories {
     pub rewards: Tensor,
     /// 1.0 where the step ended the episode in a terminal state.
     pub terminated: Tensor,
+    /// 1.0 where a cached policy chose the step's action (actor mode `cash`).
+    pub cached: Tensor,
     /// 1.0 at the steps a loss may read, 0.0 at the padding after a window that ended early at
     /// a termination (`tdmpc.windows_end_at_terminations`); `None`: every step is real.
     pub valid: Option<Tensor>,
@@ -56,6 +58,7 @@ impl SubTrajectories {
             actions: narrow(&self.actions)?,
             rewards: narrow(&self.rewards)?,
             terminated: narrow(&self.terminated)?,
+            cached: narrow(&self.cached)?,
             valid: self.valid.as_ref().map(narrow).transpose()?,
         })
     }
@@ -394,11 +397,11 @@ impl Tdmpc {
             let loss = self.renorm_critic_update(window, &first, &states, next, rng)?;
             value_loss = scalar(&loss)?;
             let weights = Tensor::ones(k, cash_model::DType::F32, &Device::Cpu)?;
-            self.policy_loss(&states, &weights, &first.actions, first.valid.as_ref(), rng)?
+            self.policy_loss(&states, &weights, &first, rng)?
         } else {
             let zs = Tensor::stack(&latents.iter().map(Tensor::detach).collect::<Vec<_>>(), 0)?;
             let weights = self.rho_weights(horizon + 1)?;
-            self.policy_loss(&zs, &weights, &batch.actions, batch.valid.as_ref(), rng)?
+            self.policy_loss(&zs, &weights, batch, rng)?
         };
         let mut grads = policy_loss.backward()?;
         clip_grad_norm(&mut grads, &self.model.policy_vars(), c.grad_clip_norm)?;
@@ -483,16 +486,17 @@ impl Tdmpc {
     /// `mean_t w_t · mean_batch (entropy_coef · log π − Q(z_t, π(z_t)) / scale)` over the
     /// detached latents `zs` (`[T, B, latent]`; only the policy's optimiser steps on it) with
     /// `weights` w (`[T]`), plus `behaviour_coef` times the ρ-weighted mean of ‖π(z_t) − a_t‖²
-    /// over the steps that have a replay action `actions` (`[H, B, act]`;
-    /// `tdmpc.behaviour_coef`); the padding that `valid` marks is left out of both.
+    /// over the steps of `data` (its actions `[H, B, act]`, H ≤ T; `tdmpc.behaviour_coef`),
+    /// zeroed at the steps no cached policy acted with `tdmpc.behaviour_on = "cached"`; the
+    /// padding that `data.valid` marks is left out of both.
     pub fn policy_loss(
         &mut self,
         zs: &Tensor,
         weights: &Tensor,
-        actions: &Tensor,
-        valid: Option<&Tensor>,
+        data: &SubTrajectories,
         rng: &mut StdRng,
     ) -> cash_model::Result<Tensor> {
+        let (actions, valid) = (&data.actions, data.valid.as_ref());
         let entropy_coef = self.config.entropy_coef;
         let dims = zs.dims().to_vec();
         let pi = self.model.pi(
@@ -510,9 +514,12 @@ impl Tdmpc {
             return Ok(loss);
         }
         let steps = actions.dims()[0];
-        let apart = (pi.action.narrow(0, 0, steps)? - actions)?
+        let mut apart = (pi.action.narrow(0, 0, steps)? - actions)?
             .sqr()?
             .sum_keepdim(D::Minus1)?;
+        if self.config.behaviour_on == BehaviourOn::Cached {
+            apart = (apart * &data.cached)?;
+        }
         let apart = masked(apart, valid)?.mean((1, 2))?;
         let behaviour = (apart * self.rho_weights(steps)?)?.mean_all()?;
         Ok((loss + (behaviour * coef)?)?)

@@ -289,6 +289,7 @@ mod tests {
     use super::*;
     use crate::replay_log::{ReplayLog, SampleHead};
     use cash_proto::config::{Algorithm, EnvId};
+    use cash_proto::RecordTags;
     use clap::Parser;
 
     /// An episodic TD-MPC run on Walker2d-v5 of small networks, its checkpoint trained (by its
@@ -329,7 +330,11 @@ mod tests {
                 let obs = vec![t as f32 / 100.0; o];
                 let next = vec![(t + 1) as f32 / 100.0; o];
                 let end = t % 20 == 19;
-                layout.push(&mut records, &obs, &[0.5; 6], 1.0, &next, end, false, 0);
+                let tags = RecordTags {
+                    terminated: end,
+                    ..Default::default()
+                };
+                layout.push(&mut records, &obs, &[0.5; 6], 1.0, &next, tags);
             }
             let head = SampleHead {
                 actor: 0,

@@ -8,7 +8,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cash_proto::services::{self, Sizing, TransitionsOut};
-use cash_proto::{RunScope, TransitionLayout};
+use cash_proto::{RecordTags, RunScope, TransitionLayout};
 
 /// Runs `between` every 50 ms until the learner's log satisfies `done`, failing after `secs`.
 fn wait_for_log(
@@ -65,9 +65,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
         &[0.0],
         0.0,
         &[0.0; 5],
-        false,
-        false,
-        0,
+        RecordTags::default(),
     );
     // The learner subscribes after its start-up; resend until it has seen the sample.
     wait_for_log(
@@ -95,9 +93,7 @@ fn wrong_dimensions_and_nan_are_refused_without_a_panic() {
             &[0.3],
             reward,
             &[1.0, 0.1, 0.4],
-            false,
-            false,
-            0,
+            RecordTags::default(),
         );
     };
     let mut records = Vec::new();

@@ -59,7 +59,7 @@ pub use loop_sac::LoopConfig;
 pub use planner::PlannerConfig;
 pub use preset::Preset;
 pub use sac::{SacConfig, SacCritic};
-pub use tdmpc::{TdmpcConfig, TdmpcCritic, TdmpcFormulation};
+pub use tdmpc::{BehaviourOn, TdmpcConfig, TdmpcCritic, TdmpcFormulation};
 
 /// `Ok` if `ok`, else the `(field, message)` that validation reports.
 fn check(ok: bool, field: &str, message: &str) -> Result<(), (String, String)> {
@@ -591,6 +591,12 @@ impl RunConfig {
             "\"cash\" needs cache.serve = true (the cache-server ranks the policies)",
         )?;
         check(
+            self.tdmpc.behaviour_on != BehaviourOn::Cached || a.mode == ActorMode::Cash,
+            "tdmpc.behaviour_on",
+            "\"cached\" imitates the actions of cached policies, which act only in \
+             actor.mode = \"cash\"",
+        )?;
+        check(
             a.mode == ActorMode::Policy || a.envs <= crate::messages::MAX_PLAN_ENVS,
             "actor.envs",
             "must be at most 32 in planner and cash modes (one plan request per actor batch)",
@@ -873,6 +879,11 @@ mod tests {
         let base = "[learner]\nalgorithm = \"tdmpc\"\n[actor]\nmode = \"cash\"\n";
         let e = err(base);
         assert!(e.contains("actor.mode") && e.contains("cache.serve"), "{e}");
+        let e = err("[learner]\nalgorithm = \"tdmpc\"\n[tdmpc]\nbehaviour_on = \"cached\"\n");
+        assert!(
+            e.contains("tdmpc.behaviour_on") && e.contains("cash"),
+            "{e}"
+        );
         let serving = format!("{base}[cache]\nserve = true\nmax_candidates = 16\n");
         let config = RunConfig::parse(&serving, "c.toml").unwrap();
         assert!(

@@ -14,7 +14,7 @@ pub mod services;
 
 pub use config::{ConfigError, RunConfig};
 pub use messages::{
-    check_finite, MetricKind, MetricsSample, ParamsHeader, ProtocolError, TransitionHeader,
-    TransitionLayout, LAYOUT_VERSION, TRAIN_VALUES,
+    check_finite, MetricKind, MetricsSample, ParamsHeader, ProtocolError, RecordTags,
+    TransitionHeader, TransitionLayout, LAYOUT_VERSION, TRAIN_VALUES,
 };
 pub use scope::RunScope;

@@ -7,8 +7,9 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every layout in this module; bump it whenever one of them changes (4: a
-/// transition's action is in [-1, 1], as decided, not in the environment's bounds).
-pub const LAYOUT_VERSION: u32 = 4;
+/// transition's action is in [-1, 1], as decided, not in the environment's bounds; 5: a
+/// transition says whether a cached policy chose its action).
+pub const LAYOUT_VERSION: u32 = 5;
 
 /// Most actors a run may have (the params header counts env steps per actor).
 pub const MAX_ACTORS: usize = 32;
@@ -92,11 +93,13 @@ pub fn check_finite(service: &'static str, values: &[f32]) -> Result<(), Protoco
 }
 
 /// Layout of one transition record inside a transitions slice:
-/// `obs[obs_dim] | action[act_dim] | reward | next_obs[obs_dim] | terminated | truncated | env`,
-/// the action in [-1, 1] (the networks' units; the actor maps it to the environment's bounds).
+/// `obs[obs_dim] | action[act_dim] | reward | next_obs[obs_dim] | terminated | truncated | env |
+/// cached`, the action in [-1, 1] (the networks' units; the actor maps it to the environment's
+/// bounds).
 ///
 /// `env` is the index of the environment inside its actor's batch, so the learner can rebuild
-/// per-environment trajectories; `terminated` and `truncated` are 0.0 or 1.0.
+/// per-environment trajectories; `terminated`, `truncated` and `cached` are 0.0 or 1.0
+/// ([`RecordTags`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TransitionLayout {
     /// Observation length.
@@ -108,7 +111,7 @@ pub struct TransitionLayout {
 impl TransitionLayout {
     /// Floats per record.
     pub fn stride(&self) -> usize {
-        2 * self.obs_dim + self.act_dim + 4
+        2 * self.obs_dim + self.act_dim + 5
     }
     /// Offset of the action.
     pub fn action(&self) -> usize {
@@ -135,8 +138,12 @@ impl TransitionLayout {
         self.truncated() + 1
     }
 
+    /// Offset of the `cached` flag.
+    pub fn cached(&self) -> usize {
+        self.env() + 1
+    }
+
     /// Appends one record to `out`.
-    #[allow(clippy::too_many_arguments)]
     pub fn push(
         &self,
         out: &mut Vec<f32>,
@@ -144,9 +151,7 @@ impl TransitionLayout {
         action: &[f32],
         reward: f32,
         next_obs: &[f32],
-        terminated: bool,
-        truncated: bool,
-        env: usize,
+        tags: RecordTags,
     ) {
         debug_assert_eq!(obs.len(), self.obs_dim);
         debug_assert_eq!(action.len(), self.act_dim);
@@ -155,10 +160,35 @@ impl TransitionLayout {
         out.extend_from_slice(action);
         out.push(reward);
         out.extend_from_slice(next_obs);
-        out.push(f32::from(u8::from(terminated)));
-        out.push(f32::from(u8::from(truncated)));
-        out.push(env as f32);
+        out.push(f32::from(u8::from(tags.terminated)));
+        out.push(f32::from(u8::from(tags.truncated)));
+        out.push(tags.env as f32);
+        out.push(f32::from(u8::from(tags.cached)));
     }
+
+    /// The tags of `record` (one record of this layout).
+    pub fn tags(&self, record: &[f32]) -> RecordTags {
+        RecordTags {
+            terminated: record[self.terminated()] != 0.0,
+            truncated: record[self.truncated()] != 0.0,
+            env: record[self.env()] as usize,
+            cached: record[self.cached()] != 0.0,
+        }
+    }
+}
+
+/// What a transition record says besides its vectors and reward.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RecordTags {
+    /// s' is terminal.
+    pub terminated: bool,
+    /// The time limit cut the episode at s'.
+    pub truncated: bool,
+    /// Index of the environment inside its actor's batch.
+    pub env: usize,
+    /// A stored policy of the cache chose the action (actor mode `cash`), not the online policy
+    /// or the seed phase's uniform draw: `tdmpc.behaviour_on = "cached"` imitates these only.
+    pub cached: bool,
 }
 
 /// Header of a transitions sample: `count` records of [`TransitionLayout`].
@@ -465,9 +495,12 @@ mod tests {
             &[0.5],
             -1.0,
             &[4., 5., 6.],
-            true,
-            false,
-            7,
+            RecordTags {
+                terminated: true,
+                truncated: false,
+                env: 7,
+                cached: true,
+            },
         );
         assert_eq!(out.len(), layout.stride());
         assert_eq!(out[layout.action()], 0.5);
@@ -479,6 +512,16 @@ mod tests {
         assert_eq!(out[layout.terminated()], 1.0);
         assert_eq!(out[layout.truncated()], 0.0);
         assert_eq!(out[layout.env()], 7.0);
+        assert_eq!(out[layout.cached()], 1.0);
+        assert_eq!(
+            layout.tags(&out),
+            RecordTags {
+                terminated: true,
+                truncated: false,
+                env: 7,
+                cached: true
+            }
+        );
     }
 
     #[test]

@@ -50,6 +50,7 @@ fn batch(rng: &mut StdRng, horizon: usize, b: usize) -> SubTrajectories {
         actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
         rewards: Tensor::from_vec(rewards, (horizon, b, 1), d).unwrap(),
         terminated: Tensor::zeros((horizon, b, 1), cash_model::DType::F32, d).unwrap(),
+        cached: Tensor::zeros((horizon, b, 1), cash_model::DType::F32, d).unwrap(),
         valid: None,
     }
 }
@@ -184,8 +185,7 @@ fn every_parameter_receives_a_gradient() {
             .policy_loss(
                 &z.detach().unsqueeze(0).unwrap(),
                 &Tensor::ones(1, cash_model::DType::F32, &Device::Cpu).unwrap(),
-                &data.actions.narrow(0, 0, 1).unwrap(),
-                None,
+                &data.first(1).unwrap(),
                 &mut rng,
             )
             .unwrap()
@@ -216,19 +216,23 @@ fn every_parameter_receives_a_gradient() {
 #[test]
 fn the_behaviour_term_pulls_the_policy_to_the_replay_s_actions() {
     // The replay's actions are one fixed action everywhere; with the behaviour term the
-    // policy's mean goes to it, without it the policy follows Q alone and stays away.
+    // policy's mean goes to it, without it the policy follows Q alone and stays away. With
+    // `behaviour_on = "cached"` only the steps marked as a cached policy's pull: all of them
+    // marked is the term on every action, none marked is no term.
     let target = [0.5f32, -0.3];
-    let distance_after = |coef: f64| {
+    let distance_after = |coef: f64, on: BehaviourOn, marked: f32| {
         let mut rng = StdRng::seed_from_u64(11);
         let s = shape(TdmpcFormulation::TdMpc2);
         let config = TdmpcConfig {
             behaviour_coef: coef,
+            behaviour_on: on,
             ..s.config.clone()
         };
         let model = WorldModel::new(&s, 3, &Device::Cpu).unwrap();
         let mut learner = Tdmpc::new(model, &config).unwrap();
         let mut data = batch(&mut rng, 3, 64);
         data.actions = Tensor::from_vec(target.repeat(3 * 64), (3, 64, 2), &Device::Cpu).unwrap();
+        data.cached = (data.cached + f64::from(marked)).unwrap();
         for _ in 0..150 {
             learner.update(&data, &mut rng).unwrap();
         }
@@ -248,9 +252,20 @@ fn the_behaviour_term_pulls_the_policy_to_the_replay_s_actions() {
             .to_scalar::<f32>()
             .unwrap()
     };
-    let (with, without) = (distance_after(10.0), distance_after(0.0));
+    let with = distance_after(10.0, BehaviourOn::Executed, 0.0);
+    let without = distance_after(0.0, BehaviourOn::Executed, 0.0);
     assert!(with < 0.1, "with the term: {with}");
     assert!(without > 3.0 * with, "without it: {without}, with: {with}");
+    let all_cached = distance_after(10.0, BehaviourOn::Cached, 1.0);
+    let none_cached = distance_after(10.0, BehaviourOn::Cached, 0.0);
+    assert!(
+        (all_cached - with).abs() < 1e-5,
+        "all marked: {all_cached}, with: {with}"
+    );
+    assert!(
+        (none_cached - without).abs() < 1e-5,
+        "none marked: {none_cached}, without: {without}"
+    );
 }
 
 /// Sub-trajectories of fresh random states (nothing to predict from one step to the next),
@@ -285,6 +300,7 @@ fn falling_batch(rng: &mut StdRng, horizon: usize, b: usize) -> SubTrajectories 
         actions: Tensor::from_vec(actions, (horizon, b, a), d).unwrap(),
         rewards: per_step(-5.0, 1.0),
         terminated: per_step(1.0, 0.0),
+        cached: per_step(0.0, 0.0),
         valid: None,
     }
 }
@@ -354,6 +370,7 @@ fn ending_early(
         actions: Tensor::from_vec(actions, data.actions.dims(), d).unwrap(),
         rewards: Tensor::from_vec(rewards, data.rewards.dims(), d).unwrap(),
         terminated: Tensor::from_vec(terminated, data.terminated.dims(), d).unwrap(),
+        cached: data.cached.clone(),
         valid: masked.then(|| Tensor::from_vec(valid, (h, b, 1), d).unwrap()),
     }
 }

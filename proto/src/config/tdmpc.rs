@@ -31,6 +31,17 @@ pub enum TdmpcCritic {
     BatchRenorm,
 }
 
+/// Which replay actions the behaviour term imitates (see [`TdmpcConfig::behaviour_on`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BehaviourOn {
+    /// Every executed action: the planner's, and in actor mode `cash` the cached policies'.
+    Executed,
+    /// Only the actions that a cached policy chose (actor mode `cash`; the transitions' `cached`
+    /// flag); none in any other mode.
+    Cached,
+}
+
 /// The world model and how it trains (learner algorithm `tdmpc`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -102,6 +113,13 @@ pub struct TdmpcConfig {
     /// the executed action is one draw from that distribution, and its squared distance has the
     /// same gradient in expectation (its "bc_sac" form). 0 (default): TD-MPC2's policy loss.
     pub behaviour_coef: f64,
+    /// Which of the replay's actions the behaviour term imitates: `"executed"` (default), all
+    /// of them, or `"cached"`, only those a cached policy chose in actor mode `cash`, so that the
+    /// online policy is taught what the cache did and nothing of its own planner's actions
+    /// (whose imitation is TD-M(PC)²'s regulariser, a different question). With `"cached"` the
+    /// term is the mean over all steps with the others' distances zeroed: its weight grows with
+    /// the share of the replay that the cache acted, and vanishes when the cache stops acting.
+    pub behaviour_on: BehaviourOn,
     /// Weight of the value and termination losses repeated on the encoded latents h(s_t) of
     /// every step of a sub-trajectory, beside TD-MPC2's on the unrolled latents z_t; their
     /// gradient reaches the encoder, which must tell a state before a fall from the others.
@@ -204,6 +222,7 @@ impl TdmpcConfig {
             episodic: None,
             termination_coef: 1.0,
             behaviour_coef: 0.0,
+            behaviour_on: BehaviourOn::Executed,
             encoded_coef: 0.0,
             windows_end_at_terminations: false,
             td_steps: 1,
