@@ -35,6 +35,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "cash-dmc-walker-run-known",
             "cash-dmc-walker-run-known-bc",
             "cash-dmc-walker-run-transfer",
+            "cash-dmc-walker-walk-transfer",
             "cash-pendulum",
             "crossq-humanoid",
             "crossq-walker2d",
