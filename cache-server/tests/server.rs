@@ -364,6 +364,25 @@ fn the_cache_server_ranks_stored_and_online_policies_for_actors_and_tools() {
     assert!(!ok && err.contains("--negate"), "{err}");
     let (ok, _, err) = cli(&["adversary", "--dir", store_arg, "99", "--name", "x"]);
     assert!(!ok && err.contains("no stored policy has id 99"), "{err}");
+    // A policy copied into another store acts there as it does here, under its own name.
+    let other = tmp.path().join("other-store");
+    let other_arg = other.to_str().unwrap();
+    let (ok, out, err) = cli(&["copy", "--dir", other_arg, "--from", store_arg, &idstr]);
+    assert!(ok, "{err}");
+    let copy: u64 = out.trim().parse().unwrap();
+    let (here, _) = cash::store::Store::open(Path::new(store_arg)).unwrap();
+    let (there, _) = cash::store::Store::open(&other).unwrap();
+    let ((original, a), (copied, b)) = (here.get(id).unwrap(), there.get(copy).unwrap());
+    assert_eq!(
+        (&copied.name, &copied.source),
+        (&original.name, &original.source)
+    );
+    let (mut act_a, mut act_b) = (vec![0.0; ACT], vec![0.0; ACT]);
+    a.act(&state, &mut act_a).unwrap();
+    b.act(&state, &mut act_b).unwrap();
+    assert_eq!(act_a, act_b);
+    let (ok, _, err) = cli(&["copy", "--dir", other_arg, "--from", store_arg, "99"]);
+    assert!(!ok && err.contains("no stored policy has id 99"), "{err}");
 
     // The log names what was refused.
     let lines: Vec<String> = std::io::BufReader::new(std::fs::File::open(&log).unwrap())

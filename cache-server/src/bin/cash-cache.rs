@@ -1,5 +1,5 @@
 //! `cash-cache`: the policy store from the command line (list, show, insert from a run's
-//! checkpoint, remove), and queries to a running cache-server over its HTTP API.
+//! checkpoint or copy from another store, remove), and queries to a running cache-server over its HTTP API.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -76,6 +76,18 @@ enum Command {
         /// What to negate: `q` or `actions`.
         #[arg(long, value_enum, default_value = "q")]
         negate: Negate,
+    },
+    /// Copies policy ID of the store FROM into this one, with its name, task and source (a
+    /// cache assembled from others' policies without their runs). Prints the new id.
+    Copy {
+        /// The store directory to copy into.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The store directory to copy from.
+        #[arg(long)]
+        from: PathBuf,
+        /// The policy to copy.
+        id: u64,
     },
     /// Removes a stored policy.
     Remove {
@@ -173,6 +185,12 @@ fn run(command: Command) -> anyhow::Result<()> {
                 ..entry.clone()
             };
             println!("{}", store.insert(entry, tensors)?);
+        }
+        Command::Copy { dir, from, id } => {
+            let source = open(&from)?;
+            let (entry, policy) = source.get(id)?;
+            let tensors = policy.named_tensors().into_iter().collect();
+            println!("{}", open(&dir)?.insert(entry.clone(), tensors)?);
         }
         Command::Remove { dir, id } => {
             let entry = open(&dir)?.remove(id)?;
