@@ -11,3 +11,13 @@ pub mod stats;
 pub mod study;
 pub mod supervisor;
 pub mod tensorboard;
+
+/// Writes `text` and a newline to stdout for the commands that print a table. A reader that has
+/// gone (`| head`) ends the output quietly: `println!` would panic on the broken pipe.
+pub fn print_stdout(text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    match writeln!(std::io::stdout().lock(), "{text}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        written => written,
+    }
+}

@@ -187,7 +187,8 @@ fn config_and_policy_names(
     Ok((config, names))
 }
 
-/// Prints the phase table of a CASH run's decisions and the chance level of its distances.
+/// Prints the phase table of a CASH run's decisions and, under the Kendall ranking, the chance
+/// level of its distances.
 fn decisions(run_dir: &std::path::Path, phases: &[u64]) -> anyhow::Result<()> {
     use cash_deploy::cash_summary::{chance_distance, phase_table, CashSummary};
     let Some(summary) = CashSummary::read_phases(run_dir, phases)? else {
@@ -197,14 +198,18 @@ fn decisions(run_dir: &std::path::Path, phases: &[u64]) -> anyhow::Result<()> {
         );
     };
     let (config, names) = config_and_policy_names(run_dir)?;
-    println!("{}", phase_table(&summary, phases, &names));
+    let table = phase_table(&summary, phases, &names);
+    if config.cash.selection == cash_proto::config::Selection::Return {
+        // Chosen by return, no decision has a distance to set beside chance.
+        return Ok(cash_deploy::print_stdout(&table)?);
+    }
     // The stored policies and the online one compete in every decision.
     let (k, policies, draws) = (config.cash.candidates, names.len() + 1, 20_000);
-    println!(
+    let chance = format!(
         "chance: the closest of {policies} independent random rankings of {k} candidates is at \
          distance {:.2} of {} pairs on average ({draws} draws)",
         chance_distance(k, policies, draws, 1),
         k * k.saturating_sub(1) / 2
     );
-    Ok(())
+    Ok(cash_deploy::print_stdout(&format!("{table}\n{chance}"))?)
 }

@@ -233,7 +233,7 @@ fn main() -> anyhow::Result<()> {
         .into_iter()
         .flatten()
         .collect::<Vec<_>>();
-    println!("{}", table(&runs));
+    cash_deploy::print_stdout(&table(&runs))?;
     let curves: Vec<Curve> = groups(&runs).iter().map(Group::curve).collect();
     cash_deploy::plot::curves(&cli.out, &cli.title, &curves)?;
     eprintln!("wrote {}", cli.out.display());
