@@ -11,6 +11,9 @@
 use cash::store::Store;
 
 mod common;
+#[path = "common/procs.rs"]
+#[allow(dead_code)] // this test reads the learner's summary only
+mod procs;
 #[path = "common/smoke.rs"]
 mod smoke;
 use smoke::smoke_config;
@@ -118,13 +121,9 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     // The transitions that reached the learner say which the stored policy acted: at least the
     // step after each decision for it (the run may end after an actor's last decision), at
     // most the m = 5 steps it is followed for.
-    let learner_log = std::fs::read_to_string(cash_run.join("logs/learner.jsonl")).unwrap();
-    let finished = learner_log
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .find(|l| l["fields"]["message"] == "learner finished")
-        .unwrap_or_else(|| panic!("no summary in {learner_log}"));
-    let cached = finished["fields"]["cached"].as_u64().unwrap();
+    let cached = procs::learner_summary(&cash_run)["cached"]
+        .as_u64()
+        .unwrap();
     assert!(
         cached + 2 >= stored_decisions && cached <= 5 * stored_decisions,
         "{cached} transitions marked cached for {stored_decisions} decisions for the stored policy"

@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 /// A segment's format, named by its magic (see the module documentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Format {
+pub(crate) enum Format {
     /// `CASHRPL1`: actions in the environment's bounds, no `cached` flag.
     EnvBounds,
     /// `CASHRPL2`: actions in [-1, 1], no `cached` flag.
@@ -365,20 +365,8 @@ impl ReplayLog {
         if self.position.offset >= SEGMENT_BYTES {
             self.roll()?;
         }
-        let len = PAYLOAD_HEAD + 4 * records.len();
         self.buf.clear();
-        self.buf.reserve(ENTRY_HEAD + len);
-        self.buf.extend_from_slice(&(len as u32).to_le_bytes());
-        self.buf.extend_from_slice(&[0; 4]);
-        self.buf.extend_from_slice(&head.actor.to_le_bytes());
-        self.buf.extend_from_slice(&head.skipped.to_le_bytes());
-        self.buf
-            .extend_from_slice(&head.actor_env_steps.to_le_bytes());
-        for x in records {
-            self.buf.extend_from_slice(&x.to_le_bytes());
-        }
-        let crc = crc32fast::hash(&self.buf[ENTRY_HEAD..]);
-        self.buf[4..8].copy_from_slice(&crc.to_le_bytes());
+        encode_entry(&mut self.buf, head, records);
         self.file
             .write_all(&self.buf)
             .map_err(|e| io_err(&self.current(), "cannot append to replay segment", e))?;
@@ -443,34 +431,41 @@ fn sync_dir(dir: &Path) -> anyhow::Result<()> {
         .map_err(|e| io_err(dir, "cannot fsync replay directory", e))
 }
 
-/// The bytes of a segment of an earlier format (`env_bounds`: the first, else the second) that
-/// holds `entries` of the current `layout`, each record written without its `cached` flag, the
-/// float those formats lack: what a learner of that format left.
+/// Appends one entry to `out`: payload length, CRC-32 of the payload, then the payload (the
+/// head's three counts and `records`, little-endian).
+fn encode_entry(out: &mut Vec<u8>, head: SampleHead, records: &[f32]) {
+    let len = PAYLOAD_HEAD + 4 * records.len();
+    let start = out.len();
+    out.reserve(ENTRY_HEAD + len);
+    out.extend_from_slice(&(len as u32).to_le_bytes());
+    out.extend_from_slice(&[0; 4]);
+    out.extend_from_slice(&head.actor.to_le_bytes());
+    out.extend_from_slice(&head.skipped.to_le_bytes());
+    out.extend_from_slice(&head.actor_env_steps.to_le_bytes());
+    for x in records {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    let crc = crc32fast::hash(&out[start + ENTRY_HEAD..]);
+    out[start + 4..start + ENTRY_HEAD].copy_from_slice(&crc.to_le_bytes());
+}
+
+/// The bytes of a segment of the earlier `format` that holds `entries` of the current `layout`,
+/// each record written without its `cached` flag, the float those formats lack: what a learner
+/// of that format left.
 #[cfg(test)]
 pub(crate) fn earlier_segment(
     layout: TransitionLayout,
-    env_bounds: bool,
+    format: Format,
     entries: &[(SampleHead, &[f32])],
 ) -> Vec<u8> {
-    let format = if env_bounds {
-        Format::EnvBounds
-    } else {
-        Format::Untagged
-    };
     let mut bytes = header_bytes(layout, format).to_vec();
-    for (head, records) in entries {
-        let mut payload = Vec::new();
-        payload.extend(head.actor.to_le_bytes());
-        payload.extend(head.skipped.to_le_bytes());
-        payload.extend(head.actor_env_steps.to_le_bytes());
-        for record in records.chunks_exact(layout.stride()) {
-            for x in &record[..layout.cached()] {
-                payload.extend(x.to_le_bytes());
-            }
-        }
-        bytes.extend((payload.len() as u32).to_le_bytes());
-        bytes.extend(crc32fast::hash(&payload).to_le_bytes());
-        bytes.extend(payload);
+    for &(head, records) in entries {
+        let untagged: Vec<f32> = records
+            .chunks_exact(layout.stride())
+            .flat_map(|r| &r[..layout.cached()])
+            .copied()
+            .collect();
+        encode_entry(&mut bytes, head, &untagged);
     }
     bytes
 }
@@ -628,11 +623,7 @@ mod tests {
             let tmp = tempfile::tempdir().unwrap();
             let first = segment_path(tmp.path(), 0);
             let old = entry(0, 2);
-            let bytes = earlier_segment(
-                LAYOUT,
-                format == Format::EnvBounds,
-                &[(old.head, &old.records)],
-            );
+            let bytes = earlier_segment(LAYOUT, format, &[(old.head, &old.records)]);
             std::fs::write(&first, &bytes).unwrap();
 
             let (mut log, recovery) = ReplayLog::open(tmp.path(), LAYOUT, |_| {}).unwrap();

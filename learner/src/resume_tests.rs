@@ -180,7 +180,11 @@ fn a_log_of_the_first_format_is_restored_with_its_actions_in_units() {
     log.sync().unwrap();
     // What an actor of the first format and its learner left.
     let r = with_action(layout, records(layout, 0, 16, 2, None), 1.0);
-    let bytes = crate::replay_log::earlier_segment(layout, true, &[(head(0, 16), &r)]);
+    let bytes = crate::replay_log::earlier_segment(
+        layout,
+        crate::replay_log::Format::EnvBounds,
+        &[(head(0, 16), &r)],
+    );
     std::fs::write(bounds.path().join("segment-000000.log"), bytes).unwrap();
 
     let mut from_units = Learner::new(&config).unwrap();

@@ -1,5 +1,6 @@
 //! `cash-cache`: the policy store from the command line (list, show, insert from a run's
-//! checkpoint or copy from another store, remove), and queries to a running cache-server over its HTTP API.
+//! checkpoint or copy from another store, remove), and queries to a running cache-server over
+//! its HTTP API.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
