@@ -23,18 +23,27 @@ use cash::horizons::{run_rollout_horizon, trust_horizon};
 use cash::policy::NetworkKind;
 use cash::query::ONLINE_ID;
 use cash::store::Store;
-use cash_proto::config::{CashConfig, Selection};
-use cash_proto::services::CacheAnswer;
+use cash_proto::config::{CashConfig, FollowOnline, Selection};
+use cash_proto::services::{CacheAnswer, PlanClient};
 use cash_proto::RunConfig;
 use cash_sim::{Env, EnvSpec};
 use rand::rngs::StdRng;
 
-use crate::estimates::{CandidateSource, Continuation, Estimator, Settings};
+use crate::estimates::{CandidateSource, Continuation, Estimator, PlannedLead, Settings};
 use crate::policy::ActorPolicy;
 
 /// Asks the cache which policy ranks the candidates as their estimates do: `(state,
 /// candidates, estimates)` → the answer (the cache-server over iceoryx2, or a cache in tests).
 pub(crate) type Query<'a> = dyn FnMut(&[f32], &[f32], &[f64]) -> anyhow::Result<CacheAnswer> + 'a;
+
+/// The online policy as a decision sees it: the learner's network, the planner it acts through
+/// (none when it acts with π) and the actor's env steps (the planner's schedules).
+#[derive(Clone, Copy)]
+pub(crate) struct Online<'a> {
+    pub(crate) policy: &'a ActorPolicy,
+    pub(crate) planner: Option<&'a PlanClient>,
+    pub(crate) env_steps: u64,
+}
 
 /// Which policy an environment follows and for how much longer.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -175,20 +184,17 @@ impl Cash {
         }
     }
 
-    /// Decides which policy environment `e` (`env`, observing `obs`, after `env_steps` of the
-    /// actor) follows when its steps are up; `query` asks the cache. Returns the decision, if
-    /// one was taken. A failed query leaves the online policy in charge.
-    #[allow(clippy::too_many_arguments)]
+    /// Decides which policy environment `e` (`env`, observing `obs`) follows when its steps are
+    /// up; `query` asks the cache. Returns the decision, if one was taken. A failed query leaves
+    /// the online policy in charge.
     pub(crate) fn decide_if_due(
         &mut self,
-        e: usize,
-        env: &dyn Env,
-        obs: &[f32],
-        env_steps: u64,
-        policy: &ActorPolicy,
+        (e, env, obs): (usize, &dyn Env, &[f32]),
+        online: Online<'_>,
         rng: &mut StdRng,
         query: &mut Query<'_>,
     ) -> anyhow::Result<Option<Decision>> {
+        let (policy, env_steps) = (online.policy, online.env_steps);
         if self.following[e].steps_left > 0 {
             return Ok(None);
         }
@@ -203,7 +209,7 @@ impl Cash {
                 (candidates, estimates, sim, Choice::Ask)
             }
             Selection::Return => {
-                let (leads, returns, sim, chosen) = self.follow(&snapshot, obs, policy)?;
+                let (leads, returns, sim, chosen) = self.follow(&snapshot, obs, online)?;
                 (leads, returns, sim, Choice::Chosen(chosen))
             }
         };
@@ -257,15 +263,15 @@ impl Cash {
     }
 
     /// Decides for each environment `e` of `envs` (observing `obs`, `[E, obs_dim]`) that
-    /// `active(e)` names and whose steps are up ([`Cash::decide_if_due`], `ctx` the online
-    /// policy and the actor's env steps); `switched(e)` for each whose policy changed, whose
+    /// `active(e)` names and whose steps are up ([`Cash::decide_if_due`]); `switched(e)` for
+    /// each whose policy changed, whose
     /// planner warm start is from before the other policy acted. Training and the CASH agent's
     /// evaluation decide through it.
     pub(crate) fn decide_each(
         &mut self,
         (envs, obs): (&[Box<dyn Env>], &[f32]),
         active: impl Fn(usize) -> bool,
-        (policy, env_steps): (&ActorPolicy, u64),
+        online: Online<'_>,
         (rng, query): (&mut StdRng, &mut Query<'_>),
         mut switched: impl FnMut(usize),
     ) -> anyhow::Result<()> {
@@ -273,7 +279,7 @@ impl Cash {
         for e in (0..envs.len()).filter(|&e| active(e)) {
             let before = self.following(e);
             let state = &obs[e * o..(e + 1) * o];
-            self.decide_if_due(e, envs[e].as_ref(), state, env_steps, policy, rng, query)?;
+            self.decide_if_due((e, envs[e].as_ref(), state), online, rng, query)?;
             if before != self.following(e) {
                 switched(e);
             }
@@ -362,15 +368,27 @@ impl Cash {
     }
 
     /// `cash.selection = "return"`: every policy, the online one first, followed by its mean
-    /// for m steps from `snapshot`, then π's mean to n, bootstrapped with V₀. Returns each
-    /// policy's first action at `obs` (`[P, act_dim]`, the log's candidates), the returns, the
-    /// env steps simulated and the id of the highest return (the first of equal ones).
+    /// for m steps from `snapshot` (the online one through the planner with `cash.follow_online
+    /// = "planner"`), then π's mean to n, bootstrapped with V₀. Returns each policy's first
+    /// action at `obs` by its mean (`[P, act_dim]`, the log's candidates: π's for the online
+    /// one), the returns, the env steps simulated and the id of the highest return (the first
+    /// of equal ones).
     fn follow(
         &mut self,
         snapshot: &[f64],
         obs: &[f32],
-        policy: &ActorPolicy,
+        online: Online<'_>,
     ) -> anyhow::Result<(Vec<f32>, Vec<f64>, u64, u64)> {
+        let policy = online.policy;
+        let planned = match (self.config.follow_online, online.planner) {
+            (FollowOnline::Planner, Some(client)) => Some(PlannedLead::new(
+                client,
+                policy,
+                online.env_steps,
+                self.act_dim,
+            )),
+            _ => None,
+        };
         // The store's fields borrowed apart from the estimator's, which the rollouts change.
         let (store, kind) = (&self.store, &self.online_kind);
         let mut ids = vec![ONLINE_ID];
@@ -384,6 +402,9 @@ impl Cash {
         let mut leads = Vec::with_capacity(leaders.len() * self.act_dim);
         for p in &leaders {
             leads.extend(p.mean_actions(obs, 1)?);
+        }
+        if let Some(planned) = &planned {
+            leaders[0] = planned;
         }
         let s = self.settings;
         let (returns, sim) = self.estimator.follow(
@@ -506,6 +527,15 @@ pub(crate) mod tests {
     use cash_proto::config::{ActorMode, Algorithm, EnvId};
     use cash_proto::TransitionLayout;
     use rand::SeedableRng;
+
+    /// The online policy acting without a planner, at env step 0.
+    fn online(policy: &ActorPolicy) -> Online<'_> {
+        Online {
+            policy,
+            planner: None,
+            env_steps: 0,
+        }
+    }
 
     /// Walker2d-v5 at action repeat 2, TD-MPC in mode `cash`: K = 5, n = `rollout_steps`, m = 3.
     pub(crate) fn walker_config(rollout_steps: usize) -> RunConfig {
@@ -639,7 +669,12 @@ pub(crate) mod tests {
         };
         for step in 0..7 {
             let decided = cash
-                .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut failing)
+                .decide_if_due(
+                    (0, env.as_ref(), &obs),
+                    online(&policy),
+                    &mut rng,
+                    &mut failing,
+                )
                 .unwrap();
             // trust_steps = 3: decisions at steps 0, 3 and 6.
             assert_eq!(decided.is_some(), step % 3 == 0, "step {step}");
@@ -660,7 +695,12 @@ pub(crate) mod tests {
         // A new episode decides at once.
         cash.episode_started(0);
         assert!(cash
-            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut failing)
+            .decide_if_due(
+                (0, env.as_ref(), &obs),
+                online(&policy),
+                &mut rng,
+                &mut failing
+            )
             .unwrap()
             .is_some());
         // An answer naming a policy this actor's store does not hold leaves online in charge.
@@ -674,7 +714,12 @@ pub(crate) mod tests {
             })
         };
         let d = cash
-            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut unknown)
+            .decide_if_due(
+                (0, env.as_ref(), &obs),
+                online(&policy),
+                &mut rng,
+                &mut unknown,
+            )
             .unwrap()
             .unwrap();
         assert_eq!((d.chosen, cash.following(0)), (ONLINE_ID, ONLINE_ID));
@@ -783,7 +828,12 @@ pub(crate) mod tests {
             panic!("the cache-server is not asked")
         };
         let d = cash
-            .decide_if_due(0, env.as_ref(), &obs, 0, &policy, &mut rng, &mut not_asked)
+            .decide_if_due(
+                (0, env.as_ref(), &obs),
+                online(&policy),
+                &mut rng,
+                &mut not_asked,
+            )
             .unwrap()
             .unwrap();
         assert_eq!(d.estimates.len(), 3, "online, copy, other");

@@ -3,8 +3,12 @@
 //! them against the true returns with settings the run's config does not fix ([`Settings`]), so
 //! that what it measures is the estimator the actor uses.
 
+use std::cell::Cell;
+
 use cash::policy::CachedPolicy;
 use cash_proto::config::EnvId;
+use cash_proto::messages::PlanPurpose;
+use cash_proto::services::PlanClient;
 use cash_proto::RunConfig;
 use cash_sim::{Env, EnvSpec};
 use rand::rngs::StdRng;
@@ -40,6 +44,60 @@ impl Continuation for CachedPolicy {
 
     fn values(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f64>> {
         Ok(CachedPolicy::values(self, obs, k)?)
+    }
+}
+
+/// The online policy as it acts through the planner, followed on a scratch copy (`cash.
+/// follow_online = "planner"`): each step is a plan of [`PlanPurpose::Rollout`], whose warm start
+/// the planner keeps apart from the real environments' and drops at the rollout's first step.
+/// Its values are π's. A plan that fails is replaced by π's mean for that step, as acting does.
+pub(crate) struct PlannedLead<'a> {
+    client: &'a PlanClient,
+    policy: &'a ActorPolicy,
+    /// The actor's env steps (the planner's horizon and std schedules).
+    env_steps: u64,
+    act_dim: usize,
+    /// Whether the next plan is the rollout's first.
+    first: Cell<bool>,
+}
+
+impl<'a> PlannedLead<'a> {
+    pub(crate) fn new(
+        client: &'a PlanClient,
+        policy: &'a ActorPolicy,
+        env_steps: u64,
+        act_dim: usize,
+    ) -> Self {
+        Self {
+            client,
+            policy,
+            env_steps,
+            act_dim,
+            first: Cell::new(true),
+        }
+    }
+}
+
+impl Continuation for PlannedLead<'_> {
+    fn mean_actions(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f32>> {
+        let reset = if self.first.replace(false) {
+            u32::MAX >> (32 - k)
+        } else {
+            0
+        };
+        let mut unit = vec![0.0f32; k * self.act_dim];
+        let (purpose, timeout) = (PlanPurpose::Rollout, crate::PLAN_TIMEOUT);
+        match (self.client).plan(obs, reset, purpose, self.env_steps, &mut unit, timeout) {
+            Ok(_) => Ok(unit),
+            Err(e) => {
+                tracing::warn!(error = %e, "no plan for a rollout; following π's mean");
+                self.policy.mean_actions(obs, k)
+            }
+        }
+    }
+
+    fn values(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f64>> {
+        ActorPolicy::values(self.policy, obs, k)
     }
 }
 

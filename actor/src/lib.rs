@@ -17,7 +17,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use cash_proto::config::{ActorMode, HostRole};
-use cash_proto::messages::MAX_ACTORS;
+use cash_proto::messages::{PlanPurpose, MAX_ACTORS};
 use cash_proto::process::{share, ProcessArgs, LEARNING_FINISHED};
 use cash_proto::services::{
     self, CacheClient, Ipc, MetricsOut, ParamsIn, PlanClient, Sizing, TransitionsOut,
@@ -31,8 +31,8 @@ use iceoryx2::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use cash_mode::Cash;
 pub use cash_mode::CashTotals;
+use cash_mode::{Cash, Online};
 pub use estimates::{CandidateSource, Settings};
 use policy::ActorPolicy;
 
@@ -47,7 +47,7 @@ const FRESH_COUNT_WAIT: Duration = Duration::from_secs(10);
 /// Longest sleep while waiting for budget, after which the actor checks for termination again.
 const BUDGET_WAIT: Duration = Duration::from_millis(500);
 /// Longest wait for the planner's answer before the actor acts with the policy network instead.
-const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
+pub(crate) const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// What an actor did, returned when it finishes.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -634,7 +634,7 @@ fn online_actions(
         match client.plan(
             &batch.obs,
             mask,
-            true,
+            PlanPurpose::Train,
             env_steps,
             &mut batch.unit,
             PLAN_TIMEOUT,
@@ -668,7 +668,11 @@ fn cash_actions(
     cash.decide_each(
         (&batch.envs, &batch.obs),
         all,
-        (policy, env_steps),
+        Online {
+            policy,
+            planner,
+            env_steps,
+        },
         (rng, query),
         |e| just_reset[e] = true,
     )?;
@@ -855,7 +859,11 @@ fn evaluate(
         if let Some((cash, query)) = &mut agent {
             // Decisions first: an environment handed back to the online policy plans afresh.
             let active = |e: usize| running[e];
-            let ctx = (policy, env_steps);
+            let ctx = Online {
+                policy,
+                planner,
+                env_steps,
+            };
             cash.decide_each((&envs, &obs), active, ctx, (rng, *query), |e| {
                 mask |= 1 << e
             })?;
@@ -863,8 +871,16 @@ fn evaluate(
         // In planner mode the evaluation acts on the plan without exploration noise; a finished
         // episode's environment stays in the request (frozen) so that every environment keeps its
         // warm start, and its plan is ignored.
-        let planned = planner
-            .map(|client| client.plan(&obs, mask, false, env_steps, &mut unit, PLAN_TIMEOUT));
+        let planned = planner.map(|client| {
+            client.plan(
+                &obs,
+                mask,
+                PlanPurpose::Evaluate,
+                env_steps,
+                &mut unit,
+                PLAN_TIMEOUT,
+            )
+        });
         match planned {
             Some(Ok(_)) => spec.to_bounds(&unit, &mut actions),
             Some(Err(e)) => {

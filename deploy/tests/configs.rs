@@ -36,6 +36,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "cash-dmc-walker-run-known-bc",
             "cash-dmc-walker-run-known-bc-cached",
             "cash-dmc-walker-run-transfer",
+            "cash-dmc-walker-run-transfer-planned",
             "cash-dmc-walker-walk-transfer",
             "cash-pendulum",
             "crossq-humanoid",

@@ -5,8 +5,11 @@
 //! environments, so the plan requests must be sized for them), the cache-server serves beside
 //! them, and the run ends cleanly. Then the same run in mode `cash` with that run's policy in the
 //! store: each actor decides through the cache-server, the online policy acting through the
-//! planner. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
+//! planner; and once more choosing by return, the online policy followed through the planner in
+//! its rollouts. A tiny model keeps it to seconds; whether TD-MPC learns is for the runs in
 //! docs/results.md.
+
+use std::path::{Path, PathBuf};
 
 use cash::store::Store;
 
@@ -41,13 +44,7 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         assert!(last.contains(field), "`{field}` missing from {last}");
     }
     let run = tmp.path().join("runs").join(&run_id);
-    let planner_log = std::fs::read_to_string(run.join("logs/planner.jsonl")).unwrap();
-    let answered: u64 = planner_log
-        .rsplit("answered: ")
-        .next()
-        .and_then(|s| s.split(',').next())
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("no planner summary in {planner_log}"));
+    let answered = planner_count(&run, "answered");
     // (800 − 300 seed steps) / 2 envs per request, over both actors, plus evaluation steps.
     assert!(answered >= 200, "the planner answered {answered} requests");
     let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
@@ -93,23 +90,12 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         "dir = \"{}\"\n[cash]\ncandidates = 4\nrollout_steps = 3\ntrust_steps = 5\n",
         store.display()
     );
-    let config = smoke_config(tmp.path(), "cash", 800, &extra);
-    let cash_id = format!("tcash{}", std::process::id());
-    let (stdout, _) = common::run_to_end(&config, &cash_id);
-    assert!(stdout.contains("0 restarts"), "{stdout}");
-    let cash_run = tmp.path().join("runs").join(&cash_id);
+    let (cash_run, logs) = run_cash(tmp.path(), &extra, "tcash");
     let mut stored_decisions = 0;
-    for actor in 0..2 {
-        let log =
-            std::fs::read_to_string(cash_run.join(format!("cash-decisions-{actor}.csv"))).unwrap();
-        let rows: Vec<Vec<&str>> = log
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').collect())
-            .collect();
+    for (actor, rows) in logs.iter().enumerate() {
         // (400 − 150 seed steps per actor) / 2 envs, a decision every 5 steps of each env.
         assert!(rows.len() >= 40, "actor {actor}: {} decisions", rows.len());
-        for r in &rows {
+        for r in rows {
             let chosen: u64 = r[2].parse().unwrap();
             assert!(chosen == 0 || chosen == stored, "{r:?}");
             assert_eq!(r[8], "5", "m as configured: {r:?}");
@@ -128,8 +114,12 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
         cached + 2 >= stored_decisions && cached <= 5 * stored_decisions,
         "{cached} transitions marked cached for {stored_decisions} decisions for the stored policy"
     );
-    let planner_log = std::fs::read_to_string(cash_run.join("logs/planner.jsonl")).unwrap();
-    assert!(planner_log.contains("answered: "), "{planner_log}");
+    assert!(planner_count(&cash_run, "answered") > 0);
+    assert_eq!(
+        planner_count(&cash_run, "rollout_envs_planned"),
+        0,
+        "the Kendall ranking's rollouts follow π's mean, not the planner"
+    );
     // Each evaluation measures the online policy and then the CASH agent (cash.evaluate_agent).
     let csv = std::fs::read_to_string(cash_run.join("metrics.csv")).unwrap();
     let returns = |kind: &str| -> Vec<f64> {
@@ -146,4 +136,57 @@ fn a_tdmpc_run_plans_trains_and_finishes_then_cash_decides_through_the_cache() {
     );
     assert_eq!(online.len(), agent.len(), "{csv}");
     assert!(agent.iter().all(|r| r.is_finite()), "{csv}");
+
+    // The return rule with the online policy followed as it acts, through the planner: every
+    // decision's rollout of it asks for plans of its own, min(m, n) = 3 of them unless the
+    // episode ends within them.
+    let rule = format!("{extra}selection = \"return\"\nfollow_online = \"planner\"\n");
+    let (return_run, logs) = run_cash(tmp.path(), &rule, "tcashret");
+    let mut decisions = 0;
+    for r in logs.iter().flatten() {
+        let chosen: u64 = r[2].parse().unwrap();
+        assert!(chosen == 0 || chosen == stored, "{r:?}");
+        assert!(
+            r[3].is_empty(),
+            "the return rule asks no cache-server: {r:?}"
+        );
+        decisions += 1;
+    }
+    assert!(decisions >= 40, "{decisions} decisions");
+    // Training decisions are logged, the CASH agent's evaluation ones are not: at least 3 plans
+    // a logged decision but for those cut short by an episode's end.
+    let planned = planner_count(&return_run, "rollout_envs_planned");
+    assert!(
+        planned + 3 * 8 >= 3 * decisions,
+        "{planned} rollout plans for {decisions} decisions"
+    );
+}
+
+/// A CASH smoke run with `extra` settings, its id `tag` and the test's pid: its directory, which
+/// it has left with 0 restarts, and the rows of each of its two actors' decision logs.
+fn run_cash(tmp: &Path, extra: &str, tag: &str) -> (PathBuf, Vec<Vec<Vec<String>>>) {
+    let config = smoke_config(tmp, "cash", 800, extra);
+    let id = format!("{tag}{}", std::process::id());
+    let (stdout, _) = common::run_to_end(&config, &id);
+    assert!(stdout.contains("0 restarts"), "{stdout}");
+    let run = tmp.join("runs").join(&id);
+    let logs = (0..2)
+        .map(|actor| {
+            let log =
+                std::fs::read_to_string(run.join(format!("cash-decisions-{actor}.csv"))).unwrap();
+            let row = |l: &str| l.split(',').map(str::to_owned).collect();
+            log.lines().skip(1).map(row).collect()
+        })
+        .collect();
+    (run, logs)
+}
+
+/// A count of the planner's summary (`field: N` in the log line of its stop) in `run`'s log.
+fn planner_count(run: &Path, field: &str) -> u64 {
+    let log = std::fs::read_to_string(run.join("logs/planner.jsonl")).unwrap();
+    log.rsplit(&format!("{field}: "))
+        .next()
+        .and_then(|s| s.split([',', ' ', '}']).next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no `{field}` in the planner's summary: {log}"))
 }

@@ -27,6 +27,7 @@ use cash_model::{Device, Tensor};
 use cash_planner::mppi::{plan, PlanStep};
 use cash_planner::sampling::WarmStart;
 use cash_proto::config::{PlannerConfig, TdmpcConfig};
+use cash_proto::messages::PlanPurpose;
 use cash_proto::services::{self, ParamsOut, PlanClient, Sizing};
 use cash_proto::{ParamsHeader, RunScope};
 use rand::rngs::StdRng;
@@ -113,7 +114,10 @@ fn actor_process(index: u32, run_id: &str, seconds: f64) {
     let (start, mut decisions) = (Instant::now(), 0usize);
     while start.elapsed().as_secs_f64() < seconds {
         let timeout = Duration::from_secs(60);
-        if client.plan(&obs, 0, true, 0, &mut actions, timeout).is_ok() {
+        if client
+            .plan(&obs, 0, PlanPurpose::Train, 0, &mut actions, timeout)
+            .is_ok()
+        {
             decisions += ACTOR_ENVS;
         }
     }
@@ -162,7 +166,14 @@ fn service(model: &WorldModel) -> (f64, f64) {
     );
     let ready = (0..600).any(|_| {
         params.send(header, &values).unwrap();
-        let answered = probe.plan(&obs, 0, true, 0, &mut actions, Duration::from_secs(30));
+        let answered = probe.plan(
+            &obs,
+            0,
+            PlanPurpose::Train,
+            0,
+            &mut actions,
+            Duration::from_secs(30),
+        );
         answered.is_ok() || {
             std::thread::sleep(Duration::from_millis(100));
             false

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use cash_model::flat;
-use cash_proto::messages::PlanRefusal;
+use cash_proto::messages::{PlanPurpose, PlanRefusal};
 use cash_proto::process::ProcessArgs;
 use cash_proto::services::{self, Ipc, ParamsIn, PlanRequest, PlanServer, Sizing};
 use cash_proto::{check_finite, RunConfig, RunScope};
@@ -31,6 +31,8 @@ pub struct PlannerSummary {
     pub batches: u64,
     /// Environments planned over all batches.
     pub envs_planned: u64,
+    /// Of those, the ones planned for CASH rollouts ([`PlanPurpose::Rollout`]).
+    pub rollout_envs_planned: u64,
     /// Parameter sets loaded.
     pub params_loaded: u64,
 }
@@ -143,9 +145,9 @@ struct Batcher<'c> {
     params_version: u64,
     /// Threads for a group of evaluation requests (`planner.eval_threads` resolved at start).
     eval_threads: usize,
-    /// Warm start of every (actor, environment, exploring) seen: an actor's evaluation episodes
-    /// plan apart from its training environments.
-    warm: HashMap<(u32, u32, bool), WarmStart>,
+    /// Warm start of every (actor, environment, purpose) seen: an actor's evaluation episodes
+    /// and CASH rollouts plan apart from its training environments.
+    warm: HashMap<(u32, u32, PlanPurpose), WarmStart>,
     summary: PlannerSummary,
 }
 
@@ -178,13 +180,19 @@ impl Batcher<'_> {
                 None => valid.push(request),
             }
         }
-        // Training requests explore, evaluation ones do not: one batched call for each kind.
-        let (explore, exploit): (Vec<_>, Vec<_>) = valid
-            .into_iter()
-            .partition(|r| r.user_header().explore != 0);
-        for (group, explore) in [(explore, true), (exploit, false)] {
+        // Training requests explore, the others do not: one batched call for each purpose.
+        // `validate` has refused unknown purposes.
+        for purpose in [
+            PlanPurpose::Train,
+            PlanPurpose::Evaluate,
+            PlanPurpose::Rollout,
+        ] {
+            let group: Vec<_>;
+            (group, valid) = valid
+                .into_iter()
+                .partition(|r| r.user_header().purpose == purpose as u32);
             if !group.is_empty() {
-                self.plan_group(server, group, explore)?;
+                self.plan_group(server, group, purpose)?;
             }
         }
         server.notify_answered();
@@ -196,8 +204,9 @@ impl Batcher<'_> {
         &mut self,
         server: &PlanServer,
         group: Vec<PlanRequest>,
-        explore: bool,
+        purpose: PlanPurpose,
     ) -> anyhow::Result<()> {
+        let explore = purpose.explores();
         // One row per environment of every request; their warm starts in the same order.
         let horizon = self.method.horizon(self.config);
         let act_dim = self.act_dim;
@@ -209,7 +218,7 @@ impl Batcher<'_> {
             let h = request.user_header();
             obs.extend_from_slice(request.payload());
             for e in 0..h.envs {
-                let key = (h.actor, e, explore);
+                let key = (h.actor, e, purpose);
                 let seed = self.config.run.seed ^ (u64::from(h.actor) << 32) ^ u64::from(e);
                 let mut w = self
                     .warm
@@ -227,14 +236,21 @@ impl Batcher<'_> {
         let actor_steps = group.iter().map(|r| r.user_header().env_steps).max();
         let run_steps = actor_steps.unwrap_or(0) * self.config.actor.count as u64;
         let rows = keys.len();
-        // Evaluation requests may use every core: see `planner.eval_threads`.
-        let threads = if explore { 1 } else { self.eval_threads };
+        // Evaluation requests may use every core: see `planner.eval_threads`. A CASH rollout's
+        // plans come one at a time beside training, which has the cores.
+        let threads = match purpose {
+            PlanPurpose::Evaluate => self.eval_threads,
+            PlanPurpose::Train | PlanPurpose::Rollout => 1,
+        };
         let actions =
             self.method
                 .plan(self.config, &obs, &mut batch, (run_steps, explore), threads)?;
         self.warm.extend(keys.iter().copied().zip(batch));
         self.summary.batches += 1;
         self.summary.envs_planned += rows as u64;
+        if purpose == PlanPurpose::Rollout {
+            self.summary.rollout_envs_planned += rows as u64;
+        }
         let mut row = 0;
         for request in group {
             let envs = request.user_header().envs as usize;

@@ -9,6 +9,7 @@ use std::time::Duration;
 use cash_model::flat;
 use cash_model::tdmpc::{TdmpcShape, WorldModel};
 use cash_model::Device;
+use cash_proto::messages::PlanPurpose;
 use cash_proto::services::{self, ParamsOut, PlanClient, Sizing};
 use cash_proto::{ParamsHeader, RunConfig, RunScope};
 
@@ -42,6 +43,8 @@ iterations = 2
 horizon = 3
 elites = 8
 policy_trajectories = 4
+# One thread for evaluations too, so that their plans and a rollout's are computed alike.
+eval_threads = 1
 "#,
         runs.display()
     )
@@ -59,7 +62,14 @@ impl Drop for Planner {
 fn request(client: &PlanClient, value: f32, actions: &mut [f32]) -> Result<u64, String> {
     let obs: Vec<f32> = (0..ENVS * OBS).map(|i| value + i as f32 * 0.01).collect();
     client
-        .plan(&obs, 0b1, true, 0, actions, Duration::from_secs(20))
+        .plan(
+            &obs,
+            0b1,
+            PlanPurpose::Train,
+            0,
+            actions,
+            Duration::from_secs(20),
+        )
         .map(|a| a.params_version)
         .map_err(|e| e.to_string())
 }
@@ -172,11 +182,36 @@ fn the_planner_answers_concurrent_actors_and_refuses_bad_requests() {
     let mut obs = vec![0.5f32; ENVS * OBS];
     obs[4] = f32::NAN;
     let err = client
-        .plan(&obs, 0, true, 0, &mut actions, Duration::from_secs(20))
+        .plan(
+            &obs,
+            0,
+            PlanPurpose::Train,
+            0,
+            &mut actions,
+            Duration::from_secs(20),
+        )
         .unwrap_err()
         .to_string();
     assert!(err.contains("NonFinite"), "{err}");
     assert!(request(&client, 0.3, &mut actions).is_ok());
+
+    // 6. Each purpose plans from warm starts of its own: rollout plans interleaved with an
+    // evaluation's are the evaluation's exactly (no exploration noise; a first plan of either
+    // starts from a fresh warm start with the same seed), and neither moves the other.
+    let plan = |purpose: PlanPurpose, value: f32| -> Vec<f32> {
+        let obs: Vec<f32> = (0..ENVS * OBS).map(|i| value + i as f32 * 0.01).collect();
+        let mut actions = vec![0.0f32; ENVS * ACT];
+        client
+            .plan(&obs, 0, purpose, 0, &mut actions, Duration::from_secs(20))
+            .unwrap();
+        actions
+    };
+    let (evaluate, rollout) = (PlanPurpose::Evaluate, PlanPurpose::Rollout);
+    let first = (plan(evaluate, 0.4), plan(rollout, 0.4));
+    assert_eq!(first.0, first.1, "a rollout plans as an evaluation does");
+    let second = (plan(evaluate, 0.5), plan(rollout, 0.5));
+    assert_eq!(second.0, second.1, "and from a warm start of its own");
+    assert_ne!(first.0, second.0, "the plans follow the observations");
     drop(params);
     drop(client);
     drop(node);

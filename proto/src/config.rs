@@ -53,7 +53,7 @@ mod planner;
 mod preset;
 mod sac;
 mod tdmpc;
-pub use cash::{CashConfig, OnlineActs, Selection};
+pub use cash::{CashConfig, FollowOnline, OnlineActs, Selection};
 pub use link::{HostRole, LinkConfig, LINKABLE};
 pub use loop_sac::LoopConfig;
 pub use planner::PlannerConfig;
@@ -911,6 +911,20 @@ mod tests {
         let following = format!("{serving}[cash]\nselection = \"return\"\ntrust_steps = 10\n");
         let config = RunConfig::parse(&following, "c.toml").unwrap();
         assert_eq!(config.cash.selection, Selection::Return);
+        assert_eq!(config.cash.follow_online, FollowOnline::Prior);
+        let planned = format!("{following}follow_online = \"planner\"\n");
+        let config = RunConfig::parse(&planned, "c.toml").unwrap();
+        assert_eq!(config.cash.follow_online, FollowOnline::Planner);
+        // Following the planner needs the return rule and the planner process.
+        for (rule, names) in [
+            ("selection = \"kendall\"", "return"),
+            ("selection = \"return\"\nonline = \"policy\"", "cash.online"),
+        ] {
+            let text =
+                format!("{serving}[cash]\ntrust_steps = 10\n{rule}\nfollow_online = \"planner\"\n");
+            let e = err(&text);
+            assert!(e.contains("cash.follow_online") && e.contains(names), "{e}");
+        }
     }
 
     #[test]

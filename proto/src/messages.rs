@@ -8,8 +8,9 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every layout in this module; bump it whenever one of them changes (4: a
 /// transition's action is in [-1, 1], as decided, not in the environment's bounds; 5: a
-/// transition says whether a cached policy chose its action).
-pub const LAYOUT_VERSION: u32 = 5;
+/// transition says whether a cached policy chose its action; 6: a plan request says what it is for,
+/// [`PlanPurpose`], where it said only whether to explore).
+pub const LAYOUT_VERSION: u32 = 6;
 
 /// Most actors a run may have (the params header counts env steps per actor).
 pub const MAX_ACTORS: usize = 32;
@@ -395,6 +396,34 @@ impl MetricsSample {
 /// Environments one plan request may hold (one bit each in [`PlanRequestHeader::reset_mask`]).
 pub const MAX_PLAN_ENVS: usize = 32;
 
+/// What a plan request is for. Each purpose keeps its own warm starts in the planner, so that
+/// an actor's evaluation episodes and its CASH rollouts never move the plans of its training
+/// environments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PlanPurpose {
+    /// Act on the plan (an evaluation episode).
+    Evaluate = 0,
+    /// Add the plan's std as exploration noise (a training step).
+    Train = 1,
+    /// Act on the plan in a rollout on a scratch copy of an environment (CASH's
+    /// `cash.follow_online = "planner"`): what the online policy would do if it were followed.
+    Rollout = 2,
+}
+
+impl PlanPurpose {
+    /// The purpose a header's `purpose` field names, or `None` for an unknown value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        [Self::Evaluate, Self::Train, Self::Rollout]
+            .into_iter()
+            .find(|p| *p as u32 == v)
+    }
+
+    /// Whether the planner adds its std as exploration noise.
+    pub fn explores(self) -> bool {
+        self == Self::Train
+    }
+}
+
 /// Header of a plan request: the observations of one actor's environment batch.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -410,8 +439,8 @@ pub struct PlanRequestHeader {
     pub reset_mask: u32,
     /// Requesting actor.
     pub actor: u32,
-    /// 1: add the plan's std as exploration noise (training); 0: act on the plan (evaluation).
-    pub explore: u32,
+    /// What the plans are for: a [`PlanPurpose`] as its `u32`.
+    pub purpose: u32,
     /// The actor's env steps so far (for the planner's horizon and std schedules).
     pub env_steps: u64,
 }
@@ -427,6 +456,12 @@ impl PlanRequestHeader {
             "envs (1 to MAX_PLAN_ENVS)",
             1,
             u64::from((1..=MAX_PLAN_ENVS).contains(&(self.envs as usize))),
+        )?;
+        expect(
+            S,
+            "purpose (0 evaluate, 1 train, 2 rollout)",
+            1,
+            u64::from(PlanPurpose::from_u32(self.purpose).is_some()),
         )?;
         expect(
             S,
@@ -560,6 +595,27 @@ mod tests {
         assert!(params.validate(42, 10, 10).is_ok());
         let err = params.validate(43, 10, 10).unwrap_err();
         assert!(err.to_string().contains("layout_hash"), "{err}");
+
+        // A plan request names its purpose; an unknown one is refused by name.
+        let plan = PlanRequestHeader {
+            layout_version: LAYOUT_VERSION,
+            obs_dim: 3,
+            envs: 2,
+            purpose: PlanPurpose::Rollout as u32,
+            ..Default::default()
+        };
+        assert!(plan.validate(3, 6).is_ok());
+        for p in [
+            PlanPurpose::Evaluate,
+            PlanPurpose::Train,
+            PlanPurpose::Rollout,
+        ] {
+            assert_eq!(PlanPurpose::from_u32(p as u32), Some(p));
+            assert_eq!(p.explores(), p == PlanPurpose::Train);
+        }
+        let unknown = PlanRequestHeader { purpose: 3, ..plan };
+        let err = unknown.validate(3, 6).unwrap_err();
+        assert!(err.to_string().contains("purpose"), "{err}");
     }
 
     #[test]

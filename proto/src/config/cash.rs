@@ -32,6 +32,22 @@ pub enum Selection {
     Return,
 }
 
+/// What the return rule's rollouts follow for the online policy's m steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FollowOnline {
+    /// π's mean, as every continuation is (the runs of docs/cash-study.md up to its sixth
+    /// reading).
+    #[default]
+    Prior,
+    /// The planner, as the online policy acts when chosen with `cash.online = "planner"`: each of
+    /// the m steps is a plan of its own (the planner keeps a rollout's warm start apart from the
+    /// real environments'). Where the planner does much better than π's mean, following π's mean
+    /// undervalues the online policy against the cached ones (docs/cash-study.md, the seventh
+    /// reading). Costs min(m, n) plans a decision.
+    Planner,
+}
+
 /// The CASH control loop of actor mode `cash`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -66,6 +82,9 @@ pub struct CashConfig {
     /// `"kendall"` (default, the paper's) or `"return"`: how a decision chooses (see
     /// [`Selection`]).
     pub selection: Selection,
+    /// `"prior"` (default) or `"planner"`: what `selection = "return"` follows for the online
+    /// policy's m steps (see [`FollowOnline`]).
+    pub follow_online: FollowOnline,
     /// Every evaluation also measures the CASH agent itself (metrics.csv rows `eval_cash`):
     /// deterministic episodes that decide between the online and the cached policies as
     /// training does, beside the online policy's own evaluation (rows `eval`). The first says
@@ -88,6 +107,7 @@ impl Default for CashConfig {
             online: OnlineActs::Planner,
             query_timeout_ms: 5000,
             selection: Selection::Kendall,
+            follow_online: FollowOnline::Prior,
             evaluate_agent: true,
         }
     }
@@ -129,6 +149,16 @@ impl CashConfig {
                 "trust_steps",
                 "must be ≥ 1 with cash.selection = \"return\": each policy is followed for m = \
                  trust_steps steps in its rollout (Lemma 3's m needs the Kendall ranking's ε)"
+                    .into(),
+            );
+        }
+        if self.follow_online == FollowOnline::Planner
+            && (self.selection != Selection::Return || self.online != OnlineActs::Planner)
+        {
+            return fail(
+                "follow_online",
+                "\"planner\" needs cash.selection = \"return\" (only its rollouts follow a \
+                 policy) and cash.online = \"planner\" (the planner process must run)"
                     .into(),
             );
         }

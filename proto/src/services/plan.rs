@@ -5,7 +5,9 @@ use std::time::Duration;
 
 use super::rpc::{Request, RpcClient, RpcServer, RpcSpec};
 use super::{Ipc, ServiceError, Sizing, WakeListener};
-use crate::messages::{PlanRefusal, PlanRequestHeader, PlanResponseHeader, MAX_PLAN_ENVS};
+use crate::messages::{
+    PlanPurpose, PlanRefusal, PlanRequestHeader, PlanResponseHeader, MAX_PLAN_ENVS,
+};
 use iceoryx2::prelude::Node;
 
 /// Service name of the plan service.
@@ -72,7 +74,7 @@ impl PlanClient {
         &self,
         obs: &[f32],
         reset_mask: u32,
-        explore: bool,
+        purpose: PlanPurpose,
         env_steps: u64,
         actions: &mut [f32],
         timeout: Duration,
@@ -93,7 +95,7 @@ impl PlanClient {
             envs: envs as u32,
             reset_mask,
             actor: self.actor,
-            explore: u32::from(explore),
+            purpose: purpose as u32,
             env_steps,
         };
         self.rpc.call(
