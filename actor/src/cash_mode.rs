@@ -779,7 +779,7 @@ pub(crate) mod tests {
             panic!("no decision is due")
         };
         let mut act_and_step = |cash: &mut Cash, batch: &mut crate::Batch| {
-            let ctx = (&policy, None, 0);
+            let ctx = online(&policy);
             crate::cash_actions(cash, batch, &spec, ctx, &mut not_asked, &mut rng).unwrap();
             let mut out = crate::Recorder::new(layout, 0, 1);
             let before = batch.obs.clone();

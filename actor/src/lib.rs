@@ -452,23 +452,20 @@ impl<'a> Actor<'a> {
             self.batch.cached.fill(false);
             return Ok(());
         }
-        let planner = self.planner.as_ref();
+        let online = Online {
+            policy: &self.policy,
+            planner: self.planner.as_ref(),
+            env_steps,
+        };
         if let Some((cash, client)) = &mut self.cash {
             let timeout = Duration::from_millis(self.config.cash.query_timeout_ms);
             let mut query = |state: &[f32], candidates: &[f32], estimates: &[f64]| {
                 Ok(client.query(state, candidates, estimates, timeout)?)
             };
-            let ctx = (&self.policy, planner, env_steps);
             let (batch, spec, rng) = (&mut self.batch, &self.spec, &mut self.rng);
-            cash_actions(cash, batch, spec, ctx, &mut query, rng)
+            cash_actions(cash, batch, spec, online, &mut query, rng)
         } else {
-            online_actions(
-                &mut self.batch,
-                &self.policy,
-                planner,
-                env_steps,
-                &mut self.rng,
-            )
+            online_actions(&mut self.batch, online, &mut self.rng)
         }
     }
 
@@ -499,7 +496,11 @@ impl<'a> Actor<'a> {
         }
         self.next_eval += every;
         let env_steps = self.summary.env_steps;
-        let online = (&self.policy, self.planner.as_ref(), env_steps);
+        let online = Online {
+            policy: &self.policy,
+            planner: self.planner.as_ref(),
+            env_steps,
+        };
         let (mean, length) =
             evaluate(self.config, online, None, &mut self.eval_rng).context("evaluation")?;
         self.send_evaluation(MetricKind::Eval, mean, length);
@@ -623,9 +624,11 @@ fn await_fresh_count(
 /// `batch.just_reset` drop their warm starts), or from π when there is no planner or no plan.
 fn online_actions(
     batch: &mut Batch,
-    policy: &ActorPolicy,
-    planner: Option<&PlanClient>,
-    env_steps: u64,
+    Online {
+        policy,
+        planner,
+        env_steps,
+    }: Online<'_>,
     rng: &mut StdRng,
 ) -> anyhow::Result<()> {
     let n_envs = batch.envs.len();
@@ -652,34 +655,25 @@ fn online_actions(
 }
 
 /// Mode `cash`: each environment whose steps are up decides which policy it follows, then the
-/// online policy acts for those that follow it and each cached policy for its own. `ctx` is the
-/// online policy, the planner and the actor's env steps.
+/// online policy acts for those that follow it and each cached policy for its own.
 fn cash_actions(
     cash: &mut Cash,
     batch: &mut Batch,
     spec: &cash_sim::EnvSpec,
-    (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
+    online: Online<'_>,
     query: &mut cash_mode::Query<'_>,
     rng: &mut StdRng,
 ) -> anyhow::Result<()> {
     let a = spec.act_dim;
     let all = |_: usize| true;
     let just_reset = &mut batch.just_reset;
-    cash.decide_each(
-        (&batch.envs, &batch.obs),
-        all,
-        Online {
-            policy,
-            planner,
-            env_steps,
-        },
-        (rng, query),
-        |e| just_reset[e] = true,
-    )?;
+    cash.decide_each((&batch.envs, &batch.obs), all, online, (rng, query), |e| {
+        just_reset[e] = true
+    })?;
     // Cached actions first: a policy that left the store hands its environment to the online one.
     let cached = cash.cached_actions(&batch.obs, all, |e| just_reset[e] = true)?;
     if cached.iter().any(Option::is_none) {
-        online_actions(batch, policy, planner, env_steps, rng)?;
+        online_actions(batch, online, rng)?;
     }
     for (e, u) in cached.iter().enumerate() {
         if let Some(u) = u {
@@ -831,10 +825,15 @@ impl Batch {
 /// each cached one by its mean.
 fn evaluate(
     config: &RunConfig,
-    (policy, planner, env_steps): (&ActorPolicy, Option<&PlanClient>, u64),
+    online: Online<'_>,
     mut agent: Option<(&mut Cash, &mut cash_mode::Query<'_>)>,
     rng: &mut StdRng,
 ) -> anyhow::Result<(f64, u32)> {
+    let Online {
+        policy,
+        planner,
+        env_steps,
+    } = online;
     let n = config.actor.eval_episodes;
     let mut envs = (0..n)
         .map(|_| cash_sim::make(config.env.id, config.env.action_repeat))
@@ -859,12 +858,7 @@ fn evaluate(
         if let Some((cash, query)) = &mut agent {
             // Decisions first: an environment handed back to the online policy plans afresh.
             let active = |e: usize| running[e];
-            let ctx = Online {
-                policy,
-                planner,
-                env_steps,
-            };
-            cash.decide_each((&envs, &obs), active, ctx, (rng, *query), |e| {
+            cash.decide_each((&envs, &obs), active, online, (rng, *query), |e| {
                 mask |= 1 << e
             })?;
         }
@@ -1083,7 +1077,11 @@ mod tests {
                 })
             }
         };
-        let online = (&policy, None, 0);
+        let online = Online {
+            policy: &policy,
+            planner: None,
+            env_steps: 0,
+        };
         let evaluation = |agent: Option<(&mut Cash, &mut cash_mode::Query<'_>)>| {
             evaluate(&config, online, agent, &mut StdRng::seed_from_u64(5)).unwrap()
         };

@@ -182,11 +182,7 @@ impl Batcher<'_> {
         }
         // Training requests explore, the others do not: one batched call for each purpose.
         // `validate` has refused unknown purposes.
-        for purpose in [
-            PlanPurpose::Train,
-            PlanPurpose::Evaluate,
-            PlanPurpose::Rollout,
-        ] {
+        for purpose in PlanPurpose::ALL {
             let group: Vec<_>;
             (group, valid) = valid
                 .into_iter()

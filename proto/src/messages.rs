@@ -411,11 +411,12 @@ pub enum PlanPurpose {
 }
 
 impl PlanPurpose {
+    /// Every purpose, in the order the planner plans their groups.
+    pub const ALL: [Self; 3] = [Self::Train, Self::Evaluate, Self::Rollout];
+
     /// The purpose a header's `purpose` field names, or `None` for an unknown value.
     pub fn from_u32(v: u32) -> Option<Self> {
-        [Self::Evaluate, Self::Train, Self::Rollout]
-            .into_iter()
-            .find(|p| *p as u32 == v)
+        Self::ALL.into_iter().find(|p| *p as u32 == v)
     }
 
     /// Whether the planner adds its std as exploration noise.
@@ -605,11 +606,7 @@ mod tests {
             ..Default::default()
         };
         assert!(plan.validate(3, 6).is_ok());
-        for p in [
-            PlanPurpose::Evaluate,
-            PlanPurpose::Train,
-            PlanPurpose::Rollout,
-        ] {
+        for p in PlanPurpose::ALL {
             assert_eq!(PlanPurpose::from_u32(p as u32), Some(p));
             assert_eq!(p.explores(), p == PlanPurpose::Train);
         }
