@@ -38,6 +38,7 @@ fn every_shipped_config_loads_and_its_environment_builds() {
             "cash-dmc-walker-run-transfer",
             "cash-dmc-walker-run-transfer-planned",
             "cash-dmc-walker-walk-transfer",
+            "cash-dmc-walker-walk-transfer-planned",
             "cash-pendulum",
             "crossq-humanoid",
             "crossq-walker2d",

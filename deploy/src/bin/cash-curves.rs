@@ -34,6 +34,13 @@ struct Cli {
     /// as a run labelled `LABEL, CASH agent` beside its online policy's.
     #[arg(long)]
     cash_agent: bool,
+    /// Align evaluations on a grid of this many env steps: each one counts at the grid point at or
+    /// below it. An evaluation is due when an actor's step count passes a multiple of
+    /// `actor.eval_every`, and a run whose actors count in batches makes it a few steps past (the
+    /// walker-walk main job's at 20 016, 30 032, …); with `--grid 10000` those align with runs
+    /// that evaluated at 20 000. Two evaluations of one run on one grid point are refused.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    grid: Option<u64>,
 }
 
 /// One run's evaluation returns `(env steps, return)`.
@@ -183,9 +190,25 @@ fn table_row(
     let _ = writeln!(out, " {best:.0} |");
 }
 
+/// `evals` with each step count moved to the multiple of `grid` at or below it, refused where two
+/// land on one point (the grid is coarser than the run's evaluations).
+fn on_grid(evals: &mut [(u64, f64)], grid: u64, what: &str) -> anyhow::Result<()> {
+    for p in evals.iter_mut() {
+        p.0 -= p.0 % grid;
+    }
+    match evals.windows(2).find(|w| w[0].0 == w[1].0) {
+        Some(w) => anyhow::bail!(
+            "{what}: two evaluations fall on the grid point {} of --grid {grid}; \
+             the grid must be no coarser than the run's evaluations",
+            w[0].0
+        ),
+        None => Ok(()),
+    }
+}
+
 /// One `DIR[=LABEL[=SCALE]]` argument read into its run, and with `cash_agent` its CASH agent's
-/// evaluations as a second run when it has any.
-fn run(arg: &str, cash_agent: bool) -> anyhow::Result<Vec<Run>> {
+/// evaluations as a second run when it has any; with `grid`, their steps aligned by [`on_grid`].
+fn run(arg: &str, cash_agent: bool, grid: Option<u64>) -> anyhow::Result<Vec<Run>> {
     let mut parts = arg.split('=');
     let dir = PathBuf::from(parts.next().unwrap_or_default());
     let name = dir
@@ -204,6 +227,10 @@ fn run(arg: &str, cash_agent: bool) -> anyhow::Result<Vec<Run>> {
         .with_context(|| format!("reading the run {}", dir.display()))?;
     for p in stats.evals.iter_mut().chain(&mut stats.cash_evals) {
         p.0 *= scale;
+    }
+    if let Some(grid) = grid {
+        on_grid(&mut stats.evals, grid, arg)?;
+        on_grid(&mut stats.cash_evals, grid, arg)?;
     }
     anyhow::ensure!(
         !stats.evals.is_empty(),
@@ -228,7 +255,7 @@ fn main() -> anyhow::Result<()> {
     let runs = cli
         .runs
         .iter()
-        .map(|a| run(a, cli.cash_agent))
+        .map(|a| run(a, cli.cash_agent, cli.grid))
         .collect::<anyhow::Result<Vec<_>>>()?
         .into_iter()
         .flatten()
@@ -252,26 +279,33 @@ mod tests {
         }
     }
 
+    /// A run directory `name` in a fresh temporary directory (kept while the first value lives)
+    /// whose metrics.csv holds `rows` under the header.
+    fn run_dir(name: &str, rows: &str) -> (tempfile::TempDir, PathBuf) {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join(name);
+        std::fs::create_dir(&dir).unwrap();
+        let header = "wall_s,kind,source,env_steps,updates,episode_return,episode_length,\
+                      updates_per_s,replay_len,cause\n";
+        std::fs::write(dir.join("metrics.csv"), format!("{header}{rows}")).unwrap();
+        (tmp, dir)
+    }
+
     #[test]
     fn a_cash_run_s_agent_evaluations_become_a_run_of_their_own_when_asked() {
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = tmp.path().join("cash-s1");
-        std::fs::create_dir(&dir).unwrap();
-        std::fs::write(
-            dir.join("metrics.csv"),
-            "wall_s,kind,source,env_steps,updates,episode_return,episode_length,updates_per_s,replay_len,cause\n\
-             1.0,eval,0,10000,1200,46.5,500,,,\n\
+        let (_tmp, dir) = run_dir(
+            "cash-s1",
+            "1.0,eval,0,10000,1200,46.5,500,,,\n\
              2.0,eval_cash,0,10000,1200,612.0,500,,,\n",
-        )
-        .unwrap();
+        );
         let arg = format!("{}=CASH=2", dir.display());
-        let online = run(&arg, false).unwrap();
+        let online = run(&arg, false, None).unwrap();
         assert_eq!(online.len(), 1);
         assert_eq!(
             (online[0].label.as_str(), &online[0].evals[..]),
             ("CASH", &[(20_000, 46.5)][..])
         );
-        let both = run(&arg, true).unwrap();
+        let both = run(&arg, true, None).unwrap();
         assert_eq!(both.len(), 2);
         assert_eq!(
             (
@@ -281,6 +315,26 @@ mod tests {
             ),
             ("CASH, CASH agent", "cash-s1", &[(20_000, 612.0)][..])
         );
+    }
+
+    #[test]
+    fn a_grid_aligns_evaluations_made_a_few_steps_past_it_and_refuses_two_on_one_point() {
+        let (_tmp, dir) = run_dir(
+            "main-s2",
+            "1.0,eval,0,10000,1200,120.0,500,,,\n\
+             2.0,eval,0,20016,3700,344.0,500,,,\n\
+             3.0,eval,0,30032,6200,814.0,500,,,\n",
+        );
+        let arg = dir.display().to_string();
+        let exact = run(&arg, false, None).unwrap();
+        assert_eq!(exact[0].at(20_000), None);
+        let aligned = run(&arg, false, Some(10_000)).unwrap();
+        assert_eq!(
+            aligned[0].evals,
+            vec![(10_000, 120.0), (20_000, 344.0), (30_000, 814.0)]
+        );
+        let err = run(&arg, false, Some(20_000)).err().unwrap().to_string();
+        assert!(err.contains("grid point 20000 of --grid 20000"), "{err}");
     }
 
     #[test]
