@@ -381,12 +381,9 @@ impl Cash {
     ) -> anyhow::Result<(Vec<f32>, Vec<f64>, u64, u64)> {
         let policy = online.policy;
         let planned = match (self.config.follow_online, online.planner) {
-            (FollowOnline::Planner, Some(client)) => Some(PlannedLead::new(
-                client,
-                policy,
-                online.env_steps,
-                self.act_dim,
-            )),
+            (FollowOnline::Planner, Some(client)) => {
+                Some(PlannedLead::new(client, policy, online.env_steps))
+            }
             _ => None,
         };
         // The store's fields borrowed apart from the estimator's, which the rollouts change.
@@ -529,7 +526,7 @@ pub(crate) mod tests {
     use rand::SeedableRng;
 
     /// The online policy acting without a planner, at env step 0.
-    fn online(policy: &ActorPolicy) -> Online<'_> {
+    pub(crate) fn online(policy: &ActorPolicy) -> Online<'_> {
         Online {
             policy,
             planner: None,

@@ -56,23 +56,16 @@ pub(crate) struct PlannedLead<'a> {
     policy: &'a ActorPolicy,
     /// The actor's env steps (the planner's horizon and std schedules).
     env_steps: u64,
-    act_dim: usize,
     /// Whether the next plan is the rollout's first.
     first: Cell<bool>,
 }
 
 impl<'a> PlannedLead<'a> {
-    pub(crate) fn new(
-        client: &'a PlanClient,
-        policy: &'a ActorPolicy,
-        env_steps: u64,
-        act_dim: usize,
-    ) -> Self {
+    pub(crate) fn new(client: &'a PlanClient, policy: &'a ActorPolicy, env_steps: u64) -> Self {
         Self {
             client,
             policy,
             env_steps,
-            act_dim,
             first: Cell::new(true),
         }
     }
@@ -81,11 +74,11 @@ impl<'a> PlannedLead<'a> {
 impl Continuation for PlannedLead<'_> {
     fn mean_actions(&self, obs: &[f32], k: usize) -> anyhow::Result<Vec<f32>> {
         let reset = if self.first.replace(false) {
-            u32::MAX >> (32 - k)
+            crate::every_env(k)
         } else {
             0
         };
-        let mut unit = vec![0.0f32; k * self.act_dim];
+        let mut unit = vec![0.0f32; k * self.policy.act_dim()];
         let (purpose, timeout) = (PlanPurpose::Rollout, crate::PLAN_TIMEOUT);
         match (self.client).plan(obs, reset, purpose, self.env_steps, &mut unit, timeout) {
             Ok(_) => Ok(unit),

@@ -49,6 +49,11 @@ const BUDGET_WAIT: Duration = Duration::from_millis(500);
 /// Longest wait for the planner's answer before the actor acts with the policy network instead.
 pub(crate) const PLAN_TIMEOUT: Duration = Duration::from_secs(30);
 
+/// A plan request's reset mask with each of its `envs` environments (1 to 32) just reset.
+pub(crate) fn every_env(envs: usize) -> u32 {
+    u32::MAX >> (32 - envs)
+}
+
 /// What an actor did, returned when it finishes.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ActorSummary {
@@ -853,7 +858,7 @@ fn evaluate(
     let (mut returns, mut lengths) = (vec![0.0f64; n], vec![0u64; n]);
     let mut running = vec![true; n];
     // Every environment has just been reset (n ≤ 32, checked by the config).
-    let mut mask = u32::MAX >> (32 - n);
+    let mut mask = every_env(n);
     while running.iter().any(|&r| r) {
         if let Some((cash, query)) = &mut agent {
             // Decisions first: an environment handed back to the online policy plans afresh.
@@ -1077,11 +1082,7 @@ mod tests {
                 })
             }
         };
-        let online = Online {
-            policy: &policy,
-            planner: None,
-            env_steps: 0,
-        };
+        let online = cash_mode::tests::online(&policy);
         let evaluation = |agent: Option<(&mut Cash, &mut cash_mode::Query<'_>)>| {
             evaluate(&config, online, agent, &mut StdRng::seed_from_u64(5)).unwrap()
         };

@@ -100,6 +100,11 @@ impl ActorPolicy {
         Ok(())
     }
 
+    /// Dimensions of an action.
+    pub(crate) fn act_dim(&self) -> usize {
+        self.spec.act_dim
+    }
+
     /// Actions for a `[n, obs_dim]` batch, written into `out` in the environment's bounds:
     /// sampled from π, or its mean when `deterministic`.
     pub(crate) fn act(

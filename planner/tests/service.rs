@@ -59,8 +59,13 @@ impl Drop for Planner {
     }
 }
 
+/// The observations of a request's `ENVS` environments, distinct and set by `value`.
+fn observations(value: f32) -> Vec<f32> {
+    (0..ENVS * OBS).map(|i| value + i as f32 * 0.01).collect()
+}
+
 fn request(client: &PlanClient, value: f32, actions: &mut [f32]) -> Result<u64, String> {
-    let obs: Vec<f32> = (0..ENVS * OBS).map(|i| value + i as f32 * 0.01).collect();
+    let obs = observations(value);
     client
         .plan(
             &obs,
@@ -199,7 +204,7 @@ fn the_planner_answers_concurrent_actors_and_refuses_bad_requests() {
     // evaluation's are the evaluation's exactly (no exploration noise; a first plan of either
     // starts from a fresh warm start with the same seed), and neither moves the other.
     let plan = |purpose: PlanPurpose, value: f32| -> Vec<f32> {
-        let obs: Vec<f32> = (0..ENVS * OBS).map(|i| value + i as f32 * 0.01).collect();
+        let obs = observations(value);
         let mut actions = vec![0.0f32; ENVS * ACT];
         client
             .plan(&obs, 0, purpose, 0, &mut actions, Duration::from_secs(20))
