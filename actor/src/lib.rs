@@ -68,9 +68,20 @@ pub struct ActorSummary {
 }
 
 /// Entry point of the `cash-actor` binary.
-pub fn run_process(args: &ProcessArgs, index: usize, await_learner: bool) -> anyhow::Result<()> {
+pub fn run_process(
+    args: &ProcessArgs,
+    index: usize,
+    await_learner: bool,
+    evaluated_through: u64,
+) -> anyhow::Result<()> {
     let (config, scope) = args.load().map_err(anyhow::Error::msg)?;
-    let summary = run(&config, &scope, &args.run_dir, index, await_learner)?;
+    let summary = run(
+        &config,
+        &scope,
+        &args.run_dir,
+        index,
+        (await_learner, evaluated_through),
+    )?;
     tracing::info!(?summary, "actor finished");
     Ok(())
 }
@@ -128,13 +139,14 @@ impl Batch {
 }
 
 /// Runs actor `index` of a run (directory `run_dir`) until its share of `run.total_env_steps`
-/// is done or it is told to stop (SIGTERM/SIGINT).
+/// is done or it is told to stop (SIGTERM/SIGINT). `(await_learner, evaluated_through)`: see
+/// the binary's flags of those names.
 pub fn run(
     config: &RunConfig,
     scope: &RunScope,
     run_dir: &Path,
     index: usize,
-    await_learner: bool,
+    (await_learner, evaluated_through): (bool, u64),
 ) -> anyhow::Result<ActorSummary> {
     anyhow::ensure!(
         index < config.actor.count.min(MAX_ACTORS),
@@ -155,7 +167,7 @@ pub fn run(
         .attach_notification(params.ready.port())
         .map_err(|e| anyhow::anyhow!("attaching the params listener: {e:?}"))?;
     let mut actor = Actor::open(config, index, run_dir, (&node, &waitset, &params))?;
-    if !actor.resume(await_learner)? {
+    if !actor.resume(await_learner, evaluated_through)? {
         return Ok(actor.summary);
     }
     actor.run_to_end()?;
@@ -194,6 +206,14 @@ struct Actor<'a> {
     next_eval: u64,
     /// The run's [`LEARNING_FINISHED`] file.
     learning_finished: PathBuf,
+}
+
+/// The first multiple of `every` past both `steps`, where an actor stands, and
+/// `evaluated_through`, where it last evaluated: where it evaluates next. The learner's count
+/// that a resumed actor starts from may be a few steps short of the evaluation its predecessor
+/// made (transitions in flight at the stop), hence the count at that evaluation beside it.
+fn next_evaluation(steps: u64, evaluated_through: u64, every: u64) -> u64 {
+    (steps.max(evaluated_through) / every.max(1) + 1) * every
 }
 
 /// How an actor's wait for the learner's first publication ended.
@@ -297,9 +317,10 @@ impl<'a> Actor<'a> {
     }
 
     /// Finds where this actor stands (a restarted actor resumes its count from what the learner
-    /// received from it), seeds its generator and resets its environments. `Ok(false)` when
-    /// there is nothing left to do: told to stop, or the run's learning already over.
-    fn resume(&mut self, await_learner: bool) -> anyhow::Result<bool> {
+    /// received from it), seeds its generator, resets its environments and schedules its next
+    /// evaluation past `evaluated_through` too. `Ok(false)` when there is nothing left to do:
+    /// told to stop, or the run's learning already over.
+    fn resume(&mut self, await_learner: bool, evaluated_through: u64) -> anyhow::Result<bool> {
         match self.await_first_publication(await_learner)? {
             FirstPublication::Taken => {}
             FirstPublication::Stopped => return Ok(false),
@@ -324,8 +345,14 @@ impl<'a> Actor<'a> {
             .map_or(0, |h| h.actor_env_steps[self.index])
             .min(self.total);
         self.summary.env_steps = steps;
+        self.next_eval = next_evaluation(steps, evaluated_through, self.config.actor.eval_every);
         if steps > 0 {
-            tracing::info!(env_steps = steps, "resuming after a restart");
+            tracing::info!(
+                env_steps = steps,
+                evaluated_through,
+                next_evaluation = self.next_eval,
+                "resuming after a restart"
+            );
         }
         // A resumed actor's generator is seeded by where it resumes too, so that it does not
         // draw again what its predecessor drew from the start (a fresh actor: the seed alone).
@@ -336,8 +363,6 @@ impl<'a> Actor<'a> {
             env.reset(self.rng.random(), &mut self.batch.obs[e * o..(e + 1) * o]);
         }
         self.bad_sent = self.summary.bad_steps;
-        let every = self.config.actor.eval_every;
-        self.next_eval = (steps / every.max(1) + 1) * every;
         Ok(true)
     }
 
@@ -955,6 +980,20 @@ mod tests {
         assert_eq!(budget_share(&header(4000, &[2000, 0], 0b01), 2, 1), 1000);
         // One actor: the whole budget, whatever the mask says.
         assert_eq!(budget_share(&header(900, &[300], 0), 1, 0), 900);
+    }
+
+    #[test]
+    fn a_resumed_actor_evaluates_next_past_both_its_count_and_its_last_evaluation() {
+        // Fresh: the first evaluation at eval_every.
+        assert_eq!(next_evaluation(0, 0, 10_000), 10_000);
+        // Resumed 24 steps short of an evaluation that was not made: it is made.
+        assert_eq!(next_evaluation(69_976, 60_000, 10_000), 70_000);
+        // ... and one that was made (the seed-2 walker-run case): the next one, not it again.
+        assert_eq!(next_evaluation(69_976, 70_000, 10_000), 80_000);
+        // An evaluation made a few steps past its multiple (a batch of environments).
+        assert_eq!(next_evaluation(20_010, 20_016, 10_000), 30_000);
+        // Resumed past the last evaluation: the next multiple of its own count.
+        assert_eq!(next_evaluation(34_000, 30_000, 10_000), 40_000);
     }
 
     #[test]

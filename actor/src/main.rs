@@ -16,11 +16,22 @@ struct Cli {
     /// than start a fresh seed phase after a moment.
     #[arg(long)]
     await_learner: bool,
+    /// This actor's env steps at the run's last evaluation, as metrics.csv holds it (the
+    /// supervisor passes it to a resumed or restarted actor 0): the next evaluation is at the
+    /// first multiple of `actor.eval_every` past both it and the count resumed from, so an
+    /// evaluation already made is not made again when the learner's count is a few steps short.
+    #[arg(long, default_value_t = 0)]
+    evaluated_through: u64,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     cash_proto::process::process_main("cash-actor", &cli.process, || {
-        cash_actor::run_process(&cli.process, cli.index, cli.await_learner)
+        cash_actor::run_process(
+            &cli.process,
+            cli.index,
+            cli.await_learner,
+            cli.evaluated_through,
+        )
     })
 }

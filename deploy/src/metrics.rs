@@ -104,6 +104,25 @@ impl RunStats {
         }
     }
 
+    /// The stats of a run that continues `path` (a resumed run's metrics.csv; a new run's does
+    /// not exist yet, which gives [`RunStats::new`]): its rows so far, with the actors' and the
+    /// learner's counts left to their first reports of this start.
+    pub fn continuing(path: &Path, actors: usize, algorithm: Algorithm) -> anyhow::Result<Self> {
+        if !path.exists() {
+            return Ok(Self::new(actors, algorithm));
+        }
+        let mut stats = Self::from_csv(path)?;
+        stats.actor_steps = vec![0; actors];
+        Ok(stats)
+    }
+
+    /// Actor 0's env steps at the run's latest evaluation (0 when none): an evaluation is filed
+    /// at its actor's count times the actors (see [`RunStats::filed_at`]).
+    pub fn evaluated_through(&self) -> u64 {
+        let latest = self.evals.iter().map(|e| e.0).max().unwrap_or(0);
+        latest / self.actor_steps.len().max(1) as u64
+    }
+
     /// Env steps of all actors together: what they reported with their episodes, or what the
     /// learner had received at its latest report if that is more (an actor reports only at the
     /// end of an episode; the learner's last report is exact).
@@ -547,6 +566,32 @@ mod tests {
             (again.evals, again.cash_evals),
             (vec![(1000, 50.0)], vec![(1000, 600.0)])
         );
+    }
+
+    #[test]
+    fn a_resumed_run_s_stats_hold_its_rows_so_far_and_where_actor_0_last_evaluated() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.csv");
+        let fresh = RunStats::continuing(&path, 2, Algorithm::Tdmpc).unwrap();
+        assert_eq!((fresh.actor_steps.len(), fresh.evaluated_through()), (2, 0));
+        let mut csv = MetricsWriter::open(&path, None, Algorithm::Tdmpc).unwrap();
+        let mut stats = RunStats::new(2, Algorithm::Tdmpc);
+        for r in [
+            record(MetricKind::Episode, 1, 4000, 10.0),
+            // Actor 0 evaluates at 5 016 of its env steps: filed at the run's 10 032.
+            record(MetricKind::Eval, 0, 5016, 50.0),
+            record(MetricKind::Episode, 0, 5500, 20.0),
+        ] {
+            ingest(&mut stats, &mut csv, &r).unwrap();
+        }
+        csv.flush().unwrap();
+        drop(csv);
+        let resumed = RunStats::continuing(&path, 2, Algorithm::Tdmpc).unwrap();
+        assert_eq!(resumed.evals, vec![(10_032, 50.0)]);
+        assert_eq!(resumed.episodes.len(), 2);
+        assert_eq!(resumed.evaluated_through(), 5016);
+        // The counts come from this start's reports, per actor.
+        assert_eq!((resumed.env_steps(), resumed.actor_steps), (0, vec![0, 0]));
     }
 
     #[test]

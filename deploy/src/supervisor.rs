@@ -122,11 +122,16 @@ impl Role {
     }
 
     /// Arguments besides those every process gets; `resumed`: the run already has env steps (a
-    /// resumed run, or a process started again), so an actor waits for the learner.
-    fn extra_args(self, resumed: bool) -> Vec<String> {
+    /// resumed run, or a process started again), so an actor waits for the learner, and actor 0
+    /// learns where the run last evaluated (`evaluated_through`, its env steps then).
+    fn extra_args(self, resumed: bool, evaluated_through: u64) -> Vec<String> {
         match self {
             Role::Actor(i) if resumed => {
-                vec!["--index".into(), i.to_string(), "--await-learner".into()]
+                let mut args = vec!["--index".into(), i.to_string(), "--await-learner".into()];
+                if i == 0 && evaluated_through > 0 {
+                    args.extend(["--evaluated-through".into(), evaluated_through.to_string()]);
+                }
+                args
             }
             Role::Actor(i) => vec!["--index".into(), i.to_string()],
             Role::Learner | Role::Planner | Role::CacheServer | Role::Link => Vec::new(),
@@ -256,11 +261,17 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
         tensorboard.as_deref(),
         config.learner.algorithm,
     )?;
-    let mut stats = RunStats::new(config.actor.count, config.learner.algorithm);
+    // A resumed run's stats hold its earlier starts' rows too: its plot shows the whole run, and
+    // a restarted actor 0 learns where the run last evaluated.
+    let mut stats = RunStats::continuing(
+        &dir.metrics_csv(),
+        config.actor.count,
+        config.learner.algorithm,
+    )?;
     let mut progress = Progress::new(config.run.total_env_steps);
 
     for p in &mut procs {
-        spawn(p, &dir, &exit_tx)?;
+        spawn(p, &dir, &exit_tx, stats.evaluated_through())?;
     }
     write_processes(&dir, &procs);
 
@@ -320,7 +331,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
                 let mut spawned = false;
                 for p in procs.iter_mut().filter(|p| p.restart_at.is_some_and(|t| t <= now)) {
                     p.restart_at = None;
-                    spawn(p, &dir, &exit_tx)?;
+                    spawn(p, &dir, &exit_tx, stats.evaluated_through())?;
                     spawned = true;
                 }
                 if spawned {
@@ -422,7 +433,12 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<RunOutcome> {
     }
 }
 
-fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> anyhow::Result<()> {
+fn spawn(
+    p: &mut Proc,
+    dir: &RunDir,
+    exits: &mpsc::UnboundedSender<Exit>,
+    evaluated_through: u64,
+) -> anyhow::Result<()> {
     let stderr = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -457,7 +473,10 @@ fn spawn(p: &mut Proc, dir: &RunDir, exits: &mpsc::UnboundedSender<Exit>) -> any
         .arg(&dir.root)
         .arg("--log")
         .arg(dir.log(&p.name))
-        .args(p.role.extra_args(dir.resumed || p.generation > 0))
+        .args(
+            p.role
+                .extra_args(dir.resumed || p.generation > 0, evaluated_through),
+        )
         // candle and OpenBLAS (cash-model's products) use this many threads; OpenBLAS also
         // starts no idle worker threads beyond it.
         .env("RAYON_NUM_THREADS", p.threads.to_string())

@@ -341,13 +341,67 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     assert!(walls.windows(2).all(|w| w[0] <= w[1]), "{metrics}");
 }
 
-/// The env steps of metrics.csv's `episode` rows, in the file's order.
-fn episode_steps(dir: &Path) -> Vec<u64> {
+/// The env steps of metrics.csv's rows of `kind` (`episode`, `eval`), in the file's order.
+fn row_steps(dir: &Path, kind: &str) -> Vec<u64> {
     let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default();
     text.lines()
-        .filter(|l| l.split(',').nth(1) == Some("episode"))
+        .filter(|l| l.split(',').nth(1) == Some(kind))
         .filter_map(|l| l.split(',').nth(3)?.parse().ok())
         .collect()
+}
+
+/// The fields of actor 0's `n`-th "resuming after a restart" line.
+fn actor_resumed(dir: &Path, n: usize) -> serde_json::Value {
+    let log = log_of(dir, "actor-0");
+    let line = log
+        .lines()
+        .filter(|l| l.contains("resuming after a restart"))
+        .nth(n)
+        .unwrap_or_else(|| panic!("actor 0 resumed {} times: {log}", n + 1));
+    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
+}
+
+#[test]
+fn a_restarted_or_resumed_actor_makes_no_evaluation_twice() {
+    let tmp = tempfile::tempdir().unwrap();
+    const TOTAL: u64 = 6_000;
+    let config = small_config(tmp.path(), TOTAL);
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replace("eval_every = 0", "eval_every = 1000")).unwrap();
+    let id = unique_id("evals");
+    let dir = run_dir(tmp.path(), &id);
+    // Actor 0 killed after its first evaluation: the supervisor restarts it in the run.
+    let child = supervisor(&config, &id);
+    wait_for(90, "a first evaluation", || {
+        !row_steps(&dir, "eval").is_empty()
+    });
+    kill_and_await_restart(&dir, "actor-0", "actor");
+    wait_for(30, "the restart's resume line", || {
+        log_of(&dir, "actor-0").contains("resuming after a restart")
+    });
+    let restarted = actor_resumed(&dir, 0);
+    assert_eq!(restarted["evaluated_through"], 1000, "{restarted}");
+    assert_eq!(restarted["next_evaluation"], 2000, "{restarted}");
+    // The run stopped after its second, then resumed by another supervisor.
+    wait_for(90, "a second evaluation", || {
+        row_steps(&dir, "eval").len() >= 2
+    });
+    kill(child.id(), libc::SIGTERM);
+    let (ok, out) = finish(child);
+    assert!(ok && out.contains("stopped"), "{out}");
+    let last = *row_steps(&dir, "eval").last().unwrap();
+    let (ok, out) = finish(supervisor(&config, &id));
+    assert!(
+        ok && out.contains(&format!("finished: {TOTAL} env steps")),
+        "{out}"
+    );
+    let resumed = actor_resumed(&dir, 1);
+    assert_eq!(resumed["evaluated_through"], last, "{resumed}");
+    assert_eq!(resumed["next_evaluation"], last + 1000, "{resumed}");
+    // Every multiple of eval_every short of the end evaluated, each once.
+    let steps = row_steps(&dir, "eval");
+    assert_eq!(&steps[..5], &[1000, 2000, 3000, 4000, 5000], "{steps:?}");
+    assert!(steps.len() <= 6, "{steps:?}");
 }
 
 #[test]
@@ -363,7 +417,7 @@ fn a_resumed_run_s_actor_waits_for_its_learner_rather_than_starting_over() {
     let (ok, out) = finish(child);
     assert!(ok && out.contains("stopped"), "{out}");
     let stopped = learner_summary(&dir);
-    let before = episode_steps(&dir);
+    let before = row_steps(&dir, "episode");
     assert!(!before.is_empty());
 
     // A learner that cannot start (its log file is a directory) for several seconds, longer
@@ -380,7 +434,7 @@ fn a_resumed_run_s_actor_waits_for_its_learner_rather_than_starting_over() {
     let (ok, out) = finish(supervisor(&config, &id));
     assert!(!ok && out.contains("learner"), "{out}");
     assert_eq!(
-        episode_steps(&dir),
+        row_steps(&dir, "episode"),
         before,
         "no episode while the learner was down"
     );
@@ -411,7 +465,7 @@ fn a_resumed_run_s_actor_waits_for_its_learner_rather_than_starting_over() {
         (Some(0), Some(0)),
         "{resumed}"
     );
-    let steps = episode_steps(&dir);
+    let steps = row_steps(&dir, "episode");
     assert!(
         steps.windows(2).all(|w| w[0] <= w[1]),
         "episodes never start over from env step 0: {steps:?}"
