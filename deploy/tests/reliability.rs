@@ -14,8 +14,8 @@ mod procs;
 #[path = "common/tensorboard.rs"]
 mod tensorboard;
 use procs::{
-    all_pids, gone, kill, learner_summary, log_of, pid_of, process_binary, supervisor_command,
-    wait_for, wait_until_gone,
+    all_pids, gone, kill, learner_summary, log_fields, log_of, pid_of, process_binary,
+    supervisor_command, wait_for, wait_until_gone,
 };
 use tensorboard::assert_tensorboard_matches_metrics;
 
@@ -305,10 +305,9 @@ fn a_stopped_and_resumed_run_reaches_the_uninterrupted_counts_with_its_replay_re
     );
     let resumed = learner_summary(&dir);
 
-    let restored = log_of(&dir, "learner")
-        .lines()
-        .find(|l| l.contains("replay restored from its log"))
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["fields"].clone())
+    let restored = log_fields(&dir, "learner", "replay restored from its log")
+        .into_iter()
+        .next()
         .expect("the replay was restored");
     assert_eq!(
         restored["transitions"], stopped["replay"],
@@ -352,13 +351,10 @@ fn row_steps(dir: &Path, kind: &str) -> Vec<u64> {
 
 /// The fields of actor 0's `n`-th "resuming after a restart" line.
 fn actor_resumed(dir: &Path, n: usize) -> serde_json::Value {
-    let log = log_of(dir, "actor-0");
-    let line = log
-        .lines()
-        .filter(|l| l.contains("resuming after a restart"))
+    log_fields(dir, "actor-0", "resuming after a restart")
+        .into_iter()
         .nth(n)
-        .unwrap_or_else(|| panic!("actor 0 resumed {} times: {log}", n + 1));
-    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
+        .unwrap_or_else(|| panic!("actor 0 resumed fewer than {} times", n + 1))
 }
 
 #[test]
@@ -379,9 +375,12 @@ fn a_restarted_or_resumed_actor_makes_no_evaluation_twice() {
     wait_for(30, "the restart's resume line", || {
         log_of(&dir, "actor-0").contains("resuming after a restart")
     });
+    // Pendulum is fast: actor 0 may have made another evaluation before the kill landed, so the
+    // one it was told of is any evaluation in metrics.csv, and the next is the multiple after it.
     let restarted = actor_resumed(&dir, 0);
-    assert_eq!(restarted["evaluated_through"], 1000, "{restarted}");
-    assert_eq!(restarted["next_evaluation"], 2000, "{restarted}");
+    let told = restarted["evaluated_through"].as_u64().unwrap();
+    assert!(row_steps(&dir, "eval").contains(&told), "{restarted}");
+    assert_eq!(restarted["next_evaluation"], told + 1000, "{restarted}");
     // The run stopped after its second, then resumed by another supervisor.
     wait_for(90, "a second evaluation", || {
         row_steps(&dir, "eval").len() >= 2

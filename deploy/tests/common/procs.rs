@@ -111,12 +111,18 @@ pub(crate) fn log_of(dir: &Path, process: &str) -> String {
     std::fs::read_to_string(dir.join("logs").join(format!("{process}.jsonl"))).unwrap_or_default()
 }
 
+/// The fields of every line of `process`'s log that says `message`, in the log's order.
+pub(crate) fn log_fields(dir: &Path, process: &str, message: &str) -> Vec<serde_json::Value> {
+    log_of(dir, process)
+        .lines()
+        .filter(|l| l.contains(message))
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["fields"].clone())
+        .collect()
+}
+
 /// The numeric fields of the learner's last "learner finished" line.
 pub(crate) fn learner_summary(dir: &Path) -> serde_json::Value {
-    let log = log_of(dir, "learner");
-    let line = log
-        .lines()
-        .rfind(|l| l.contains("learner finished"))
-        .unwrap_or_else(|| panic!("no learner summary in {log}"));
-    serde_json::from_str::<serde_json::Value>(line).unwrap()["fields"].clone()
+    log_fields(dir, "learner", "learner finished")
+        .pop()
+        .unwrap_or_else(|| panic!("no learner summary in {}", log_of(dir, "learner")))
 }
